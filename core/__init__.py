@@ -1,0 +1,5 @@
+"""Keepout's maths: HCW dynamics, the rotating-hyperplane game, its QP, and learning from demonstrations."""
+
+from core.solve import solve
+
+__all__ = ["solve"]

@@ -1,0 +1,218 @@
+"""Solving the game's QP: the fast path, the fallback, and the infeasibility certificate.
+
+Multiplier signs follow CasADi: the Lagrangian is ``f + lam_x'z + lam_a'(Az)``; a positive entry
+means the upper bound is active, a negative one the lower bound. A hyperplane row (lower bound 0)
+therefore has multiplier ``mu = -lam_a >= 0``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from functools import cached_property, lru_cache
+
+import casadi as ca
+import numpy as np
+
+from core.game import GameShape, QPTemplate, build_template
+
+# PIQP with a sparse LDL^T: measured fastest of the CasADi conic plugins on these problems
+# (benchmarks/). The tight tolerances are what make the objective agree with IPOPT to ~1e-9.
+PIQP_OPTIONS = {"eps_abs": 1e-10, "eps_rel": 1e-11}
+IPOPT_OPTIONS = {
+    "tol": 1e-12,
+    "acceptable_tol": 1e-10,
+    "max_iter": 3000,
+    "print_level": 0,
+    "sb": "yes",
+    "hessian_constant": "yes",
+    "jac_c_constant": "yes",
+    "jac_d_constant": "yes",
+    "mu_strategy": "adaptive",
+}
+# A phase-1 optimum below this total violation (metres, summed over rows) counts as feasible.
+FEASIBILITY_TOLERANCE_M = 1e-6
+
+
+@dataclass
+class QPSolution:
+    z: np.ndarray
+    lam_a: np.ndarray
+    lam_x: np.ndarray
+    objective: float
+    success: bool
+    solver: str
+    status_text: str
+    iterations: int | None
+    solve_ms: float
+
+
+@dataclass
+class PhaseOneResult:
+    """Least total violation: min sum(s) s.t. dynamics, thrust boxes, hyperplane + s >= 0, s >= 0."""
+
+    total_violation_m: float
+    slacks_m: np.ndarray  # one per hyperplane row
+    z: np.ndarray
+    success: bool
+    status_text: str
+
+
+def _iterations(stats: dict) -> int | None:
+    for key in ("iter_count", "iterations", "n_iter", "simplex_iteration_count", "ipm_iteration_count"):
+        if key in stats:
+            try:
+                return int(stats[key])
+            except (TypeError, ValueError):
+                return None
+    return None
+
+
+class Solvers:
+    """The numeric solvers of one template, created once and reused for every scenario of its shape."""
+
+    def __init__(self, template: QPTemplate) -> None:
+        self.template = template
+
+    @cached_property
+    def _piqp(self) -> ca.Function:
+        t = self.template
+        return ca.conic(
+            "piqp_game", "piqp",
+            {"h": t.hessian.sparsity(), "a": t.constraint_jacobian.sparsity()},
+            {"piqp": PIQP_OPTIONS, "error_on_fail": False, "print_time": False},
+        )
+
+    @cached_property
+    def _ipopt(self) -> ca.Function:
+        t = self.template
+        nlp = {"x": t.z, "p": t.p, "f": t.cost, "g": t.constraints}
+        return ca.nlpsol("ipopt_game", "ipopt", nlp, {"ipopt": IPOPT_OPTIONS, "print_time": False, "error_on_fail": False})
+
+    @cached_property
+    def _slack_problem(self) -> tuple[ca.Function, ca.Function, ca.Function]:
+        """Phase-1 LP data, soft-QP data (with a violation budget row), and the soft QP solver."""
+        t = self.template
+        n_hyp = t.shape.n_hyperplane_rows
+        n_dyn = t.n_dynamics_rows
+        slacks = ca.SX.sym("s", n_hyp)
+        budget = ca.SX.sym("budget")
+        z_ext = ca.vertcat(t.z, slacks)
+        hyperplanes = t.constraints[n_dyn:]
+        constraints = ca.vertcat(t.constraints[:n_dyn], hyperplanes + slacks, ca.sum1(slacks) if n_hyp else ca.SX(0, 1))
+        lower = ca.vertcat(ca.DM(t.lower), ca.DM.zeros(1 if n_hyp else 0))
+        upper = ca.vertcat(ca.DM(t.upper), budget * ca.DM.ones(1 if n_hyp else 0))
+        zero = ca.DM.zeros(z_ext.shape)
+        a_ext = ca.jacobian(constraints, z_ext)
+        c0 = ca.substitute(constraints, z_ext, zero)
+        lbx = ca.vertcat(t.lower_bounds, ca.DM.zeros(n_hyp))
+        ubx = ca.vertcat(t.upper_bounds, ca.inf * ca.DM.ones(n_hyp))
+        common = [a_ext, lower - c0, upper - c0, lbx, ubx]
+        phase_one = ca.Function(
+            "phase_one_data", [t.p, budget],
+            [ca.vertcat(ca.DM.zeros(t.z.shape[0]), ca.DM.ones(n_hyp)), *common],
+        )
+        cost_ext = t.cost
+        h_ext = ca.hessian(cost_ext, z_ext)[0]
+        g_ext = ca.substitute(ca.gradient(cost_ext, z_ext), z_ext, zero)
+        f0 = ca.substitute(cost_ext, z_ext, zero)
+        soft = ca.Function("soft_data", [t.p, budget], [h_ext, g_ext, *common, f0])
+        soft_solver = ca.conic(
+            "piqp_soft", "piqp", {"h": h_ext.sparsity(), "a": a_ext.sparsity()},
+            {"piqp": PIQP_OPTIONS, "error_on_fail": False, "print_time": False},
+        )
+        return phase_one, soft, soft_solver
+
+    @cached_property
+    def _highs(self) -> ca.Function:
+        phase_one, _, _ = self._slack_problem
+        a_sparsity = phase_one.sparsity_out(1)
+        n = a_sparsity.size2()
+        return ca.conic(
+            "highs_phase_one", "highs", {"a": a_sparsity, "h": ca.Sparsity(n, n)},
+            {"error_on_fail": False, "print_time": False, "highs": {"output_flag": False}},
+        )
+
+    def solve_piqp(self, p: np.ndarray) -> QPSolution:
+        h, g, a, lba, uba, lbx, ubx, f0 = self.template.qp_data(p)
+        start = time.perf_counter()
+        result = self._piqp(h=h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        elapsed = (time.perf_counter() - start) * 1e3
+        stats = self._piqp.stats()
+        return QPSolution(
+            z=np.asarray(result["x"]).ravel(),
+            lam_a=np.asarray(result["lam_a"]).ravel(),
+            lam_x=np.asarray(result["lam_x"]).ravel(),
+            objective=float(result["cost"]) + float(f0),
+            success=bool(stats.get("success", False)),
+            solver="piqp",
+            status_text=str(stats.get("return_status", "")),
+            iterations=_iterations(stats),
+            solve_ms=elapsed,
+        )
+
+    def solve_ipopt(self, p: np.ndarray, z_start: np.ndarray | None = None) -> QPSolution:
+        t = self.template
+        _, _, _, _, _, lbx, ubx, _ = t.qp_data(p)
+        start = time.perf_counter()
+        result = self._ipopt(
+            x0=np.zeros(t.shape.n_variables) if z_start is None else z_start,
+            p=p, lbx=lbx, ubx=ubx, lbg=t.lower, ubg=t.upper,
+        )
+        elapsed = (time.perf_counter() - start) * 1e3
+        stats = self._ipopt.stats()
+        return QPSolution(
+            z=np.asarray(result["x"]).ravel(),
+            lam_a=np.asarray(result["lam_g"]).ravel(),
+            lam_x=np.asarray(result["lam_x"]).ravel(),
+            objective=float(result["f"]),
+            success=bool(stats.get("success", False)),
+            solver="ipopt",
+            status_text=str(stats.get("return_status", "")),
+            iterations=_iterations(stats),
+            solve_ms=elapsed,
+        )
+
+    def phase_one(self, p: np.ndarray) -> PhaseOneResult:
+        phase_one, _, _ = self._slack_problem
+        g, a, lba, uba, lbx, ubx = phase_one(p, np.inf)
+        result = self._highs(g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        stats = self._highs.stats()
+        x = np.asarray(result["x"]).ravel()
+        n_z = self.template.shape.n_variables
+        slacks = np.maximum(x[n_z:], 0.0)
+        return PhaseOneResult(
+            total_violation_m=float(slacks.sum()),
+            slacks_m=slacks,
+            z=x[:n_z],
+            success=bool(stats.get("success", False)),
+            status_text=str(stats.get("return_status", "")),
+        )
+
+    def solve_soft(self, p: np.ndarray, violation_budget_m: float) -> QPSolution:
+        """Least-cost plan among those whose total violation is at most the budget (the phase-1 optimum)."""
+        _, soft, solver = self._slack_problem
+        h, g, a, lba, uba, lbx, ubx, f0 = soft(p, violation_budget_m)
+        start = time.perf_counter()
+        result = solver(h=h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        elapsed = (time.perf_counter() - start) * 1e3
+        stats = solver.stats()
+        n_z = self.template.shape.n_variables
+        n_rows = self.template.constraints.shape[0]
+        return QPSolution(
+            z=np.asarray(result["x"]).ravel()[:n_z],
+            lam_a=np.asarray(result["lam_a"]).ravel()[:n_rows],
+            lam_x=np.asarray(result["lam_x"]).ravel()[:n_z],
+            objective=float(result["cost"]) + float(f0),
+            success=bool(stats.get("success", False)),
+            solver="piqp-soft",
+            status_text=str(stats.get("return_status", "")),
+            iterations=_iterations(stats),
+            solve_ms=elapsed,
+        )
+
+
+@lru_cache(maxsize=64)
+def solvers_for(shape: GameShape) -> Solvers:
+    """One Solvers per game shape, over the shape's cached template."""
+    return Solvers(build_template(shape))

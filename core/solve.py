@@ -1,0 +1,198 @@
+"""The forward job: a scenario in, its equilibrium (or a certified 'infeasible') out."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from core.diagnosis import describe_violations, likely_causes, violations_from_slacks
+from core.game import GameParameters, GameShape, build_template
+from core.kkt import KKTReport, hyperplane_margins, kkt_report
+from core.qp import FEASIBILITY_TOLERANCE_M, QPSolution, solvers_for
+from core.scenario_model import game_parameters, game_shape
+from schemas import Diagnostics, HyperplaneReport, RobotTrajectory, Scenario, SolveResult
+
+# Accept a fast-path answer only when the independent per-robot KKT check agrees.
+KKT_TOLERANCE = 1e-6
+# A hyperplane row is reported active when its margin is below this many metres.
+ACTIVE_MARGIN_M = 1e-6
+
+
+@dataclass
+class Equilibrium:
+    """A solved game in arrays: what learning differentiates and what results are made from."""
+
+    shape: GameShape
+    params: GameParameters
+    states: np.ndarray  # (N, K+1, 2*dims), unshifted
+    controls: np.ndarray  # (N, K, dims)
+    hyperplane_multipliers: np.ndarray  # (C, K), >= 0
+    thrust_multipliers: np.ndarray  # (N, K, dims), signed (positive = upper bound)
+    solution: QPSolution
+    kkt: KKTReport
+
+
+def as_scenario(scenario: Scenario | dict[str, Any]) -> Scenario:
+    """Validate a dict (raises pydantic.ValidationError naming the field) or pass a Scenario through."""
+    return scenario if isinstance(scenario, Scenario) else Scenario.model_validate(scenario)
+
+
+def unpack(shape: GameShape, params: GameParameters, solution: QPSolution) -> Equilibrium:
+    n, steps = shape.n_robots, shape.steps
+    states = np.empty((n, steps + 1, shape.state_dim))
+    controls = np.empty((n, steps, shape.dims))
+    thrust_multipliers = np.empty_like(controls)
+    goal_states = np.concatenate([params.goals, np.zeros_like(params.goals)], axis=1)
+    states[:, 0] = params.initial_states
+    for k in range(steps):
+        for i in range(n):
+            controls[i, k] = solution.z[shape.control_index(k, i)]
+            thrust_multipliers[i, k] = solution.lam_x[shape.control_index(k, i)]
+            states[i, k + 1] = solution.z[shape.state_index(k + 1, i)] + goal_states[i]
+    n_dyn = steps * n * shape.state_dim
+    mu = -solution.lam_a[n_dyn:].reshape(shape.n_couples, steps) if shape.n_couples else np.zeros((0, steps))
+    report = kkt_report(shape, params, states, controls, mu, thrust_multipliers)
+    return Equilibrium(shape, params, states, controls, mu, thrust_multipliers, solution, report)
+
+
+def solve_game(shape: GameShape, params: GameParameters) -> tuple[Equilibrium | None, str]:
+    """Fast path (PIQP), checked by the independent KKT residual; IPOPT on the same QP otherwise.
+
+    Returns (equilibrium or None, a note on which path answered and why).
+    """
+    solvers = solvers_for(shape)
+    p = params.pack(build_template(shape).layout)
+    fast = solvers.solve_piqp(p)
+    if fast.success:
+        equilibrium = unpack(shape, params, fast)
+        if equilibrium.kkt.is_optimal(KKT_TOLERANCE):
+            return equilibrium, "piqp"
+        note = f"piqp answered with KKT residual {equilibrium.kkt.residual:.2e}"
+    else:
+        note = f"piqp stopped with '{fast.status_text}'"
+    fallback = solvers.solve_ipopt(p, fast.z if fast.success else None)
+    fallback.solver = "ipopt-fallback"
+    if fallback.success:
+        equilibrium = unpack(shape, params, fallback)
+        if equilibrium.kkt.is_optimal(KKT_TOLERANCE) or not fast.success:
+            return equilibrium, f"ipopt-fallback ({note})"
+    return None, f"{note}; ipopt stopped with '{fallback.status_text}'"
+
+
+def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveResult:
+    """Solve the game of ``scenario``: the equilibrium, a certified 'infeasible', or a 'failed' with its cause.
+
+    ``soft=True`` turns an infeasible scenario into its least-violating plan (minimum total L1
+    violation of the hyperplane rows, then least cost among those), with the violations listed.
+    """
+    scenario = as_scenario(scenario)
+    started = time.perf_counter()
+    shape, params = game_shape(scenario), game_parameters(scenario)
+    equilibrium, note = solve_game(shape, params)
+    if equilibrium is not None:
+        return _solved_result(scenario, equilibrium, note, started)
+
+    solvers = solvers_for(shape)
+    p = params.pack(build_template(shape).layout)
+    certificate = solvers.phase_one(p)
+    elapsed = (time.perf_counter() - started) * 1e3
+    if not certificate.success:
+        return SolveResult(
+            status="failed",
+            message=f"Solver fault: {note}; the phase-1 feasibility LP stopped with '{certificate.status_text}'.",
+            diagnostics=Diagnostics(solver="highs-phase1", solve_ms=elapsed),
+        )
+    if certificate.total_violation_m <= FEASIBILITY_TOLERANCE_M:
+        return SolveResult(
+            status="failed",
+            message=f"Solver fault on a feasible problem (phase-1 violation {certificate.total_violation_m:.1e} m): {note}.",
+            diagnostics=Diagnostics(solver="highs-phase1", solve_ms=elapsed),
+        )
+    violations = violations_from_slacks(scenario, shape, certificate.slacks_m)
+    causes = likely_causes(scenario, params, violations)
+    message = "No collision-free plan exists: " + describe_violations(violations) + "."
+    if causes:
+        message += " Likely cause: " + "; ".join(causes) + "."
+    if not soft:
+        return SolveResult(
+            status="infeasible",
+            message=message,
+            times_s=_times(scenario),
+            diagnostics=Diagnostics(solver="highs-phase1", solve_ms=elapsed),
+            violations=violations,
+        )
+    # Least-violating plan: a small relative allowance keeps the budget row from being stricter than the LP's own tolerance.
+    budget = certificate.total_violation_m * (1 + 1e-7) + 1e-9
+    plan = solvers.solve_soft(p, budget)
+    if not plan.success:
+        return SolveResult(
+            status="infeasible",
+            message=message + f" The least-violating plan could not be computed (piqp: '{plan.status_text}').",
+            times_s=_times(scenario),
+            diagnostics=Diagnostics(solver="highs-phase1", solve_ms=elapsed),
+            violations=violations,
+        )
+    softened = unpack(shape, params, plan)
+    margins = hyperplane_margins(shape, params, softened.states)
+    slacks = np.maximum(-margins, 0.0).ravel()
+    result = _solved_result(scenario, softened, "piqp-soft", started)
+    result.status = "infeasible"
+    result.message = message + f" Returning the least-violating plan (total violation {slacks.sum():.3g} m)."
+    result.violations = violations_from_slacks(scenario, shape, slacks)
+    return result
+
+
+def _times(scenario: Scenario) -> list[float]:
+    return [k * scenario.dt_s for k in range(scenario.steps + 1)]
+
+
+def min_separation_m(states: np.ndarray) -> float | None:
+    """Smallest planar distance between any two robots over k=0..K."""
+    n = states.shape[0]
+    if n < 2:
+        return None
+    return float(min(
+        np.linalg.norm(states[i, :, :2] - states[j, :, :2], axis=1).min() for i in range(n) for j in range(i + 1, n)
+    ))
+
+
+def _solved_result(scenario: Scenario, eq: Equilibrium, solver_note: str, started: float) -> SolveResult:
+    d = scenario.dims
+    margins = hyperplane_margins(eq.shape, eq.params, eq.states)
+    alphas = eq.params.initial_angles(eq.shape)
+    planes = []
+    for c, plane in enumerate(scenario.hyperplanes):
+        active = [k + 1 for k in range(eq.shape.steps) if margins[c, k] <= ACTIVE_MARGIN_M]
+        planes.append(HyperplaneReport(
+            ego=plane.ego, obstacle=plane.obstacle,
+            rotation_rate_rad_s=plane.rotation_rate_rad_s, koz_radius_m=plane.koz_radius_m,
+            alpha_rad=float(alphas[c]), min_margin_m=float(margins[c].min()), active_steps=active,
+        ))
+    robots = [
+        RobotTrajectory(
+            id=robot.id,
+            positions_m=eq.states[i, :, :d].tolist(),
+            velocities_m_s=eq.states[i, :, d:].tolist(),
+            thrust_n=eq.controls[i].tolist(),
+        )
+        for i, robot in enumerate(scenario.robots)
+    ]
+    n_active = sum(len(p.active_steps) for p in planes)
+    return SolveResult(
+        status="solved",
+        message=f"Equilibrium found by {solver_note}; {n_active} hyperplane row(s) active.",
+        times_s=_times(scenario),
+        robots=robots,
+        hyperplanes=planes,
+        diagnostics=Diagnostics(
+            objective=eq.solution.objective,
+            kkt_residual=eq.kkt.residual,
+            min_separation_m=min_separation_m(eq.states),
+            solver=solver_note,
+            iterations=eq.solution.iterations,
+            solve_ms=(time.perf_counter() - started) * 1e3,
+        ),
+    )

@@ -1,0 +1,43 @@
+"""Pydantic models: the one language that core, service, CLI and clients share."""
+
+from schemas.job import Job, JobKind, JobLinks, JobPage, JobStatus, Problem
+from schemas.learn import (
+    Demonstration,
+    LearnDiagnostics,
+    LearnedHyperplane,
+    LearnRequest,
+    LearnResult,
+    LearnSettings,
+    Observation,
+    ObservedRobot,
+)
+from schemas.result import Diagnostics, HyperplaneReport, RobotTrajectory, SolveResult, Violation
+from schemas.scenario import CostSpec, HyperplaneSpec, Orbit, RobotSpec, Scenario, ScenarioLimits
+
+__all__ = [
+    "Demonstration",
+    "Job",
+    "JobKind",
+    "JobLinks",
+    "JobPage",
+    "JobStatus",
+    "LearnDiagnostics",
+    "LearnRequest",
+    "LearnResult",
+    "LearnSettings",
+    "LearnedHyperplane",
+    "Observation",
+    "ObservedRobot",
+    "Problem",
+    "CostSpec",
+    "Diagnostics",
+    "HyperplaneReport",
+    "HyperplaneSpec",
+    "Orbit",
+    "RobotSpec",
+    "RobotTrajectory",
+    "Scenario",
+    "ScenarioLimits",
+    "SolveResult",
+    "Violation",
+]

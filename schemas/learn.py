@@ -1,0 +1,138 @@
+"""The inverse game: observed expert trajectories in, hyperplane parameters out."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field, ValidationInfo, model_validator
+
+from schemas._errors import FieldErrors
+from schemas.result import SolveResult
+from schemas.scenario import Scenario, StrictModel
+
+LearnableParameter = Literal["rotation_rate", "koz_radius", "initial_state"]
+
+
+class ObservedRobot(StrictModel):
+    id: str
+    positions_m: list[list[float] | None] = Field(description="K+1 rows; null marks a missing step.")
+    velocities_m_s: list[list[float] | None] | None = Field(None, description="Optional entirely; null rows are missing steps.")
+
+
+class Observation(StrictModel):
+    times_s: list[float] = Field(description="Must equal the scenario's grid k*dt_s, k=0..K.")
+    robots: list[ObservedRobot] = Field(min_length=1)
+
+
+class Demonstration(StrictModel):
+    scenario: Scenario
+    observation: Observation
+
+    @model_validator(mode="after")
+    def _check_observation_fits(self) -> "Demonstration":
+        check_observation(self.scenario, self.observation, ("observation",))
+        return self
+
+
+class LearnSettings(StrictModel):
+    parameters: list[LearnableParameter] = Field(default_factory=lambda: ["rotation_rate", "koz_radius"], min_length=1)
+    shared: bool = Field(False, description="One (omega, rho) for all couples.")
+    method: Literal["auto", "adam"] = "auto"
+    max_iterations: int = Field(100, ge=1, le=100_000)
+    tolerance: float = Field(1e-6, gt=0.0)
+    learning_rates: dict[str, float] | None = Field(None, description="adam only; keys rotation_rate, koz_radius, initial_state.")
+
+
+class LearnRequest(StrictModel):
+    scenario: Scenario | None = None
+    observation: Observation | None = None
+    demonstrations: list[Demonstration] | None = None
+    learn: LearnSettings = Field(default_factory=LearnSettings)
+
+    @model_validator(mode="after")
+    def _check_one_source(self) -> "LearnRequest":
+        errors = FieldErrors("LearnRequest")
+        single = self.scenario is not None or self.observation is not None
+        if single and self.demonstrations:
+            errors.add(("demonstrations",), "ambiguous", "give either scenario+observation or demonstrations, not both", None)
+        elif not single and not self.demonstrations:
+            errors.add(("scenario",), "missing", "give scenario+observation, or a non-empty demonstrations list", None)
+        elif single and (self.scenario is None or self.observation is None):
+            missing = "observation" if self.observation is None else "scenario"
+            errors.add((missing,), "missing", f"{missing} is required together with the other", None)
+        errors.raise_if_any()
+        if self.scenario is not None and self.observation is not None:
+            check_observation(self.scenario, self.observation, ("observation",))
+        return self
+
+    def all_demonstrations(self) -> list[Demonstration]:
+        if self.demonstrations:
+            return list(self.demonstrations)
+        assert self.scenario is not None and self.observation is not None
+        return [Demonstration.model_construct(scenario=self.scenario, observation=self.observation)]
+
+
+def check_observation(scenario: Scenario, observation: Observation, prefix: tuple[str | int, ...]) -> None:
+    """The observation must sit on the scenario's time grid, name its robots, and hold data."""
+    errors = FieldErrors("Observation")
+    expected_times = [k * scenario.dt_s for k in range(scenario.steps + 1)]
+    grid_ok = len(observation.times_s) == len(expected_times) and all(
+        abs(got - want) <= 1e-6 * max(1.0, abs(want)) for got, want in zip(observation.times_s, expected_times)
+    )
+    if not grid_ok:
+        errors.add(
+            prefix + ("times_s",), "grid_mismatch",
+            f"expected {len(expected_times)} times k*{scenario.dt_s} s for k=0..{scenario.steps}, "
+            f"got {len(observation.times_s)} starting {observation.times_s[:3]}",
+            observation.times_s[:5],
+        )
+    known = {robot.id for robot in scenario.robots}
+    observed_any = False
+    for index, robot in enumerate(observation.robots):
+        if robot.id not in known:
+            errors.add(prefix + ("robots", index, "id"), "unknown_robot", f"no robot has id {robot.id!r}; known ids: {sorted(known)}", robot.id)
+        for field in ("positions_m", "velocities_m_s"):
+            rows = getattr(robot, field)
+            if rows is None:
+                continue
+            if len(rows) != scenario.steps + 1:
+                errors.add(prefix + ("robots", index, field), "wrong_length", f"expected {scenario.steps + 1} rows, got {len(rows)}", len(rows))
+            for step, row in enumerate(rows):
+                if row is None:
+                    continue
+                observed_any = True
+                if len(row) != scenario.dims:
+                    errors.add(prefix + ("robots", index, field, step), "wrong_length", f"expected {scenario.dims} components, got {len(row)}", row)
+                    break
+    if not observed_any:
+        errors.add(prefix + ("robots",), "no_data", "every step of every robot is missing: nothing to learn from", None)
+    errors.raise_if_any()
+
+
+class LearnedHyperplane(BaseModel):
+    ego: str
+    obstacle: str
+    rotation_rate_rad_s: float
+    koz_radius_m: float
+    rotation_rate_ci95: list[float] | None = None
+    koz_radius_ci95: list[float] | None = None
+
+
+class LearnDiagnostics(BaseModel):
+    learn_ms: float
+    forward_solves: int
+    degenerate_rows: int
+
+
+class LearnResult(BaseModel):
+    status: Literal["converged", "max_iterations", "failed"]
+    message: str
+    hyperplanes: list[LearnedHyperplane] = Field(default_factory=list)
+    initial_state: dict[str, dict[str, list[float]]] | None = Field(
+        None, description="When learned: robot id -> {position_m, velocity_m_s}."
+    )
+    loss_history: list[float] = Field(default_factory=list)
+    iterations: int = 0
+    fit_rms_m: float | None = None
+    trajectory: SolveResult | None = None
+    diagnostics: LearnDiagnostics

@@ -1,0 +1,50 @@
+"""What a forward solve answers: the equilibrium trajectories, or why there is none."""
+
+from __future__ import annotations
+
+from typing import Literal
+
+from pydantic import BaseModel, Field
+
+
+class RobotTrajectory(BaseModel):
+    id: str
+    positions_m: list[list[float]] = Field(description="K+1 rows of dims.")
+    velocities_m_s: list[list[float]] = Field(description="K+1 rows of dims.")
+    thrust_n: list[list[float]] = Field(description="K rows of dims.")
+
+
+class HyperplaneReport(BaseModel):
+    ego: str
+    obstacle: str
+    rotation_rate_rad_s: float
+    koz_radius_m: float
+    alpha_rad: float = Field(description="Initial angle of the normal, atan2 of p_ego(0) - p_obstacle(0).")
+    min_margin_m: float | None = Field(description="min over k=1..K of n_k.(p_ego - p_obstacle) - rho; negative = violated.")
+    active_steps: list[int] = Field(description="Steps k where the constraint binds (margin ~ 0 with a positive multiplier).")
+
+
+class Violation(BaseModel):
+    ego: str
+    obstacle: str
+    step: int
+    violation_m: float = Field(description="How far the ego is inside the rotating half-plane, in metres.")
+
+
+class Diagnostics(BaseModel):
+    objective: float | None = None
+    kkt_residual: float | None = Field(None, description="Per-robot KKT residual, computed independently of the solver.")
+    min_separation_m: float | None = Field(None, description="Smallest planar distance over hyperplane couples and steps k=1..K.")
+    solver: str = Field(description="Which path answered, e.g. 'piqp', 'ipopt-fallback', 'highs-phase1'.")
+    iterations: int | None = None
+    solve_ms: float
+
+
+class SolveResult(BaseModel):
+    status: Literal["solved", "infeasible", "failed"]
+    message: str
+    times_s: list[float] = Field(default_factory=list)
+    robots: list[RobotTrajectory] = Field(default_factory=list)
+    hyperplanes: list[HyperplaneReport] = Field(default_factory=list)
+    diagnostics: Diagnostics
+    violations: list[Violation] = Field(default_factory=list)

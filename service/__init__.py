@@ -1,0 +1,1 @@
+"""Keepout's doors: the HTTP API, its job queue and storage, and the command line."""
