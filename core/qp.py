@@ -30,6 +30,8 @@ IPOPT_OPTIONS = {
     "jac_d_constant": "yes",
     "mu_strategy": "adaptive",
 }
+# Penalties per metre of violation tried in turn by the soft mode (see Solvers.solve_soft).
+SOFT_PENALTIES = (1e3, 1e5, 1e7)
 # A phase-1 optimum below this total violation (metres, summed over rows) counts as feasible.
 FEASIBILITY_TOLERANCE_M = 1e-6
 
@@ -90,42 +92,44 @@ class Solvers:
         return ca.nlpsol("ipopt_game", "ipopt", nlp, {"ipopt": IPOPT_OPTIONS, "print_time": False, "error_on_fail": False})
 
     @cached_property
-    def _slack_problem(self) -> tuple[ca.Function, ca.Function, ca.Function]:
-        """Phase-1 LP data, soft-QP data (with a violation budget row), and the soft QP solver."""
+    def _slack_problem(self) -> tuple[ca.Function, ca.Function, ca.Function, ca.Function]:
+        """Slacks s >= 0 on the hyperplane rows (rows become H + s >= 0).
+
+        Returns the phase-1 LP data (min sum s), the soft QP data (min J + penalty * sum s), and
+        PIQP and IPOPT solvers for the soft QP.
+        """
         t = self.template
         n_hyp = t.shape.n_hyperplane_rows
         n_dyn = t.n_dynamics_rows
         slacks = ca.SX.sym("s", n_hyp)
-        budget = ca.SX.sym("budget")
+        penalty = ca.SX.sym("penalty")
         z_ext = ca.vertcat(t.z, slacks)
-        hyperplanes = t.constraints[n_dyn:]
-        constraints = ca.vertcat(t.constraints[:n_dyn], hyperplanes + slacks, ca.sum1(slacks) if n_hyp else ca.SX(0, 1))
-        lower = ca.vertcat(ca.DM(t.lower), ca.DM.zeros(1 if n_hyp else 0))
-        upper = ca.vertcat(ca.DM(t.upper), budget * ca.DM.ones(1 if n_hyp else 0))
+        constraints = ca.vertcat(t.constraints[:n_dyn], t.constraints[n_dyn:] + slacks)
         zero = ca.DM.zeros(z_ext.shape)
         a_ext = ca.jacobian(constraints, z_ext)
         c0 = ca.substitute(constraints, z_ext, zero)
         lbx = ca.vertcat(t.lower_bounds, ca.DM.zeros(n_hyp))
         ubx = ca.vertcat(t.upper_bounds, ca.inf * ca.DM.ones(n_hyp))
-        common = [a_ext, lower - c0, upper - c0, lbx, ubx]
-        phase_one = ca.Function(
-            "phase_one_data", [t.p, budget],
-            [ca.vertcat(ca.DM.zeros(t.z.shape[0]), ca.DM.ones(n_hyp)), *common],
-        )
-        cost_ext = t.cost
+        common = [a_ext, ca.DM(t.lower) - c0, ca.DM(t.upper) - c0, lbx, ubx]
+        phase_one = ca.Function("phase_one_data", [t.p], [ca.vertcat(ca.DM.zeros(t.z.shape[0]), ca.DM.ones(n_hyp)), *common])
+        cost_ext = t.cost + penalty * ca.sum1(slacks)
         h_ext = ca.hessian(cost_ext, z_ext)[0]
         g_ext = ca.substitute(ca.gradient(cost_ext, z_ext), z_ext, zero)
         f0 = ca.substitute(cost_ext, z_ext, zero)
-        soft = ca.Function("soft_data", [t.p, budget], [h_ext, g_ext, *common, f0])
-        soft_solver = ca.conic(
+        soft = ca.Function("soft_data", [t.p, penalty], [h_ext, g_ext, *common, f0])
+        soft_piqp = ca.conic(
             "piqp_soft", "piqp", {"h": h_ext.sparsity(), "a": a_ext.sparsity()},
             {"piqp": PIQP_OPTIONS, "error_on_fail": False, "print_time": False},
         )
-        return phase_one, soft, soft_solver
+        soft_ipopt = ca.nlpsol(
+            "ipopt_soft", "ipopt", {"x": z_ext, "p": ca.vertcat(t.p, penalty), "f": cost_ext, "g": constraints},
+            {"ipopt": IPOPT_OPTIONS, "print_time": False, "error_on_fail": False},
+        )
+        return phase_one, soft, soft_piqp, soft_ipopt
 
     @cached_property
     def _highs(self) -> ca.Function:
-        phase_one, _, _ = self._slack_problem
+        phase_one = self._slack_problem[0]
         a_sparsity = phase_one.sparsity_out(1)
         n = a_sparsity.size2()
         return ca.conic(
@@ -174,8 +178,8 @@ class Solvers:
         )
 
     def phase_one(self, p: np.ndarray) -> PhaseOneResult:
-        phase_one, _, _ = self._slack_problem
-        g, a, lba, uba, lbx, ubx = phase_one(p, np.inf)
+        phase_one = self._slack_problem[0]
+        g, a, lba, uba, lbx, ubx = phase_one(p)
         result = self._highs(g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
         stats = self._highs.stats()
         x = np.asarray(result["x"]).ravel()
@@ -189,27 +193,41 @@ class Solvers:
             status_text=str(stats.get("return_status", "")),
         )
 
-    def solve_soft(self, p: np.ndarray, violation_budget_m: float) -> QPSolution:
-        """Least-cost plan among those whose total violation is at most the budget (the phase-1 optimum)."""
-        _, soft, solver = self._slack_problem
-        h, g, a, lba, uba, lbx, ubx, f0 = soft(p, violation_budget_m)
-        start = time.perf_counter()
-        result = solver(h=h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
-        elapsed = (time.perf_counter() - start) * 1e3
-        stats = solver.stats()
+    def solve_soft(self, p: np.ndarray, least_violation_m: float) -> QPSolution | None:
+        """The least-violating plan: min J + penalty*sum(s), the penalty raised until sum(s) reaches phase 1's minimum.
+
+        An L1 penalty is exact once it exceeds the largest hyperplane multiplier, so a finite
+        penalty gives the least total violation and, among those plans, the least cost.
+        """
+        _, soft, soft_piqp, soft_ipopt = self._slack_problem
         n_z = self.template.shape.n_variables
         n_rows = self.template.constraints.shape[0]
-        return QPSolution(
-            z=np.asarray(result["x"]).ravel()[:n_z],
-            lam_a=np.asarray(result["lam_a"]).ravel()[:n_rows],
-            lam_x=np.asarray(result["lam_x"]).ravel()[:n_z],
-            objective=float(result["cost"]) + float(f0),
-            success=bool(stats.get("success", False)),
-            solver="piqp-soft",
-            status_text=str(stats.get("return_status", "")),
-            iterations=_iterations(stats),
-            solve_ms=elapsed,
-        )
+        allowance = 1e-6 * max(1.0, least_violation_m)
+        for penalty in SOFT_PENALTIES:
+            h, g, a, lba, uba, lbx, ubx, f0 = soft(p, penalty)
+            start = time.perf_counter()
+            result = soft_piqp(h=h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+            stats, solver = soft_piqp.stats(), "piqp-soft"
+            if not stats.get("success", False):
+                result = soft_ipopt(x0=np.zeros(lbx.shape[0]), p=np.append(p, penalty), lbx=lbx, ubx=ubx,
+                                    lbg=self.template.lower, ubg=self.template.upper)
+                result = {"x": result["x"], "lam_a": result["lam_g"], "lam_x": result["lam_x"], "cost": result["f"] - f0}
+                stats, solver = soft_ipopt.stats(), "ipopt-soft"
+            elapsed = (time.perf_counter() - start) * 1e3
+            if not stats.get("success", False):
+                continue
+            x = np.asarray(result["x"]).ravel()
+            if x[n_z:].sum() <= least_violation_m + allowance:
+                slack_cost = penalty * x[n_z:].sum()
+                return QPSolution(
+                    z=x[:n_z],
+                    lam_a=np.asarray(result["lam_a"]).ravel()[:n_rows],
+                    lam_x=np.asarray(result["lam_x"]).ravel()[:n_z],
+                    objective=float(result["cost"]) + float(f0) - slack_cost,
+                    success=True, solver=solver, status_text=str(stats.get("return_status", "")),
+                    iterations=_iterations(stats), solve_ms=elapsed,
+                )
+        return None
 
 
 @lru_cache(maxsize=64)

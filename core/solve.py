@@ -11,7 +11,7 @@ import numpy as np
 from core.diagnosis import describe_violations, likely_causes, violations_from_slacks
 from core.game import GameParameters, GameShape, build_template
 from core.kkt import KKTReport, hyperplane_margins, kkt_report
-from core.qp import FEASIBILITY_TOLERANCE_M, QPSolution, solvers_for
+from core.qp import FEASIBILITY_TOLERANCE_M, PhaseOneResult, QPSolution, solvers_for
 from core.scenario_model import game_parameters, game_shape
 from schemas import Diagnostics, HyperplaneReport, RobotTrajectory, Scenario, SolveResult
 
@@ -58,10 +58,26 @@ def unpack(shape: GameShape, params: GameParameters, solution: QPSolution) -> Eq
     return Equilibrium(shape, params, states, controls, mu, thrust_multipliers, solution, report)
 
 
-def solve_game(shape: GameShape, params: GameParameters) -> tuple[Equilibrium | None, str]:
-    """Fast path (PIQP), checked by the independent KKT residual; IPOPT on the same QP otherwise.
+@dataclass
+class Outcome:
+    """What the solve pipeline found: an equilibrium, or the phase-1 certificate of why there is none."""
 
-    Returns (equilibrium or None, a note on which path answered and why).
+    equilibrium: Equilibrium | None
+    certificate: PhaseOneResult | None
+    note: str  # which path answered, and why the earlier ones did not
+
+    @property
+    def infeasible(self) -> bool:
+        return self.certificate is not None and self.certificate.success and (
+            self.certificate.total_violation_m > FEASIBILITY_TOLERANCE_M
+        )
+
+
+def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
+    """PIQP, accepted when the independent KKT check agrees; otherwise certify with phase 1, then IPOPT.
+
+    Phase 1 runs before the fallback so an infeasible game costs one LP, not an IPOPT run that
+    cannot succeed.
     """
     solvers = solvers_for(shape)
     p = params.pack(build_template(shape).layout)
@@ -69,48 +85,53 @@ def solve_game(shape: GameShape, params: GameParameters) -> tuple[Equilibrium | 
     if fast.success:
         equilibrium = unpack(shape, params, fast)
         if equilibrium.kkt.is_optimal(KKT_TOLERANCE):
-            return equilibrium, "piqp"
+            return Outcome(equilibrium, None, "piqp")
         note = f"piqp answered with KKT residual {equilibrium.kkt.residual:.2e}"
     else:
         note = f"piqp stopped with '{fast.status_text}'"
-    fallback = solvers.solve_ipopt(p, fast.z if fast.success else None)
+    certificate = solvers.phase_one(p)
+    outcome = Outcome(None, certificate, note)
+    if not certificate.success:
+        outcome.note = f"{note}; the phase-1 feasibility LP stopped with '{certificate.status_text}'"
+        return outcome
+    if outcome.infeasible:
+        return outcome
+    fallback = solvers.solve_ipopt(p, fast.z if fast.success else certificate.z)
     fallback.solver = "ipopt-fallback"
     if fallback.success:
         equilibrium = unpack(shape, params, fallback)
-        if equilibrium.kkt.is_optimal(KKT_TOLERANCE) or not fast.success:
-            return equilibrium, f"ipopt-fallback ({note})"
-    return None, f"{note}; ipopt stopped with '{fallback.status_text}'"
+        if equilibrium.kkt.is_optimal(KKT_TOLERANCE):
+            return Outcome(equilibrium, certificate, f"ipopt-fallback ({note})")
+        note += f"; ipopt answered with KKT residual {equilibrium.kkt.residual:.2e}"
+    else:
+        note += f"; ipopt stopped with '{fallback.status_text}'"
+    outcome.note = note
+    return outcome
 
 
 def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveResult:
     """Solve the game of ``scenario``: the equilibrium, a certified 'infeasible', or a 'failed' with its cause.
 
-    ``soft=True`` turns an infeasible scenario into its least-violating plan (minimum total L1
-    violation of the hyperplane rows, then least cost among those), with the violations listed.
+    ``soft=True`` turns an infeasible scenario into its least-violating plan (L1-penalized slacks on
+    the hyperplane rows, with a penalty large enough to reach phase 1's least total violation),
+    with the violations listed.
     """
     scenario = as_scenario(scenario)
     started = time.perf_counter()
     shape, params = game_shape(scenario), game_parameters(scenario)
-    equilibrium, note = solve_game(shape, params)
-    if equilibrium is not None:
-        return _solved_result(scenario, equilibrium, note, started)
-
-    solvers = solvers_for(shape)
-    p = params.pack(build_template(shape).layout)
-    certificate = solvers.phase_one(p)
+    outcome = solve_game(shape, params)
+    if outcome.equilibrium is not None:
+        return _solved_result(scenario, outcome.equilibrium, outcome.note, started)
     elapsed = (time.perf_counter() - started) * 1e3
-    if not certificate.success:
+    if not outcome.infeasible:
+        violation = "" if outcome.certificate is None or not outcome.certificate.success else (
+            f" although phase 1 finds it feasible (violation {outcome.certificate.total_violation_m:.1e} m)")
         return SolveResult(
             status="failed",
-            message=f"Solver fault: {note}; the phase-1 feasibility LP stopped with '{certificate.status_text}'.",
+            message=f"Solver fault{violation}: {outcome.note}.",
             diagnostics=Diagnostics(solver="highs-phase1", solve_ms=elapsed),
         )
-    if certificate.total_violation_m <= FEASIBILITY_TOLERANCE_M:
-        return SolveResult(
-            status="failed",
-            message=f"Solver fault on a feasible problem (phase-1 violation {certificate.total_violation_m:.1e} m): {note}.",
-            diagnostics=Diagnostics(solver="highs-phase1", solve_ms=elapsed),
-        )
+    certificate = outcome.certificate
     violations = violations_from_slacks(scenario, shape, certificate.slacks_m)
     causes = likely_causes(scenario, params, violations)
     message = "No collision-free plan exists: " + describe_violations(violations) + "."
@@ -124,13 +145,11 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
             diagnostics=Diagnostics(solver="highs-phase1", solve_ms=elapsed),
             violations=violations,
         )
-    # Least-violating plan: a small relative allowance keeps the budget row from being stricter than the LP's own tolerance.
-    budget = certificate.total_violation_m * (1 + 1e-7) + 1e-9
-    plan = solvers.solve_soft(p, budget)
-    if not plan.success:
+    plan = solvers_for(shape).solve_soft(params.pack(build_template(shape).layout), certificate.total_violation_m)
+    if plan is None:
         return SolveResult(
             status="infeasible",
-            message=message + f" The least-violating plan could not be computed (piqp: '{plan.status_text}').",
+            message=message + " The least-violating plan could not be computed.",
             times_s=_times(scenario),
             diagnostics=Diagnostics(solver="highs-phase1", solve_ms=elapsed),
             violations=violations,
@@ -138,10 +157,12 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
     softened = unpack(shape, params, plan)
     margins = hyperplane_margins(shape, params, softened.states)
     slacks = np.maximum(-margins, 0.0).ravel()
-    result = _solved_result(scenario, softened, "piqp-soft", started)
+    result = _solved_result(scenario, softened, plan.solver, started)
     result.status = "infeasible"
-    result.message = message + f" Returning the least-violating plan (total violation {slacks.sum():.3g} m)."
+    result.message = message + f" Returning the least-violating plan (total violation {slacks.sum():.4g} m, phase-1 minimum {certificate.total_violation_m:.4g} m)."
     result.violations = violations_from_slacks(scenario, shape, slacks)
+    # The per-robot KKT system of the hard game does not hold for a plan that violates it.
+    result.diagnostics.kkt_residual = None
     return result
 
 

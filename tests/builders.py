@@ -1,0 +1,41 @@
+"""Scenario builders shared by the tests (one place, so every test speaks of the same set-ups)."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from pathlib import Path
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def paper_scenario() -> dict:
+    """MODEL.md Table I: two planar robots crossing, one couple (r1 ego, r2 obstacle), omega 0.015, rho 30."""
+    return json.loads((EXAMPLES / "paper_2robot.json").read_text())
+
+
+def example(name: str) -> dict:
+    return json.loads((EXAMPLES / f"{name}.json").read_text())
+
+
+def reference_scenario(n_robots: int, *, rotation_rate: float = 0.015, koz_radius: float = 20.0) -> dict:
+    """The reference code's set-up: robots on a half circle of radius 100 m, goals opposite, all pairs i<j."""
+    robots = []
+    for i in range(n_robots):
+        c, s = math.cos(math.pi * i / n_robots), math.sin(math.pi * i / n_robots)
+        robots.append({"id": f"r{i + 1}", "position_m": [-100 * c, -100 * s], "velocity_m_s": [0.0, 0.0], "goal_m": [100 * c, 100 * s]})
+    planes = [
+        {"ego": f"r{i + 1}", "obstacle": f"r{j + 1}", "rotation_rate_rad_s": rotation_rate, "koz_radius_m": koz_radius}
+        for i in range(n_robots) for j in range(i + 1, n_robots)
+    ]
+    return {
+        "name": f"reference-{n_robots}robot", "dims": 2, "dt_s": 10.0, "steps": 15,
+        "cost": {"goal_cost": "running", "goal_weight": 10.0}, "robots": robots, "hyperplanes": planes,
+    }
+
+
+def modified(scenario: dict, **changes) -> dict:
+    result = copy.deepcopy(scenario)
+    result.update(changes)
+    return result

@@ -1,0 +1,113 @@
+"""Infeasibility is certified, explained, and agrees with an independent LP feasibility check."""
+
+import numpy as np
+import pytest
+from scipy.optimize import linprog
+
+import core
+from core.dynamics import discrete_hcw, mean_motion_rad_s
+from tests.builders import modified, paper_scenario, reference_scenario
+
+
+def lp_feasible(scenario: dict) -> bool:
+    """Independent check with scipy's HiGHS: is there any thrust sequence satisfying every hyperplane row?
+
+    States are eliminated (x_k = A^k x_0 + sum_j A^(k-1-j) B u_j), so the LP has only the thrusts.
+    """
+    steps, dims, dt = scenario["steps"], scenario["dims"], scenario["dt_s"]
+    robots = scenario["robots"]
+    index = {r["id"]: i for i, r in enumerate(robots)}
+    a, b_unit = discrete_hcw(mean_motion_rad_s(400.0), dt, 1.0, dims)
+    n_u = len(robots) * steps * dims
+    powers = [np.linalg.matrix_power(a, k) for k in range(steps + 1)]
+
+    def position_map(i: int, k: int):
+        """Planar position of robot i at step k as (constant, row block over all thrusts)."""
+        robot = robots[i]
+        x0 = np.array(robot["position_m"] + robot["velocity_m_s"], float)
+        b = b_unit / robot.get("mass_kg", 100.0)
+        linear = np.zeros((2, n_u))
+        for j in range(k):
+            column = (i * steps + j) * dims
+            linear[:, column : column + dims] = (powers[k - 1 - j] @ b)[:2]
+        return (powers[k] @ x0)[:2], linear
+
+    rows, bounds_rhs = [], []
+    for plane in scenario["hyperplanes"]:
+        i, j = index[plane["ego"]], index[plane["obstacle"]]
+        start = np.array(robots[i]["position_m"][:2]) - np.array(robots[j]["position_m"][:2])
+        alpha = np.arctan2(start[1], start[0])
+        for k in range(1, steps + 1):
+            normal = np.array([np.cos(alpha + plane["rotation_rate_rad_s"] * k * dt), np.sin(alpha + plane["rotation_rate_rad_s"] * k * dt)])
+            ci, li = position_map(i, k)
+            cj, lj = position_map(j, k)
+            # n.(p_i - p_j) >= rho  <=>  -n.(L_i - L_j) u <= n.(c_i - c_j) - rho
+            rows.append(-normal @ (li - lj))
+            bounds_rhs.append(normal @ (ci - cj) - plane["koz_radius_m"])
+    limits = [(-r.get("max_thrust_n", 1.0), r.get("max_thrust_n", 1.0)) for r in robots for _ in range(steps * dims)]
+    result = linprog(np.zeros(n_u), A_ub=np.array(rows), b_ub=np.array(bounds_rhs), bounds=limits, method="highs")
+    assert result.status in (0, 2), result.message
+    return result.status == 0
+
+
+def perturbed(n_robots: int, sigma: float, seed: int) -> dict:
+    rng = np.random.default_rng(seed)
+    scenario = reference_scenario(n_robots)
+    for robot in scenario["robots"]:
+        robot["velocity_m_s"] = rng.normal(0.0, sigma, 2).tolist()
+    return scenario
+
+
+@pytest.mark.parametrize("n_robots,sigma", [(2, 0.5), (4, 0.5), (6, 0.3), (6, 0.5)])
+def test_velocity_sweep_solves_exactly_the_feasible_cases(n_robots, sigma):
+    seeds = range(8)
+    statuses, feasible = [], []
+    for seed in seeds:
+        scenario = perturbed(n_robots, sigma, seed)
+        statuses.append(core.solve(scenario).status)
+        feasible.append(lp_feasible(scenario))
+    assert "failed" not in statuses
+    assert [s == "solved" for s in statuses] == feasible
+    # The sweep must contain both kinds of case to mean anything.
+    if (n_robots, sigma) == (6, 0.5):
+        assert 0 < sum(feasible) < len(feasible)
+
+
+def test_initial_separation_inside_the_zone_is_explained():
+    scenario = paper_scenario()
+    scenario["hyperplanes"][0]["koz_radius_m"] = 150.0  # they start 141.4 m apart
+    result = core.solve(scenario)
+    assert result.status == "infeasible"
+    assert "starts 141.42 m from r2, inside koz_radius_m 150" in result.message
+    assert result.violations and result.violations[0].step == 1
+    assert all(v.ego == "r1" and v.obstacle == "r2" and v.violation_m > 0 for v in result.violations)
+    assert result.robots == []
+
+
+def test_rotation_too_fast_for_the_thrust_is_explained():
+    scenario = paper_scenario()
+    scenario["hyperplanes"][0]["rotation_rate_rad_s"] = 0.5
+    result = core.solve(scenario)
+    assert result.status == "infeasible"
+    assert "needs 7.5 m/s^2 of relative acceleration" in result.message
+
+
+def test_soft_mode_returns_the_least_violating_plan():
+    scenario = paper_scenario()
+    scenario["hyperplanes"][0]["koz_radius_m"] = 150.0
+    hard = core.solve(scenario)
+    soft = core.solve(scenario, soft=True)
+    assert soft.status == "infeasible" and len(soft.robots) == 2
+    least = sum(v.violation_m for v in hard.violations)
+    got = sum(v.violation_m for v in soft.violations)
+    assert got == pytest.approx(least, rel=1e-4)
+    # The plan still respects the thrust limits and the dynamics' start.
+    assert np.abs(np.array(soft.robots[0].thrust_n)).max() <= 1.0 + 1e-6
+    assert soft.robots[0].positions_m[0] == [0.0, 100.0]
+
+
+def test_soft_mode_on_a_feasible_scenario_is_the_hard_solution():
+    hard = core.solve(paper_scenario())
+    soft = core.solve(paper_scenario(), soft=True)
+    assert soft.status == "solved" and soft.violations == []
+    assert soft.diagnostics.objective == pytest.approx(hard.diagnostics.objective, rel=1e-9)

@@ -1,0 +1,102 @@
+"""The forward game: exact equilibria, checked against independent facts."""
+
+import numpy as np
+import pytest
+
+import core
+from core.reference import solve_with_opti
+from schemas import Scenario
+from tests.builders import example, modified, paper_scenario, reference_scenario
+
+KKT_TOLERANCE = 1e-6
+OBJECTIVE_RTOL = 1e-6
+GOAL_TOLERANCE_M = 1.0
+
+
+@pytest.fixture(scope="module")
+def paper_result():
+    return core.solve(paper_scenario())
+
+
+def test_paper_scenario_is_solved(paper_result):
+    assert paper_result.status == "solved", paper_result.message
+    assert paper_result.diagnostics.kkt_residual <= KKT_TOLERANCE
+
+
+def test_paper_scenario_keeps_out_of_the_zone(paper_result):
+    radius = paper_scenario()["hyperplanes"][0]["koz_radius_m"]
+    r1, r2 = (np.array(r.positions_m) for r in paper_result.robots)
+    distances = np.linalg.norm(r1 - r2, axis=1)
+    assert distances[1:].min() >= radius - 1e-6
+    assert paper_result.diagnostics.min_separation_m == pytest.approx(distances.min(), abs=1e-9)
+    assert paper_result.hyperplanes[0].min_margin_m >= -1e-6
+    # The plane binds somewhere, otherwise this scenario would not test the constraint at all.
+    assert paper_result.hyperplanes[0].active_steps
+
+
+def test_paper_scenario_reaches_both_goals(paper_result):
+    for robot, spec in zip(paper_result.robots, paper_scenario()["robots"]):
+        assert np.linalg.norm(np.array(robot.positions_m[-1]) - spec["goal_m"]) <= GOAL_TOLERANCE_M
+
+
+def test_paper_objective_matches_ipopt_on_an_independent_formulation(paper_result):
+    objective, positions, success = solve_with_opti(Scenario.model_validate(paper_scenario()), ipopt_options={"tol": 1e-12})
+    assert success
+    assert paper_result.diagnostics.objective == pytest.approx(objective, rel=OBJECTIVE_RTOL)
+    ours = np.stack([np.array(r.positions_m) for r in paper_result.robots])
+    np.testing.assert_allclose(ours, positions, atol=1e-3)
+
+
+def test_result_shapes_follow_the_contract(paper_result):
+    steps = paper_scenario()["steps"]
+    assert len(paper_result.times_s) == steps + 1 and paper_result.times_s[1] == 5.0
+    for robot in paper_result.robots:
+        assert np.array(robot.positions_m).shape == (steps + 1, 2)
+        assert np.array(robot.velocities_m_s).shape == (steps + 1, 2)
+        assert np.array(robot.thrust_n).shape == (steps, 2)
+        assert np.abs(robot.thrust_n).max() <= 1.0 + 1e-9
+    assert paper_result.hyperplanes[0].alpha_rad == pytest.approx(np.arctan2(100, 100))
+
+
+def test_3d_cross_track_motion_is_decoupled_from_the_plane():
+    scenario = example("3d_2robot")
+    result = core.solve(scenario)
+    assert result.status == "solved", result.message
+    planar = modified(scenario, dims=2)
+    planar["robots"] = [
+        {**r, "position_m": r["position_m"][:2], "velocity_m_s": r["velocity_m_s"][:2], "goal_m": r["goal_m"][:2]}
+        for r in scenario["robots"]
+    ]
+    flat = core.solve(planar)
+    for robot3, robot2 in zip(result.robots, flat.robots):
+        np.testing.assert_allclose(np.array(robot3.positions_m)[:, :2], robot2.positions_m, atol=1e-5)
+    # The cross-track axis is a separate oscillator driven only by its own thrust: its goal is reached too.
+    for robot, spec in zip(result.robots, scenario["robots"]):
+        assert abs(robot.positions_m[-1][2] - spec["goal_m"][2]) <= GOAL_TOLERANCE_M
+    assert result.diagnostics.kkt_residual <= KKT_TOLERANCE
+
+
+def test_reference_six_robot_setup_is_solved():
+    scenario = reference_scenario(6)
+    result = core.solve(scenario)
+    assert result.status == "solved", result.message
+    assert result.diagnostics.kkt_residual <= KKT_TOLERANCE
+    assert len(result.hyperplanes) == 15
+    assert min(h.min_margin_m for h in result.hyperplanes) >= -1e-6
+    objective, _, success = solve_with_opti(Scenario.model_validate(scenario), ipopt_options={"tol": 1e-12})
+    assert success and result.diagnostics.objective == pytest.approx(objective, rel=OBJECTIVE_RTOL)
+
+
+def test_no_hyperplanes_means_straight_to_goal():
+    scenario = modified(paper_scenario(), hyperplanes=[])
+    result = core.solve(scenario)
+    assert result.status == "solved" and result.hyperplanes == []
+    assert result.diagnostics.kkt_residual <= KKT_TOLERANCE
+
+
+def test_running_cost_matches_ipopt():
+    scenario = modified(paper_scenario(), cost={"goal_cost": "running", "goal_weight": 1.0})
+    result = core.solve(scenario)
+    assert result.status == "solved"
+    objective, _, success = solve_with_opti(Scenario.model_validate(scenario), ipopt_options={"tol": 1e-12})
+    assert success and result.diagnostics.objective == pytest.approx(objective, rel=OBJECTIVE_RTOL)
