@@ -7,6 +7,8 @@ force in newtons, one component per axis.
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numpy as np
 from scipy.linalg import expm
 
@@ -39,7 +41,15 @@ def continuous_hcw(mean_motion: float, mass_kg: float, dims: int) -> tuple[np.nd
 
 def discrete_hcw(mean_motion: float, dt_s: float, mass_kg: float, dims: int) -> tuple[np.ndarray, np.ndarray]:
     """Exact zero-order-hold (A, B): the top blocks of expm([[A_c, B_c], [0, 0]] * dt)."""
-    a_c, b_c = continuous_hcw(mean_motion, mass_kg, dims)
+    a, b = _unit_mass_discretization(mean_motion, dt_s, dims)
+    # B is linear in 1/mass: one cached unit-mass discretization serves every robot.
+    return a.copy(), b / mass_kg
+
+
+@lru_cache(maxsize=256)
+def _unit_mass_discretization(mean_motion: float, dt_s: float, dims: int) -> tuple[np.ndarray, np.ndarray]:
+    # Cached because scipy's expm costs milliseconds, more than the QP solve it feeds.
+    a_c, b_c = continuous_hcw(mean_motion, 1.0, dims)
     n_state, n_input = b_c.shape
     augmented = np.zeros((n_state + n_input, n_state + n_input))
     augmented[:n_state, :n_state] = a_c

@@ -63,6 +63,16 @@ class GameShape:
         start = (step - 1) * self.stage_dim + self.n_robots * self.dims + robot * self.state_dim
         return np.arange(start, start + self.state_dim)
 
+    @cached_property
+    def control_indices(self) -> np.ndarray:
+        """(N, K, dims) positions in z of every thrust."""
+        return np.array([[self.control_index(k, i) for k in range(self.steps)] for i in range(self.n_robots)])
+
+    @cached_property
+    def state_indices(self) -> np.ndarray:
+        """(N, K, 2*dims) positions in z of every shifted state k=1..K."""
+        return np.array([[self.state_index(k, i) for k in range(1, self.steps + 1)] for i in range(self.n_robots)])
+
     def hyperplane_row(self, couple: int, step: int) -> int:
         """Row of couple c at step k (1..K) among the hyperplane rows."""
         return couple * self.steps + (step - 1)

@@ -66,34 +66,35 @@ def kkt_report(
     running = shape.goal_cost == "running"
     scale = 1.0 / (steps + 1) if running else 1.0
 
-    stationarity, complementarity = 0.0, 0.0
-    for r in range(n):
-        b_matrix = params.input_matrices[r]
-        # Gradients of J^r in its own positions (k=1..K) and thrusts.
-        grad_x = np.zeros((steps + 1, shape.state_dim))
-        position_error = states[r, :, :d] - params.goals[r]
-        if running:
-            grad_x[1:, :d] = 2 * params.goal_weight[r] * position_error[1:] * scale
-        else:
-            grad_x[steps, :d] = 2 * params.goal_weight[r] * position_error[steps]
-        grad_u = 2 * params.control_weight[r] * controls[r] * scale
-        # Shared hyperplane terms: dH/dp_ego = n_k, dH/dp_obstacle = -n_k.
-        hyper_force = np.zeros((steps + 1, shape.state_dim))
-        for c, (ego, obstacle) in enumerate(shape.couples):
-            if r in (ego, obstacle):
-                sign = 1.0 if r == ego else -1.0
-                hyper_force[1:, :2] += sign * hyperplane_multipliers[c][:, None] * normals[c, 1:]
-        costate = np.zeros((steps + 1, shape.state_dim))  # lam_k for k=1..K
-        costate[steps] = -(grad_x[steps] - hyper_force[steps])
-        for k in range(steps - 1, 0, -1):
-            costate[k] = a_matrix.T @ costate[k + 1] - (grad_x[k] - hyper_force[k])
-        residual_u = grad_u - costate[1:] @ b_matrix + thrust_multipliers[r]
-        term_size = max(np.abs(grad_u).max(), np.abs(costate[1:] @ b_matrix).max(), np.abs(thrust_multipliers[r]).max(), 1e-12)
-        stationarity = max(stationarity, float(np.abs(residual_u).max() / term_size))
-        upper_gap = params.max_thrust[r] - controls[r]
-        lower_gap = params.max_thrust[r] + controls[r]
-        box_complementarity = np.maximum(thrust_multipliers[r], 0) * upper_gap + np.maximum(-thrust_multipliers[r], 0) * lower_gap
-        complementarity = max(complementarity, float(np.abs(box_complementarity).max() / term_size))
+    # Gradients of each J^r in its own positions (k=1..K) and thrusts, all robots at once.
+    grad_x = np.zeros((n, steps + 1, shape.state_dim))
+    position_error = states[:, :, :d] - params.goals[:, None, :]
+    weights = params.goal_weight[:, None, None]
+    if running:
+        grad_x[:, 1:, :d] = 2 * weights * position_error[:, 1:] * scale
+    else:
+        grad_x[:, steps, :d] = 2 * weights[:, 0] * position_error[:, steps]
+    grad_u = 2 * params.control_weight[:, None, None] * controls * scale
+    # Shared hyperplane terms: dH/dp_ego = n_k, dH/dp_obstacle = -n_k.
+    hyper_force = np.zeros_like(grad_x)
+    for c, (ego, obstacle) in enumerate(shape.couples):
+        force = hyperplane_multipliers[c][:, None] * normals[c, 1:]
+        hyper_force[ego, 1:, :2] += force
+        hyper_force[obstacle, 1:, :2] -= force
+    costate = np.zeros_like(grad_x)  # lam_k for k=1..K, backwards from x-stationarity
+    costate[:, steps] = -(grad_x[:, steps] - hyper_force[:, steps])
+    for k in range(steps - 1, 0, -1):
+        costate[:, k] = costate[:, k + 1] @ a_matrix - (grad_x[:, k] - hyper_force[:, k])
+    pushed = np.einsum("nkx,nxd->nkd", costate[:, 1:], params.input_matrices)  # B' lam_{k+1}
+    residual_u = grad_u - pushed + thrust_multipliers
+    term_size = np.maximum(
+        np.maximum(np.abs(grad_u).max(axis=(1, 2)), np.abs(pushed).max(axis=(1, 2))),
+        np.maximum(np.abs(thrust_multipliers).max(axis=(1, 2)), 1e-12),
+    )[:, None, None]
+    stationarity = float((np.abs(residual_u) / term_size).max())
+    limit = params.max_thrust[:, None, None]
+    box_complementarity = np.maximum(thrust_multipliers, 0) * (limit - controls) + np.maximum(-thrust_multipliers, 0) * (limit + controls)
+    complementarity = float((np.abs(box_complementarity) / term_size).max())
 
     dynamics_error = 0.0
     for r in range(n):

@@ -33,7 +33,6 @@ def game_parameters(scenario: Scenario) -> GameParameters:
         control_weight=np.array([r.control_weight for r in robots]),
         max_thrust=np.array([r.max_thrust_n for r in robots]),
         state_matrix=unit_a,
-        # B is linear in 1/mass, so one unit-mass discretization serves every robot.
         input_matrices=np.stack([unit_b / r.mass_kg for r in robots]),
         rotation_rate=np.array([h.rotation_rate_rad_s for h in scenario.hyperplanes]),
         koz_radius=np.array([h.koz_radius_m for h in scenario.hyperplanes]),

@@ -43,15 +43,11 @@ def as_scenario(scenario: Scenario | dict[str, Any]) -> Scenario:
 def unpack(shape: GameShape, params: GameParameters, solution: QPSolution) -> Equilibrium:
     n, steps = shape.n_robots, shape.steps
     states = np.empty((n, steps + 1, shape.state_dim))
-    controls = np.empty((n, steps, shape.dims))
-    thrust_multipliers = np.empty_like(controls)
     goal_states = np.concatenate([params.goals, np.zeros_like(params.goals)], axis=1)
     states[:, 0] = params.initial_states
-    for k in range(steps):
-        for i in range(n):
-            controls[i, k] = solution.z[shape.control_index(k, i)]
-            thrust_multipliers[i, k] = solution.lam_x[shape.control_index(k, i)]
-            states[i, k + 1] = solution.z[shape.state_index(k + 1, i)] + goal_states[i]
+    states[:, 1:] = solution.z[shape.state_indices] + goal_states[:, None, :]
+    controls = solution.z[shape.control_indices]
+    thrust_multipliers = solution.lam_x[shape.control_indices]
     n_dyn = steps * n * shape.state_dim
     mu = -solution.lam_a[n_dyn:].reshape(shape.n_couples, steps) if shape.n_couples else np.zeros((0, steps))
     report = kkt_report(shape, params, states, controls, mu, thrust_multipliers)
