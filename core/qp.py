@@ -14,11 +14,14 @@ from functools import cached_property, lru_cache
 import casadi as ca
 import numpy as np
 
-from core.game import GameShape, QPTemplate, build_template
+from core.game import GameParameters, GameShape, QPTemplate, build_template
+from core.scaling import Scales, problem_scales
 
 # PIQP with a sparse LDL^T: measured fastest of the CasADi conic plugins on these problems
-# (benchmarks/). The tight tolerances are what make the objective agree with IPOPT to ~1e-9.
-PIQP_OPTIONS = {"eps_abs": 1e-10, "eps_rel": 1e-11}
+# (benchmarks/). On the scaled QP (core/scaling.py) these tight tolerances cost no extra time and
+# keep the independent KKT residual near 1e-8 on the paper and velocity-sweep cases. Solved cases
+# take 10-35 iterations; the cap sends the others to the phase-1 certificate sooner.
+PIQP_OPTIONS = {"eps_abs": 1e-12, "eps_rel": 1e-12, "max_iter": 100}
 IPOPT_OPTIONS = {
     "tol": 1e-12,
     "acceptable_tol": 1e-10,
@@ -64,9 +67,10 @@ def _iterations(stats: dict) -> int | None:
     for key in ("iter_count", "iterations", "n_iter", "simplex_iteration_count", "ipm_iteration_count"):
         if key in stats:
             try:
-                return int(stats[key])
+                count = int(stats[key])
             except (TypeError, ValueError):
                 return None
+            return count if count >= 0 else None  # some plugins report -1 for "not counted"
     return None
 
 
@@ -83,6 +87,28 @@ class Solvers:
             "piqp_game", "piqp",
             {"h": t.hessian.sparsity(), "a": t.constraint_jacobian.sparsity()},
             {"piqp": PIQP_OPTIONS, "error_on_fail": False, "print_time": False},
+        )
+
+    @cached_property
+    def _scaled_piqp(self) -> ca.Function:
+        """(p, S, R, c) -> (z, lam_a, lam_x, objective) in original units: PIQP on the scaled QP.
+
+        Data, scaling, solve and unscaling are one CasADi call, so no matrix crosses into Python.
+        """
+        t = self.template
+        p = ca.MX.sym("p", t.layout.size)
+        columns = ca.MX.sym("S", t.shape.n_variables)
+        rows = ca.MX.sym("R", t.constraints.shape[0])
+        cost = ca.MX.sym("c")
+        h, g, a, lba, uba, lbx, ubx, f0 = t.qp_data(p)
+        col, row = ca.diag(columns), ca.diag(rows)
+        result = self._piqp(
+            h=cost * (col @ h @ col), g=cost * columns * g, a=row @ a @ col,
+            lba=rows * lba, uba=rows * uba, lbx=lbx / columns, ubx=ubx / columns,
+        )
+        return ca.Function(
+            "scaled_piqp", [p, columns, rows, cost],
+            [result["x"] * columns, result["lam_a"] * rows / cost, result["lam_x"] / (cost * columns), result["cost"] / cost + f0],
         )
 
     @cached_property
@@ -137,17 +163,22 @@ class Solvers:
             {"error_on_fail": False, "print_time": False, "highs": {"output_flag": False}},
         )
 
-    def solve_piqp(self, p: np.ndarray) -> QPSolution:
-        h, g, a, lba, uba, lbx, ubx, f0 = self.template.qp_data(p)
+    def solve_piqp(self, p: np.ndarray, params: GameParameters, *, scaled: bool = True) -> QPSolution:
+        """PIQP on the scaled (or raw) QP; the answer is returned in the original units and sign convention."""
+        if scaled:
+            scales = problem_scales(self.template.shape, params)
+        else:
+            n_rows = self.template.constraints.shape[0]
+            scales = Scales(np.ones(self.template.shape.n_variables), np.ones(n_rows), 1.0)
         start = time.perf_counter()
-        result = self._piqp(h=h, g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
+        z, lam_a, lam_x, objective = self._scaled_piqp(p, scales.columns, scales.rows, scales.cost)
         elapsed = (time.perf_counter() - start) * 1e3
-        stats = self._piqp.stats()
+        stats = self._scaled_piqp.stats()
         return QPSolution(
-            z=np.asarray(result["x"]).ravel(),
-            lam_a=np.asarray(result["lam_a"]).ravel(),
-            lam_x=np.asarray(result["lam_x"]).ravel(),
-            objective=float(result["cost"]) + float(f0),
+            z=np.asarray(z).ravel(),
+            lam_a=np.asarray(lam_a).ravel(),
+            lam_x=np.asarray(lam_x).ravel(),
+            objective=float(objective),
             success=bool(stats.get("success", False)),
             solver="piqp",
             status_text=str(stats.get("return_status", "")),

@@ -77,14 +77,21 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
     """
     solvers = solvers_for(shape)
     p = params.pack(build_template(shape).layout)
-    fast = solvers.solve_piqp(p)
-    if fast.success:
-        equilibrium = unpack(shape, params, fast)
-        if equilibrium.kkt.is_optimal(KKT_TOLERANCE):
-            return Outcome(equilibrium, None, "piqp")
-        note = f"piqp answered with KKT residual {equilibrium.kkt.residual:.2e}"
-    else:
-        note = f"piqp stopped with '{fast.status_text}'"
+    notes = []
+    for scaled in (True, False):
+        # Raw PIQP is the second try, when the scaled answer was not accurate enough: the thrust
+        # gradients can be resolved better unscaled.
+        fast = solvers.solve_piqp(p, params, scaled=scaled)
+        label = "piqp" if scaled else "piqp-unscaled"
+        if fast.success:
+            equilibrium = unpack(shape, params, fast)
+            if equilibrium.kkt.is_optimal(KKT_TOLERANCE):
+                return Outcome(equilibrium, None, label if not notes else f"{label} ({notes[0]})")
+            notes.append(f"{label} answered with KKT residual {equilibrium.kkt.residual:.2e}")
+        else:
+            notes.append(f"{label} stopped with '{fast.status_text}'")
+            break  # an infeasibility or iteration-limit verdict goes straight to the certificate
+    note = "; ".join(notes)
     certificate = solvers.phase_one(p)
     outcome = Outcome(None, certificate, note)
     if not certificate.success:
