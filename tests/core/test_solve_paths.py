@@ -1,0 +1,67 @@
+"""The solve pipeline's paths: cached templates, the IPOPT fallback, and numbers as runtime parameters."""
+
+import pytest
+
+import core
+import core.qp
+from core.game import build_template
+from core.reference import solve_with_opti
+from core.scenario_model import game_shape
+from schemas import Scenario
+from tests.builders import modified, paper_scenario
+
+OBJECTIVE_RTOL = 1e-6
+
+
+def test_one_template_serves_every_scenario_of_a_shape():
+    base = Scenario.model_validate(paper_scenario())
+    other = paper_scenario()
+    other["dt_s"], other["orbit"] = 4.0, {"altitude_km": 700.0}
+    other["robots"][0]["mass_kg"], other["robots"][1]["max_thrust_n"] = 150.0, 0.7
+    other["hyperplanes"][0].update(rotation_rate_rad_s=0.012, koz_radius_m=25.0)
+    other = Scenario.model_validate(other)
+    assert game_shape(base) == game_shape(other)
+    assert build_template(game_shape(base)) is build_template(game_shape(other))
+    # ... and the numbers really are parameters: the second scenario matches its own IPOPT solve.
+    result = core.solve(other)
+    objective, _, success = solve_with_opti(other, ipopt_options={"tol": 1e-12})
+    assert result.status == "solved" and success
+    assert result.diagnostics.objective == pytest.approx(objective, rel=OBJECTIVE_RTOL)
+
+
+def test_ipopt_fallback_answers_when_the_fast_path_fails(monkeypatch):
+    reference = core.solve(paper_scenario())
+    original = core.qp.Solvers.solve_piqp
+
+    def failing(self, p, params, *, scaled=True):
+        solution = original(self, p, params, scaled=scaled)
+        solution.success, solution.status_text = False, "max iterations reached"
+        return solution
+
+    monkeypatch.setattr(core.qp.Solvers, "solve_piqp", failing)
+    result = core.solve(paper_scenario())
+    assert result.status == "solved"
+    assert result.diagnostics.solver.startswith("ipopt-fallback (piqp stopped with 'max iterations reached')")
+    assert result.diagnostics.kkt_residual <= 1e-6
+    assert result.diagnostics.objective == pytest.approx(reference.diagnostics.objective, rel=OBJECTIVE_RTOL)
+
+
+def test_an_inaccurate_fast_answer_is_not_accepted(monkeypatch):
+    original = core.qp.Solvers.solve_piqp
+
+    def sloppy(self, p, params, *, scaled=True):
+        solution = original(self, p, params, scaled=scaled)
+        solution.z = solution.z * (1 + 1e-3)  # claims success, but the KKT check must notice
+        return solution
+
+    monkeypatch.setattr(core.qp.Solvers, "solve_piqp", sloppy)
+    result = core.solve(paper_scenario())
+    assert result.status == "solved" and result.diagnostics.solver.startswith("ipopt-fallback")
+    assert "KKT residual" in result.diagnostics.solver
+
+
+def test_single_robot_without_couples():
+    scenario = modified(paper_scenario(), robots=paper_scenario()["robots"][:1], hyperplanes=[])
+    result = core.solve(scenario)
+    assert result.status == "solved" and result.diagnostics.min_separation_m is None
+    assert abs(result.robots[0].positions_m[-1][1] + 100) < 1.0
