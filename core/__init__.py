@@ -1,5 +1,6 @@
 """Keepout's maths: HCW dynamics, the rotating-hyperplane game, its QP, and learning from demonstrations."""
 
+from core.learning import learn
 from core.solve import solve
 
-__all__ = ["solve"]
+__all__ = ["learn", "solve"]

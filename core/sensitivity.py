@@ -3,21 +3,24 @@
 At a solved equilibrium the QP's KKT conditions, restricted to the active set, are a square
 system of equations F(w*, p) = 0 in w = (z, lambda_active):
 
-    grad_z f(z; p) + C(z; p)' lambda_active = 0        (stationarity, CasADi's sign convention)
-    c_active(z; p) - bound_active(p)        = 0        (dynamics, binding hyperplanes, binding thrust boxes)
+    grad_z f(z; p) + C(p)' lambda_active = 0        (stationarity, CasADi's sign convention)
+    C(p) z - b_active(p)                 = 0        (dynamics, binding hyperplanes, binding thrust bounds)
 
-Differentiating it gives dw/dp = -(dF/dw)^{-1} dF/dp, where dF/dw = [[H_L, C'], [C, 0]] is the
-KKT matrix (H_L the Hessian of the Lagrangian in z). One sparse LU factorization of that matrix
-serves every parameter column. The map z*(p) is only piecewise smooth: at a row that is binding
-with a (near-)zero multiplier the derivative is one-sided, and those rows are reported as degenerate.
+Differentiating it gives dw/dp = -(dF/dw)^{-1} dF/dp, with dF/dw = [[H, C'], [C, 0]] the KKT matrix
+(the constraints are linear in z, so the Lagrangian's Hessian is the cost's H). One sparse LU
+factorization of that matrix serves every parameter column. The map z*(p) is only piecewise smooth:
+where a row binds with a (near-)zero multiplier, or nearly binds, the derivative is one-sided and
+the row is reported as degenerate.
 
-Multiplier signs follow CasADi (see core/qp.py): the Lagrangian is f + lam_g'g + lam_x'z.
+Multiplier signs follow CasADi (see core/qp.py): the Lagrangian is f + lam_g'g + lam_x'z, so a
+hyperplane row (lower bound) has lam <= 0 and a thrust bound's multiplier has the sign of its side.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property, lru_cache
+from typing import Callable, Literal
 
 import casadi as ca
 import numpy as np
@@ -26,25 +29,36 @@ import scipy.sparse.linalg as spla
 
 from core.errors import ForwardSolveError
 from core.game import GameParameters, GameShape, QPTemplate, build_template
+from core.qp import QPSolution
 from core.solve import KKT_TOLERANCE, Equilibrium, solve_game
 
-# Complementarity is decided on normalized quantities: a margin over the problem's length (or thrust)
-# scale and a multiplier over the largest multiplier / cost-gradient entry. A row is binding when its
-# normalized multiplier exceeds its normalized margin; it is degenerate (weakly active) when both are
-# below this level, where the solver cannot tell the two branches apart.
+# Complementarity is judged on normalized quantities: a gap over the problem's length (or thrust)
+# scale, a multiplier over the largest multiplier / cost-gradient entry. A row binds when its
+# normalized multiplier exceeds its normalized gap. It is degenerate (weakly active) when both are
+# below this level: the derivative there is one-sided.
 DEGENERACY_LEVEL = 1e-6
-# Tikhonov shift of the multiplier block, relative to the KKT matrix's largest entry, used only when
-# the binding rows are linearly dependent (LICQ fails) and the plain factorization is singular.
+# Relative slack allowed to the active-set solution's feasibility and multiplier signs.
+ACTIVE_SET_TOLERANCE = 1e-9
+# Rounds of add-violated / drop-wrong-sign corrections of the interior-point active set.
+MAX_ACTIVE_SET_ROUNDS = 8
+# Shift of the multiplier block, relative to the KKT matrix's largest entry, used only when the
+# binding rows are linearly dependent (LICQ fails) and the plain factorization is singular.
 DUAL_REGULARIZATION = 1e-10
+# ParametricMCPs.jl's rule, kept to measure against: a row is active iff its multiplier > 1e-3.
+FIXED_THRESHOLD = 1e-3
+# Column ordering of the sparse LU: minimum degree on A'A gave the least fill (11k vs 14k for COLAMD)
+# and the fastest factorization (0.7 ms vs 1.4 ms) on the paper scenario's 917-row KKT matrix.
+ORDERING = "MMD_ATA"
 
 
 @dataclass(frozen=True)
 class ActiveSet:
-    """Which inequality rows bind at a solution, decided with scale-aware tolerances."""
+    """Which inequality rows bind at a solution."""
 
-    hyperplane_rows: np.ndarray  # indices into the hyperplane rows (couple-major, k=1..K) that bind
+    hyperplane_rows: np.ndarray  # indices among the hyperplane rows (couple-major, k=1..K) that bind
     box_entries: np.ndarray  # indices into z whose thrust bound binds
-    degenerate_hyperplane_rows: np.ndarray  # binding with a negligible multiplier: one-sided derivative
+    box_sides: np.ndarray  # +1 upper (+u_max), -1 lower (-u_max), per box entry
+    degenerate_hyperplane_rows: np.ndarray  # one-sided derivative: tiny multiplier and tiny gap
     degenerate_box_entries: np.ndarray
 
     @property
@@ -58,41 +72,36 @@ class Sensitivity:
 
     columns: np.ndarray  # indices into p
     dz_dp: np.ndarray  # (n_variables, n_columns)
-    dstates_dp: np.ndarray  # (N, K+1, 2*dims, n_columns), unshifted states including x_0
+    dstates_dp: np.ndarray  # (N, K+1, 2*dims, n_columns), unshifted states, x_0 included
     active_set: ActiveSet
-    regularized: bool  # True when LICQ failed and the dual-regularized system was solved
+    z: np.ndarray  # the active-set solution the derivative was taken at
+    states: np.ndarray  # (N, K+1, 2*dims) of that solution, unshifted
+    confirmed: bool  # the active-set solution is feasible with correctly signed multipliers
+    regularized: bool  # LICQ failed and the dual-regularized system was solved
 
 
 class SensitivityTemplate:
-    """Symbolic derivatives of the KKT conditions of one game shape, built once (see sensitivity_for)."""
+    """Symbolic parameter derivatives of one game shape's KKT conditions, built once (sensitivity_for)."""
 
     def __init__(self, template: QPTemplate) -> None:
         self.template = template
 
-    @cached_property
-    def derivatives(self) -> ca.Function:
-        """(z, p, lam_g, lam_x) -> (H_L, dgradL/dp, dc/dz, dc/dp, d ubx/dp, grad f), all sparse."""
+    @lru_cache(maxsize=16)
+    def parameter_jacobians(self, columns: tuple[int, ...]) -> ca.Function:
+        """(z, p, lam_g) -> (d grad_z L / dp_cols, dc/dp_cols, d ubx/dp_cols), sparse.
+
+        H and dc/dz come from ``qp_data``; only these mixed derivatives need the multipliers. lam_x
+        enters grad_z L linearly with a constant coefficient, so it drops out of d/dp.
+        """
         t = self.template
         lam_g = ca.SX.sym("lam_g", t.constraints.shape[0])
-        lam_x = ca.SX.sym("lam_x", t.z.shape[0])
-        lagrangian = t.cost + ca.dot(lam_g, t.constraints) + ca.dot(lam_x, t.z)
-        grad_lagrangian = ca.gradient(lagrangian, t.z)
+        selected = t.p[list(columns)]
+        grad_lagrangian = ca.gradient(t.cost + ca.dot(lam_g, t.constraints), t.z)
         return ca.Function(
-            "kkt_derivatives",
-            [t.z, t.p, lam_g, lam_x],
-            [
-                ca.jacobian(grad_lagrangian, t.z),
-                ca.jacobian(grad_lagrangian, t.p),
-                ca.jacobian(t.constraints, t.z),
-                ca.jacobian(t.constraints, t.p),
-                ca.jacobian(t.upper_bounds, t.p),
-                ca.gradient(t.cost, t.z),
-            ],
+            "kkt_parameter_jacobians",
+            [t.z, t.p, lam_g],
+            [ca.jacobian(grad_lagrangian, selected), ca.jacobian(t.constraints, selected), ca.jacobian(t.upper_bounds, selected)],
         )
-
-    @cached_property
-    def bounds(self) -> ca.Function:
-        return ca.Function("box_bounds", [self.template.p], [self.template.lower_bounds, self.template.upper_bounds])
 
 
 @lru_cache(maxsize=64)
@@ -101,61 +110,211 @@ def sensitivity_for(shape: GameShape) -> SensitivityTemplate:
 
 
 def _scipy(matrix: ca.DM) -> sp.csc_matrix:
+    """CasADi's compressed-column storage is scipy's CSC: copy the three arrays, no triplets."""
     sparsity = matrix.sparsity()
-    rows, cols = sparsity.get_triplet()
-    return sp.csc_matrix((np.asarray(matrix.nonzeros()), (rows, cols)), shape=matrix.shape)
-
-
-def _complementarity(gaps: np.ndarray, multipliers: np.ndarray, gap_scale: float, multiplier_scale: float):
-    """(binding mask, degenerate mask) from normalized gap and |multiplier|."""
-    gap = np.maximum(gaps, 0.0) / gap_scale
-    mult = np.abs(multipliers) / multiplier_scale
-    binding = mult > gap
-    degenerate = np.maximum(gap, mult) < DEGENERACY_LEVEL
-    return binding | degenerate, degenerate
-
-
-def active_set(equilibrium: Equilibrium) -> ActiveSet:
-    """Binding hyperplane rows and thrust bounds, with tolerances relative to the problem's scales.
-
-    A fixed multiplier threshold (ParametricMCPs uses 1e-3) misreads problems whose costs are small:
-    on the paper scenario the one binding hyperplane has mu ~ 3e-4 and thrust-box multipliers go down
-    to ~5e-6, while the costates reach ~4e-2. So margins are measured against the length scale of the
-    solution (max |z|, >= 1 m) or the thrust limit, and multipliers against max(|grad f|, |lambda|).
-    """
-    shape, sol = equilibrium.shape, equilibrium.solution
-    template = build_template(shape)
-    p = equilibrium.params.pack(template.layout)
-    sens = sensitivity_for(shape)
-    grad_f = np.asarray(sens.derivatives(sol.z, p, sol.lam_a, sol.lam_x)[5]).ravel()
-    multiplier_scale = max(float(np.abs(grad_f).max(initial=0.0)), float(np.abs(sol.lam_a).max(initial=0.0)),
-                           float(np.abs(sol.lam_x).max(initial=0.0)), 1e-300)
-    length_scale = max(float(np.abs(sol.z).max(initial=0.0)), 1.0)
-
-    n_dyn = template.n_dynamics_rows
-    margins = np.asarray(template.hyperplane_function(sol.z, p)).ravel()
-    binding, degenerate = _complementarity(margins, sol.lam_a[n_dyn:], length_scale, multiplier_scale)
-
-    lower, upper = (np.asarray(b).ravel() for b in sens.bounds(p))
-    boxed = np.flatnonzero(np.isfinite(upper))
-    thrust_scale = max(float(np.abs(upper[boxed]).max(initial=0.0)), 1e-300)
-    # The nearer bound of each entry is the only candidate; its gap and the multiplier's magnitude decide.
-    gap = np.minimum(upper[boxed] - sol.z[boxed], sol.z[boxed] - lower[boxed])
-    box_binding, box_degenerate = _complementarity(gap, sol.lam_x[boxed], thrust_scale, multiplier_scale)
-    return ActiveSet(
-        hyperplane_rows=np.flatnonzero(binding),
-        box_entries=boxed[box_binding],
-        degenerate_hyperplane_rows=np.flatnonzero(degenerate),
-        degenerate_box_entries=boxed[box_degenerate],
+    return sp.csc_matrix(
+        (np.asarray(matrix.nonzeros()), np.asarray(sparsity.row()), np.asarray(sparsity.colind())), shape=matrix.shape
     )
 
 
-def equilibrium_sensitivity(equilibrium: Equilibrium, columns: np.ndarray | slice) -> Sensitivity:
+@dataclass
+class _QPNumbers:
+    """The QP of one parameter vector: min 1/2 z'Hz + g'z s.t. lba <= Az <= uba, lbx <= z <= ubx."""
+
+    h: sp.csc_matrix
+    g: np.ndarray
+    a: sp.csr_matrix
+    lba: np.ndarray
+    lbx: np.ndarray
+    ubx: np.ndarray
+    n_dynamics_rows: int
+
+    @staticmethod
+    def of(template: QPTemplate, p: np.ndarray) -> "_QPNumbers":
+        h, g, a, lba, _, lbx, ubx, _ = template.qp_data(p)
+        g, lba, lbx, ubx = (np.asarray(v).ravel() for v in (g, lba, lbx, ubx))
+        return _QPNumbers(_scipy(h), g, _scipy(a).tocsr(), lba, lbx, ubx, template.n_dynamics_rows)
+
+    @cached_property
+    def h_triplets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        coo = self.h.tocoo()
+        return coo.row, coo.col, coo.data
+
+    @cached_property
+    def a_triplets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        coo = self.a.tocoo()
+        return coo.row, coo.col, coo.data
+
+    def hyperplane_margins(self, z: np.ndarray) -> np.ndarray:
+        d = self.n_dynamics_rows
+        return self.a[d:] @ z - self.lba[d:]
+
+
+@dataclass
+class _Scales:
+    length: float  # m: largest |z| entry, at least 1
+    thrust: float  # N: largest thrust bound
+    multiplier: float  # largest |grad f|, |lambda| entry
+
+    @staticmethod
+    def of(qp: _QPNumbers, z: np.ndarray, lam_a: np.ndarray, lam_x: np.ndarray) -> "_Scales":
+        boxed = np.isfinite(qp.ubx)
+        grad_f = qp.h @ z + qp.g
+        multiplier = max(float(np.abs(grad_f).max(initial=0.0)), float(np.abs(lam_a).max(initial=0.0)),
+                         float(np.abs(lam_x).max(initial=0.0)), 1e-300)
+        return _Scales(max(float(np.abs(z).max(initial=0.0)), 1.0), float(np.abs(qp.ubx[boxed]).max(initial=1.0)), multiplier)
+
+
+def _box_gaps(qp: _QPNumbers, z: np.ndarray, boxed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Gap to the nearer thrust bound of each boxed entry, and which side that is."""
+    upper_gap, lower_gap = qp.ubx[boxed] - z[boxed], z[boxed] - qp.lbx[boxed]
+    return np.minimum(upper_gap, lower_gap), np.where(upper_gap <= lower_gap, 1.0, -1.0)
+
+
+def _initial_guess(qp: _QPNumbers, solution: QPSolution) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scale-aware reading of the interior-point answer: binds iff normalized |lambda| > normalized gap."""
+    scales = _Scales.of(qp, solution.z, solution.lam_a, solution.lam_x)
+    d = qp.n_dynamics_rows
+    margins = np.maximum(qp.hyperplane_margins(solution.z), 0.0) / scales.length
+    rows = np.flatnonzero(np.abs(solution.lam_a[d:]) / scales.multiplier > margins)
+    boxed = np.flatnonzero(np.isfinite(qp.ubx))
+    gap, side = _box_gaps(qp, solution.z, boxed)
+    binding = np.abs(solution.lam_x[boxed]) / scales.multiplier > np.maximum(gap, 0.0) / scales.thrust
+    return rows, boxed[binding], side[binding]
+
+
+def _fixed_threshold_guess(qp: _QPNumbers, solution: QPSolution) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    d = qp.n_dynamics_rows
+    rows = np.flatnonzero(np.abs(solution.lam_a[d:]) > FIXED_THRESHOLD)
+    boxed = np.flatnonzero(np.isfinite(qp.ubx))
+    _, side = _box_gaps(qp, solution.z, boxed)
+    binding = np.abs(solution.lam_x[boxed]) > FIXED_THRESHOLD
+    return rows, boxed[binding], side[binding]
+
+
+@dataclass
+class _ActiveSolve:
+    """The QP solved on a guessed active set: one factorization, reusable for the derivative."""
+
+    rows: np.ndarray  # all constraint rows in the system: dynamics, then binding hyperplanes
+    boxes: np.ndarray
+    sides: np.ndarray
+    solve: Callable[[np.ndarray], np.ndarray]
+    regularized: bool
+    z: np.ndarray
+    lam_a: np.ndarray  # full length, zero off the active set
+    lam_x: np.ndarray
+
+
+def _solve_on_active_set(qp: _QPNumbers, hyperplane_rows, boxes, sides) -> _ActiveSolve:
+    """[[H, C'], [C, 0]] [z; lambda] = [-g; b]: the QP with its binding rows as equalities."""
+    n, d = qp.h.shape[0], qp.n_dynamics_rows
+    rows = np.concatenate([np.arange(d), d + np.asarray(hyperplane_rows, dtype=int)])
+    boxes = np.asarray(boxes, dtype=int)
+    m = len(rows) + len(boxes)
+    # Assemble in triplets, once: scipy's block constructors cost more than the factorization here.
+    new_row = np.full(qp.a.shape[0], -1)
+    new_row[rows] = np.arange(len(rows))
+    a = qp.a_triplets
+    keep = new_row[a[0]] >= 0
+    c_rows = np.concatenate([new_row[a[0][keep]], len(rows) + np.arange(len(boxes))])
+    c_cols = np.concatenate([a[1][keep], boxes])
+    c_vals = np.concatenate([a[2][keep], np.ones(len(boxes))])
+    h = qp.h_triplets
+    kkt = sp.csc_matrix(
+        (np.concatenate([h[2], c_vals, c_vals]),
+         (np.concatenate([h[0], n + c_rows, c_cols]), np.concatenate([h[1], c_cols, n + c_rows]))),
+        shape=(n + m, n + m),
+    )
+    solve, regularized = _factorize(kkt, n, m)
+    bounds = np.where(np.asarray(sides) > 0, qp.ubx[boxes], qp.lbx[boxes])
+    w = solve(np.concatenate([-qp.g, qp.lba[rows], bounds]))
+    lam_a = np.zeros(qp.a.shape[0])
+    lam_a[rows] = w[n:n + len(rows)]
+    lam_x = np.zeros(n)
+    lam_x[boxes] = w[n + len(rows):]
+    return _ActiveSolve(rows, boxes, np.asarray(sides, dtype=float), solve, regularized, w[:n], lam_a, lam_x)
+
+
+def _factorize(kkt: sp.csc_matrix, n: int, m: int) -> tuple[Callable[[np.ndarray], np.ndarray], bool]:
+    """One sparse LU of the KKT matrix, as a solve function, and whether it had to be regularized."""
+    try:
+        lu = spla.splu(kkt, permc_spec=ORDERING)
+        if np.all(np.isfinite(lu.solve(np.ones(kkt.shape[0])))):
+            return lu.solve, False
+    except RuntimeError:  # "Factor is exactly singular": the binding rows are dependent
+        pass
+    # A quasi-definite shift -delta*I on the multiplier block picks a least-norm multiplier and
+    # leaves dz exact as delta -> 0 when the dependent rows are consistent.
+    delta = DUAL_REGULARIZATION * max(float(abs(kkt).max()), 1.0)
+    shift = sp.block_diag([sp.csc_matrix((n, n)), -delta * sp.identity(m)], format="csc")
+    return spla.splu((kkt + shift).tocsc(), permc_spec=ORDERING).solve, True
+
+
+def _corrections(qp: _QPNumbers, s: _ActiveSolve) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
+    """One primal-dual active-set round: add violated rows, drop wrongly signed multipliers."""
+    scales = _Scales.of(qp, s.z, s.lam_a, s.lam_x)
+    d = qp.n_dynamics_rows
+    tol = ACTIVE_SET_TOLERANCE
+    active = set((s.rows[d:] - d).tolist())
+    margins = qp.hyperplane_margins(s.z)
+    violated = set(np.flatnonzero(margins < -tol * scales.length).tolist()) - active
+    wrong_sign = {r for r in active if s.lam_a[d + r] > tol * scales.multiplier}  # mu = -lam < 0
+    boxes = dict(zip(s.boxes.tolist(), s.sides.tolist()))
+    box_wrong = {i for i, side in boxes.items() if s.lam_x[i] * side < -tol * scales.multiplier}
+    boxed = np.flatnonzero(np.isfinite(qp.ubx))
+    gap, side = _box_gaps(qp, s.z, boxed)
+    box_violated = {int(i): float(sd) for i, g, sd in zip(boxed, gap, side) if g < -tol * scales.thrust and int(i) not in boxes}
+    settled = not (violated or wrong_sign or box_wrong or box_violated)
+    rows = np.array(sorted((active - wrong_sign) | violated), dtype=int)
+    for i in box_wrong:
+        del boxes[i]
+    boxes.update(box_violated)
+    order = sorted(boxes)
+    return rows, np.array(order, dtype=int), np.array([boxes[i] for i in order]), settled
+
+
+def _degenerate(qp: _QPNumbers, s: _ActiveSolve) -> tuple[np.ndarray, np.ndarray]:
+    """Rows where both the normalized gap and the normalized multiplier are below DEGENERACY_LEVEL."""
+    scales = _Scales.of(qp, s.z, s.lam_a, s.lam_x)
+    d = qp.n_dynamics_rows
+    gap = np.abs(qp.hyperplane_margins(s.z)) / scales.length
+    rows = np.flatnonzero(np.maximum(gap, np.abs(s.lam_a[d:]) / scales.multiplier) < DEGENERACY_LEVEL)
+    boxed = np.flatnonzero(np.isfinite(qp.ubx))
+    box_gap, _ = _box_gaps(qp, s.z, boxed)
+    weak = np.maximum(np.abs(box_gap) / scales.thrust, np.abs(s.lam_x[boxed]) / scales.multiplier) < DEGENERACY_LEVEL
+    return rows, boxed[weak]
+
+
+def _settle_active_set(qp: _QPNumbers, solution: QPSolution, rule: Literal["scaled", "fixed"]) -> tuple[_ActiveSolve, bool]:
+    """Start from the interior-point reading, then correct until the active-set solution is the QP's optimum."""
+    guess = _initial_guess if rule == "scaled" else _fixed_threshold_guess
+    rows, boxes, sides = guess(qp, solution)
+    current = _solve_on_active_set(qp, rows, boxes, sides)
+    if rule != "scaled":
+        return current, False
+    for _ in range(MAX_ACTIVE_SET_ROUNDS):
+        rows, boxes, sides, settled = _corrections(qp, current)
+        if settled:
+            return current, True
+        current = _solve_on_active_set(qp, rows, boxes, sides)
+    return current, False
+
+
+def equilibrium_sensitivity(equilibrium: Equilibrium, columns: np.ndarray | slice, *, rule: Literal["scaled", "fixed"] = "scaled") -> Sensitivity:
     """d(equilibrium)/dp[columns] by implicit differentiation of the active-set KKT system.
 
-    Invariant: F(z*, lambda*; p) = 0 for the binding rows (module docstring).
-    Solved:    [[H_L, C'], [C, 0]] [dz; dlambda] = -[d(grad_z L)/dp; dc_active/dp]   (one sparse LU)
+    Invariant: F(z*, lambda*; p) = [grad_z L; C z - b] = 0 on the binding rows (module docstring).
+    Solved:    [[H, C'], [C, 0]] [dz/dp; dlambda/dp] = -[d(grad_z L)/dp; d(C z - b)/dp]   (one sparse LU)
     Returned:  dz/dp, and the unshifted states' derivative (x_0 = p[initial_state], x_k = d_k + goal).
+
+    The active set is first read from the interior-point answer with scale-aware tolerances, then
+    confirmed: the QP restricted to it, [[H, C'], [C, 0]] [z; lambda] = [-g; b], must be feasible
+    with correctly signed multipliers, else violated rows are added and wrongly signed ones dropped.
+    This matters: PIQP's point is accurate to ~1e-5 m here (xi = 1e-4 makes the KKT matrix
+    ill-conditioned), a thrust entry 1.5e-4 N off its bound may in truth bind, and the term
+    lambda * d2c/dz dp needs accurate multipliers. The confirmed factorization is reused for dz/dp.
+    ``rule="fixed"`` reproduces ParametricMCPs' fixed 1e-3 multiplier threshold, for comparison only.
     """
     shape, sol = equilibrium.shape, equilibrium.solution
     if not sol.success or not equilibrium.kkt.is_optimal(KKT_TOLERANCE):
@@ -164,53 +323,29 @@ def equilibrium_sensitivity(equilibrium: Equilibrium, columns: np.ndarray | slic
             f"KKT residual {equilibrium.kkt.residual:.2e} > {KKT_TOLERANCE:.0e})"
         )
     template = build_template(shape)
-    layout = template.layout
-    columns = np.arange(layout.size)[columns] if isinstance(columns, slice) else np.asarray(columns, dtype=int)
-    p = equilibrium.params.pack(layout)
-    active = active_set(equilibrium)
+    columns = np.arange(template.layout.size)[columns] if isinstance(columns, slice) else np.asarray(columns, dtype=int)
+    p = equilibrium.params.pack(template.layout)
+    qp = _QPNumbers.of(template, p)
+    active, confirmed = _settle_active_set(qp, sol, rule)
+    degenerate_rows, degenerate_boxes = _degenerate(qp, active)
 
-    n_dyn = template.n_dynamics_rows
-    rows = np.concatenate([np.arange(n_dyn), n_dyn + active.hyperplane_rows])
-    # Inactive rows carry no multiplier in the reduced system; zero them so that H_L and dgradL/dp match it.
-    lam_g = np.zeros_like(sol.lam_a)
-    lam_g[rows] = sol.lam_a[rows]
-    lam_x = np.zeros_like(sol.lam_x)
-    lam_x[active.box_entries] = sol.lam_x[active.box_entries]
-    h_l, dgrad_dp, dc_dz, dc_dp, dub_dp, _ = (_scipy(m) for m in sensitivity_for(shape).derivatives(sol.z, p, lam_g, lam_x))
-
+    jacobians = sensitivity_for(shape).parameter_jacobians(tuple(int(c) for c in columns))
+    dgrad_dp, dc_dp, dub_dp = (np.asarray(ca.densify(m)) for m in jacobians(active.z, p, active.lam_a))
+    # A bound row z_i - s*u_max(p) = 0 differentiates to -s * d u_max/dp; the RHS is minus that.
+    rhs = -np.concatenate([dgrad_dp, dc_dp[active.rows], -active.sides[:, None] * dub_dp[active.boxes]])
     n = shape.n_variables
-    box_rows = sp.csc_matrix(
-        (np.ones(len(active.box_entries)), (np.arange(len(active.box_entries)), active.box_entries)),
-        shape=(len(active.box_entries), n),
+    dz_dp = active.solve(rhs)[:n]
+    d = template.n_dynamics_rows
+    return Sensitivity(
+        columns=columns,
+        dz_dp=dz_dp,
+        dstates_dp=_state_derivative(shape, template, columns, dz_dp),
+        active_set=ActiveSet(active.rows[d:] - d, active.boxes, active.sides, degenerate_rows, degenerate_boxes),
+        z=active.z,
+        states=_states(shape, equilibrium.params, active.z),
+        confirmed=confirmed,
+        regularized=active.regularized,
     )
-    constraint_jacobian = sp.vstack([dc_dz[rows], box_rows]).tocsc()
-    m = constraint_jacobian.shape[0]
-    kkt = sp.bmat([[h_l, constraint_jacobian.T], [constraint_jacobian, None]], format="csc")
-    # Thrust bound rows z_i = +-u_max(p): the sign follows the side that binds.
-    side = np.sign(sol.z[active.box_entries])
-    rhs = -sp.vstack([
-        dgrad_dp[:, columns],
-        dc_dp[rows][:, columns],
-        -sp.diags(side) @ dub_dp[active.box_entries][:, columns],
-    ]).toarray()
-
-    solution, regularized = _solve_kkt(kkt, rhs, n, m)
-    dz_dp = solution[:n]
-    return Sensitivity(columns, dz_dp, _state_derivative(shape, template, columns, dz_dp), active, regularized)
-
-
-def _solve_kkt(kkt: sp.csc_matrix, rhs: np.ndarray, n: int, m: int) -> tuple[np.ndarray, bool]:
-    try:
-        solution = spla.splu(kkt).solve(rhs)
-        if np.all(np.isfinite(solution)):
-            return solution, False
-    except RuntimeError:  # "Factor is exactly singular": the binding rows are dependent
-        pass
-    # A quasi-definite shift -delta*I on the multiplier block gives the minimum-norm multiplier
-    # update and leaves dz exact in the limit delta -> 0 when the active rows are consistent.
-    delta = DUAL_REGULARIZATION * max(float(abs(kkt).max()), 1.0)
-    shift = sp.block_diag([sp.csc_matrix((n, n)), -delta * sp.identity(m)], format="csc")
-    return spla.splu((kkt + shift).tocsc()).solve(rhs), True
 
 
 def _state_derivative(shape: GameShape, template: QPTemplate, columns: np.ndarray, dz_dp: np.ndarray) -> np.ndarray:
@@ -226,13 +361,26 @@ def _state_derivative(shape: GameShape, template: QPTemplate, columns: np.ndarra
             j = position.get(x0_start + i * nx + a)
             if j is not None:
                 out[i, 0, a, j] = 1.0
-        for k in range(1, shape.steps + 1):
-            out[i, k] = dz_dp[shape.state_index(k, i)]
         for a in range(d):
             j = position.get(goal_start + i * d + a)
             if j is not None:
                 out[i, 1:, a, j] += 1.0
+    out[:, 1:] += dz_dp[_state_rows(shape)]
     return out
+
+
+def _states(shape: GameShape, params: GameParameters, z: np.ndarray) -> np.ndarray:
+    goal_states = np.concatenate([params.goals, np.zeros_like(params.goals)], axis=1)
+    states = np.empty((shape.n_robots, shape.steps + 1, shape.state_dim))
+    states[:, 0] = params.initial_states
+    states[:, 1:] = z[_state_rows(shape)] + goal_states[:, None, :]
+    return states
+
+
+@lru_cache(maxsize=64)
+def _state_rows(shape: GameShape) -> np.ndarray:
+    """(N, K, 2*dims) positions in z of every robot's shifted state x_k - x_goal, k=1..K."""
+    return np.stack([np.stack([shape.state_index(k, i) for k in range(1, shape.steps + 1)]) for i in range(shape.n_robots)])
 
 
 def solve_with_sensitivity(

@@ -11,6 +11,7 @@ from schemas.result import SolveResult
 from schemas.scenario import Scenario, StrictModel
 
 LearnableParameter = Literal["rotation_rate", "koz_radius", "initial_state"]
+LEARNABLE: tuple[str, ...] = ("rotation_rate", "koz_radius", "initial_state")
 
 
 class ObservedRobot(StrictModel):
@@ -36,11 +37,25 @@ class Demonstration(StrictModel):
 
 class LearnSettings(StrictModel):
     parameters: list[LearnableParameter] = Field(default_factory=lambda: ["rotation_rate", "koz_radius"], min_length=1)
+    couples: list[tuple[str, str]] | None = Field(
+        None, description="(ego, obstacle) ids whose omega and rho are learned; default every couple. Others keep their values."
+    )
     shared: bool = Field(False, description="One (omega, rho) for all couples.")
     method: Literal["auto", "adam"] = "auto"
     max_iterations: int = Field(100, ge=1, le=100_000)
     tolerance: float = Field(1e-6, gt=0.0)
     learning_rates: dict[str, float] | None = Field(None, description="adam only; keys rotation_rate, koz_radius, initial_state.")
+
+    @model_validator(mode="after")
+    def _check_learning_rates(self) -> "LearnSettings":
+        errors = FieldErrors("LearnSettings")
+        for key, rate in (self.learning_rates or {}).items():
+            if key not in LEARNABLE:
+                errors.add(("learning_rates", key), "unknown_parameter", f"expected one of {list(LEARNABLE)}, got {key!r}", key)
+            elif not rate > 0:
+                errors.add(("learning_rates", key), "not_positive", f"a learning rate must be > 0, got {rate}", rate)
+        errors.raise_if_any()
+        return self
 
 
 class LearnRequest(StrictModel):
@@ -63,7 +78,27 @@ class LearnRequest(StrictModel):
         errors.raise_if_any()
         if self.scenario is not None and self.observation is not None:
             check_observation(self.scenario, self.observation, ("observation",))
+        self._check_learnable()
         return self
+
+    def _check_learnable(self) -> None:
+        """Every couple to learn must exist in some demonstration; omega/rho need at least one couple."""
+        errors = FieldErrors("LearnRequest")
+        known = {(h.ego, h.obstacle) for d in self.all_demonstrations() for h in d.scenario.hyperplanes}
+        for index, couple in enumerate(self.learn.couples or []):
+            if tuple(couple) not in known:
+                errors.add(
+                    ("learn", "couples", index), "unknown_couple",
+                    f"no scenario has the couple (ego={couple[0]!r}, obstacle={couple[1]!r}); known couples: {sorted(known)}",
+                    list(couple),
+                )
+        wants_planes = {"rotation_rate", "koz_radius"} & set(self.learn.parameters)
+        if wants_planes and not known:
+            errors.add(
+                ("learn", "parameters"), "nothing_to_learn",
+                f"{sorted(wants_planes)} need at least one hyperplane couple, and no scenario has one", self.learn.parameters,
+            )
+        errors.raise_if_any()
 
     def all_demonstrations(self) -> list[Demonstration]:
         if self.demonstrations:

@@ -39,3 +39,31 @@ def modified(scenario: dict, **changes) -> dict:
     result = copy.deepcopy(scenario)
     result.update(changes)
     return result
+
+
+def observation_of(scenario: dict, *, noise_m: float = 0.0, seed: int = 0, velocities: bool = True,
+                   missing_steps: tuple[int, ...] = ()) -> dict:
+    """The equilibrium of ``scenario`` as an observation, with N(0, noise^2) on every state component
+    (positions and velocities alike, as in the paper), optionally without velocities or with steps missing."""
+    import numpy as np
+
+    import core
+
+    result = core.solve(scenario)
+    assert result.status == "solved", result.message
+    rng = np.random.default_rng(seed)
+    robots = []
+    for robot in result.robots:
+        positions = np.array(robot.positions_m) + noise_m * rng.standard_normal(np.shape(robot.positions_m))
+        speeds = np.array(robot.velocities_m_s) + noise_m * rng.standard_normal(np.shape(robot.velocities_m_s))
+        rows = lambda values: [None if k in missing_steps else row for k, row in enumerate(values.tolist())]
+        robots.append({"id": robot.id, "positions_m": rows(positions), "velocities_m_s": rows(speeds) if velocities else None})
+    return {"times_s": result.times_s, "robots": robots}
+
+
+def with_hyperplanes(scenario: dict, rotation_rate: float, koz_radius: float) -> dict:
+    """A copy whose every couple has the given (omega, rho): e.g. the initial guess of a learn request."""
+    result = copy.deepcopy(scenario)
+    for plane in result["hyperplanes"]:
+        plane["rotation_rate_rad_s"], plane["koz_radius_m"] = rotation_rate, koz_radius
+    return result

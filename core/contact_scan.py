@@ -1,0 +1,138 @@
+"""The global phase of `auto`: a scan along the contact curve rho = rho_max(omega), read off the data.
+
+An observed trajectory that an equilibrium reproduces is feasible for the true (omega, rho), and the
+plane binds somewhere (otherwise rho would not be identifiable). So for each couple
+
+    rho_max(omega) = min_k  n_k(omega) . (p~_ego,k - p~_obstacle,k)      (k = 1..K, observed steps)
+
+is the largest radius the data allow, and the truth lies on, or for noisy data near, that curve.
+Scanning omega along it turns the 2-D multi-modal search into a 1-D one, and it costs no forward
+solve to find where the curve is positive. Only a handful of candidates are then solved.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from core.inverse_problem import MIN_KOZ_RADIUS_M, InverseProblem
+
+# Fine grid on which rho_max is evaluated (numpy only), and how many of its feasible points are solved.
+CURVE_POINTS = 801
+CANDIDATES = 12
+# Half width (steps) of the local quadratic smoothing of the observed relative positions.
+SMOOTHING_HALF_WIDTH = 3
+# The scan covers rotation rates up to two full turns of the plane over the horizon.
+TURNS = 2.0
+
+
+def _contact_radius(problem: InverseProblem, theta: np.ndarray, omegas: np.ndarray) -> dict[tuple, np.ndarray]:
+    """rho_max per theta key (couple, or None when shared) on the omega grid; NaN where no data."""
+    curves: dict[tuple, np.ndarray] = {}
+    for demo in problem.demos:
+        params = demo.params_at(theta)
+        alphas = params.initial_angles(demo.shape)
+        steps = np.arange(1, demo.shape.steps + 1)
+        for c, (ego, obstacle) in enumerate(demo.shape.couples):
+            if c not in demo.rho_of and c not in demo.omega_of:
+                continue
+            relative = _smoothed(demo.observed[ego, :, :2] - demo.observed[obstacle, :, :2])[1:]
+            seen = ~np.isnan(relative).any(axis=1)
+            if not seen.any():
+                continue
+            angles = alphas[c] + omegas[:, None] * steps[None, seen] * params.dt_s
+            reach = np.cos(angles) * relative[seen, 0] + np.sin(angles) * relative[seen, 1]
+            key = demo.rho_of.get(c, demo.omega_of.get(c))
+            curve = reach.min(axis=1)
+            curves[key] = np.fmin(curves.get(key, curve), curve)
+    return curves
+
+
+def _smoothed(relative: np.ndarray) -> np.ndarray:
+    """Local quadratic least-squares fit of each observed step over +-SMOOTHING_HALF_WIDTH steps.
+
+    The minimum over k of noisy margins is biased low (by about 2-3 sigma at the paper's 45 steps),
+    which puts the scan on the wrong curve; the relative motion is smooth over a few steps (thrust
+    <= 1 N on 100 kg), so a local quadratic keeps the curve and cuts the noise. Missing steps are
+    simply absent from each window.
+    """
+    steps = np.arange(len(relative))
+    seen = ~np.isnan(relative).any(axis=1)
+    out = np.full_like(relative, np.nan)
+    for k in np.flatnonzero(seen):
+        window = seen & (np.abs(steps - k) <= SMOOTHING_HALF_WIDTH)
+        if window.sum() < 5:
+            out[k] = relative[k]
+            continue
+        offsets = steps[window] - k
+        design = np.stack([np.ones_like(offsets), offsets, offsets**2], axis=1).astype(float)
+        coefficients, *_ = np.linalg.lstsq(design, relative[window], rcond=None)
+        out[k] = coefficients[0]
+    return out
+
+
+def scan_start(problem: InverseProblem, theta: np.ndarray, loss_at_theta: float) -> list[tuple[float, np.ndarray]]:
+    """theta and the contact-curve candidates, as (loss, theta) sorted best first (unsolved ones left out)."""
+    omega_idx = sorted({t for demo in problem.demos for t in demo.omega_of.values()})
+    rho_idx = sorted({t for demo in problem.demos for t in demo.rho_of.values()})
+    scored = [(loss_at_theta, np.array(theta))]
+    if not rho_idx and not omega_idx:
+        return scored
+
+    horizon_s = max(demo.shape.steps * demo.base.dt_s for demo in problem.demos)
+    limit = TURNS * 2 * np.pi / horizon_s
+    omegas = np.linspace(-limit, limit, CURVE_POINTS) if omega_idx else np.array([np.nan])
+    candidates = []
+    if omega_idx:
+        curves = _contact_radius(problem, theta, omegas)
+        for j, omega in enumerate(omegas):
+            trial = np.array(theta)
+            trial[omega_idx] = omega
+            radii = {key: curve[j] for key, curve in curves.items()}
+            if not _place_radii(problem, trial, radii, rho_idx):
+                continue
+            candidates.append(trial)
+    else:
+        curves = {}
+        for t in rho_idx:
+            # omega is fixed per couple: evaluate each couple's curve at its own rate.
+            for demo in problem.demos:
+                for c, tt in demo.rho_of.items():
+                    if tt == t:
+                        own = np.array([demo.params_at(theta).rotation_rate[c]])
+                        curve = _contact_radius(problem, theta, own).get(t)
+                        if curve is not None:
+                            curves[t] = np.fmin(curves.get(t, curve), curve)
+        trial = np.array(theta)
+        if _place_radii(problem, trial, {k: v[0] for k, v in curves.items()}, rho_idx):
+            candidates.append(trial)
+
+    if len(candidates) > CANDIDATES:
+        picks = np.unique(np.linspace(0, len(candidates) - 1, CANDIDATES).round().astype(int))
+        candidates = [candidates[i] for i in picks]
+    for trial in candidates:
+        loss, _ = problem.loss_or_inf(trial)
+        if np.isfinite(loss):
+            scored.append((loss, trial))
+    return sorted(scored, key=lambda pair: pair[0])
+
+
+def _place_radii(problem: InverseProblem, trial: np.ndarray, radii: dict, rho_idx: list[int]) -> bool:
+    """Set each learned rho to its contact radius; False if the data leave no positive radius."""
+    for key, radius in radii.items():
+        if np.isnan(radius):
+            continue
+        if key in rho_idx:
+            if radius <= MIN_KOZ_RADIUS_M:
+                return False
+            trial[key] = radius
+        elif radius < _fixed_radius(problem, key, trial):
+            return False  # rho is not learned and the data cross its plane at this omega
+    return True
+
+
+def _fixed_radius(problem: InverseProblem, omega_key: int, theta: np.ndarray) -> float:
+    for demo in problem.demos:
+        for c, t in demo.omega_of.items():
+            if t == omega_key:
+                return float(demo.params_at(theta).koz_radius[c])
+    return 0.0

@@ -1,0 +1,231 @@
+"""The inverse game as a least-squares problem: learned parameters theta -> masked residual r(theta).
+
+    r(theta) = [ mask_d * (x_d(theta) - x~_d) ]_{d = demonstrations},   loss = ||r||^2
+
+x_d(theta) is demonstration d's equilibrium state trajectory (positions and velocities, k = 0..K)
+and x~_d its observation; missing steps and missing velocities are masked out. theta is shared
+across demonstrations: a couple's (omega, rho) is matched by its (ego, obstacle) ids, and
+``shared`` makes one (omega, rho) for every couple. A learned initial state belongs to one
+demonstration. The Jacobian dr/dtheta comes from core.sensitivity (implicit differentiation).
+"""
+
+from __future__ import annotations
+
+import copy
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from core.errors import ForwardSolveError
+from core.game import GameParameters, GameShape, build_template
+from core.scenario_model import game_parameters, game_shape
+from core.sensitivity import solve_with_sensitivity
+from core.solve import solve_game
+from schemas import Demonstration, LearnSettings, Scenario
+
+# rho is kept positive: the schema requires it, and rho <= 0 makes the hyperplane meaningless.
+MIN_KOZ_RADIUS_M = 1e-3
+
+
+@dataclass(frozen=True)
+class ThetaEntry:
+    """What one component of theta is, in words a result can report."""
+
+    kind: str  # "rotation_rate" | "koz_radius" | "initial_state"
+    couple: tuple[str, str] | None = None  # None for a shared (omega, rho) or an initial state
+    demonstration: int | None = None  # initial state only
+    robot: str | None = None
+    component: int | None = None  # index into [position, velocity]
+
+    @property
+    def typical_scale(self) -> float:
+        """Magnitude used to make steps and tolerances dimensionless (rad/s, m, or m and m/s)."""
+        return {"rotation_rate": 1e-2, "koz_radius": 10.0}.get(self.kind, 1.0)
+
+
+@dataclass
+class DemoModel:
+    """One demonstration: its game, its observation on the grid, and where theta enters its p."""
+
+    scenario: Scenario
+    shape: GameShape
+    base: GameParameters
+    observed: np.ndarray  # (N, K+1, 2*dims); NaN where unobserved
+    mask: np.ndarray  # (N, K+1, 2*dims) bool
+    omega_of: dict[int, int]  # couple index in this shape -> theta index
+    rho_of: dict[int, int]
+    initial_state_of: dict[int, int]  # flat index into initial_states -> theta index
+
+    @property
+    def columns(self) -> tuple[np.ndarray, np.ndarray]:
+        """(columns of p that theta sets, the theta index of each)."""
+        s = build_template(self.shape).layout.slices
+        pairs = [(s["rotation_rate"].start + c, t) for c, t in self.omega_of.items()]
+        pairs += [(s["koz_radius"].start + c, t) for c, t in self.rho_of.items()]
+        pairs += [(s["initial_state"].start + f, t) for f, t in self.initial_state_of.items()]
+        cols, thetas = zip(*pairs) if pairs else ((), ())
+        return np.array(cols, dtype=int), np.array(thetas, dtype=int)
+
+    def params_at(self, theta: np.ndarray) -> GameParameters:
+        params = copy.deepcopy(self.base)
+        for c, t in self.omega_of.items():
+            params.rotation_rate[c] = theta[t]
+        for c, t in self.rho_of.items():
+            params.koz_radius[c] = theta[t]
+        flat = params.initial_states.reshape(-1)
+        for f, t in self.initial_state_of.items():
+            flat[f] = theta[t]
+        return params
+
+    def positions_mask(self) -> np.ndarray:
+        d = self.shape.dims
+        mask = np.zeros_like(self.mask)
+        mask[..., :d] = self.mask[..., :d]
+        return mask
+
+
+@dataclass
+class Evaluation:
+    """r(theta), optionally dr/dtheta, and per-demonstration equilibria, at one theta."""
+
+    theta: np.ndarray
+    residual: np.ndarray
+    jacobian: np.ndarray | None
+    states: list[np.ndarray]  # per demonstration, (N, K+1, 2*dims)
+    degenerate_rows: int = 0
+    active_sets: list[tuple] = field(default_factory=list)
+
+    @property
+    def loss(self) -> float:
+        return float(self.residual @ self.residual)
+
+
+class InverseProblem:
+    """theta <-> demonstrations; counts forward solves."""
+
+    def __init__(self, demonstrations: list[Demonstration], settings: LearnSettings) -> None:
+        self.settings = settings
+        self.entries: list[ThetaEntry] = []
+        initial: list[float] = []
+        learn_planes = {"rotation_rate", "koz_radius"} & set(settings.parameters)
+        wanted = {tuple(c) for c in settings.couples} if settings.couples else None
+        index: dict[tuple, int] = {}
+
+        def theta_index(entry: ThetaEntry, value: float) -> int:
+            if entry not in index:
+                index[entry] = len(self.entries)
+                self.entries.append(entry)
+                initial.append(value)
+            return index[entry]
+
+        self.demos: list[DemoModel] = []
+        for d, demo in enumerate(demonstrations):
+            scenario = demo.scenario
+            shape, base = game_shape(scenario), game_parameters(scenario)
+            observed, mask = _observation_arrays(scenario, demo, shape)
+            omega_of, rho_of, x0_of = {}, {}, {}
+            for c, plane in enumerate(scenario.hyperplanes):
+                couple = (plane.ego, plane.obstacle)
+                if wanted is not None and couple not in wanted:
+                    continue
+                key = None if settings.shared else couple
+                if "rotation_rate" in learn_planes:
+                    omega_of[c] = theta_index(ThetaEntry("rotation_rate", key), plane.rotation_rate_rad_s)
+                if "koz_radius" in learn_planes:
+                    rho_of[c] = theta_index(ThetaEntry("koz_radius", key), plane.koz_radius_m)
+            if "initial_state" in settings.parameters:
+                nx = shape.state_dim
+                for i, robot in enumerate(scenario.robots):
+                    for a in range(nx):
+                        # Start from the observed x_0 where there is one: it beats the scenario's guess.
+                        guess = observed[i, 0, a] if mask[i, 0, a] else base.initial_states[i, a]
+                        x0_of[i * nx + a] = theta_index(ThetaEntry("initial_state", None, d, robot.id, a), guess)
+            self.demos.append(DemoModel(scenario, shape, base, observed, mask, omega_of, rho_of, x0_of))
+        self.theta0 = np.array(initial, dtype=float)
+        self.forward_solves = 0
+
+    @property
+    def scales(self) -> np.ndarray:
+        return np.array([e.typical_scale for e in self.entries])
+
+    @property
+    def n_observations(self) -> int:
+        return int(sum(demo.mask.sum() for demo in self.demos))
+
+    def project(self, theta: np.ndarray) -> np.ndarray:
+        """Keep rho positive."""
+        theta = np.array(theta, dtype=float)
+        for j, entry in enumerate(self.entries):
+            if entry.kind == "koz_radius":
+                theta[j] = max(theta[j], MIN_KOZ_RADIUS_M)
+        return theta
+
+    def evaluate(self, theta: np.ndarray, *, jacobian: bool = True) -> Evaluation:
+        """r(theta) and dr/dtheta at the confirmed active-set solution; ForwardSolveError if unsolved.
+
+        ``jacobian=False`` skips the derivative and uses the solver's states as they come (accurate
+        to ~1e-5 m), which is all a coarse scan needs.
+        """
+        residuals, blocks, all_states, degenerate, actives = [], [], [], 0, []
+        for demo in self.demos:
+            params = demo.params_at(theta)
+            self.forward_solves += 1
+            if jacobian:
+                cols, thetas = demo.columns
+                _, sens = solve_with_sensitivity(demo.shape, params, cols)
+                states = sens.states
+                degenerate += sens.active_set.n_degenerate
+                actives.append((tuple(sens.active_set.hyperplane_rows), tuple(sens.active_set.box_entries)))
+                block = np.zeros((int(demo.mask.sum()), len(theta)))
+                # Several p-columns may share one theta entry (shared omega): their derivatives add.
+                np.add.at(block.T, thetas, sens.dstates_dp[demo.mask].T)
+                blocks.append(block)
+            else:
+                outcome = solve_game(demo.shape, params)
+                if outcome.equilibrium is None:
+                    raise ForwardSolveError(f"forward solve failed: {outcome.note}")
+                states = outcome.equilibrium.states
+            residuals.append(states[demo.mask] - demo.observed[demo.mask])
+            all_states.append(states)
+        return Evaluation(
+            theta=np.array(theta, dtype=float),
+            residual=np.concatenate(residuals),
+            jacobian=np.vstack(blocks) if jacobian else None,
+            states=all_states,
+            degenerate_rows=degenerate,
+            active_sets=actives,
+        )
+
+    def loss_or_inf(self, theta: np.ndarray, *, jacobian: bool = False) -> tuple[float, Evaluation | None]:
+        try:
+            evaluation = self.evaluate(theta, jacobian=jacobian)
+        except ForwardSolveError:
+            return np.inf, None
+        return evaluation.loss, evaluation
+
+    def scenario_at(self, demo_index: int, theta: np.ndarray) -> Scenario:
+        """The demonstration's scenario with theta written into its hyperplanes and robots."""
+        demo = self.demos[demo_index]
+        params = demo.params_at(theta)
+        data = demo.scenario.model_dump()
+        for c, plane in enumerate(data["hyperplanes"]):
+            plane["rotation_rate_rad_s"] = float(params.rotation_rate[c])
+            plane["koz_radius_m"] = float(params.koz_radius[c])
+        d = demo.shape.dims
+        for i, robot in enumerate(data["robots"]):
+            robot["position_m"] = params.initial_states[i, :d].tolist()
+            robot["velocity_m_s"] = params.initial_states[i, d:].tolist()
+        return Scenario.model_validate(data)
+
+
+def _observation_arrays(scenario: Scenario, demo: Demonstration, shape: GameShape) -> tuple[np.ndarray, np.ndarray]:
+    n, steps, d = shape.n_robots, shape.steps, shape.dims
+    observed = np.full((n, steps + 1, 2 * d), np.nan)
+    index = {robot.id: i for i, robot in enumerate(scenario.robots)}
+    for robot in demo.observation.robots:
+        i = index[robot.id]
+        for offset, rows in ((0, robot.positions_m), (d, robot.velocities_m_s)):
+            for k, row in enumerate(rows or []):
+                if row is not None:
+                    observed[i, k, offset:offset + d] = row
+    return observed, ~np.isnan(observed)
