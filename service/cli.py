@@ -89,7 +89,9 @@ def cmd_learn(args: argparse.Namespace) -> int:
         result = core.learn(data, progress=_progress_bar if not args.quiet else None)
     except ValidationError as error:
         return _fail(EXIT_INVALID, format_validation_error(error))
-    print(file=sys.stderr)
+    if not args.quiet:
+        _progress_bar(1.0, result.status)
+        print(file=sys.stderr)
     _write(result, args.output)
     lines = [f"status: {result.status}", f"message: {result.message}"]
     for plane in result.hyperplanes:

@@ -1,0 +1,42 @@
+"""Liveness and readiness, open without the API key so orchestrators and HEALTHCHECK can probe them."""
+
+from __future__ import annotations
+
+import sqlite3
+
+from fastapi import APIRouter
+from pydantic import BaseModel
+
+from service.deps import PoolDep, StoreDep
+from service.problems import NotReady, documented
+
+router = APIRouter(tags=["health"])
+
+
+class Liveness(BaseModel):
+    status: str = "ok"
+
+
+class Readiness(BaseModel):
+    status: str
+    storage: str
+    workers_alive: int
+    workers_configured: int
+
+
+@router.get("/livez", response_model=Liveness, operation_id="livez", summary="The process answers")
+def livez() -> Liveness:
+    return Liveness()
+
+
+@router.get("/readyz", response_model=Readiness, operation_id="readyz", summary="Storage and workers are up",
+            responses=documented(503))
+def readyz(store: StoreDep, pool: PoolDep) -> Readiness:
+    try:
+        store.ping()
+    except sqlite3.Error as error:
+        raise NotReady(f"storage unavailable: {error}") from error
+    health = pool.health()
+    if not health.ok:
+        raise NotReady(f"{health.alive} of {health.configured} worker process(es) alive")
+    return Readiness(status="ready", storage="ok", workers_alive=health.alive, workers_configured=health.configured)

@@ -1,0 +1,70 @@
+"""The app factory: settings in, a FastAPI app with its store, worker pool, metrics and routes out."""
+
+from __future__ import annotations
+
+from contextlib import asynccontextmanager
+from typing import AsyncIterator
+
+from fastapi import FastAPI
+from fastapi.openapi.utils import get_openapi
+from pydantic.json_schema import models_json_schema
+
+from schemas import LearnRequest, Problem, Scenario
+from service.api.routes import health, jobs, metrics
+from service.metrics import Metrics
+from service.problems import documented, install as install_problem_handler
+from service.settings import Settings, get_settings
+from service.store import JobStore
+from service.workers import WorkerPool
+
+# Components the routes refer to by $ref although FastAPI does not see them as parameters:
+# bodies validated by hand (to pass limits as context) and problem documents.
+_EXTRA_SCHEMAS = (Scenario, LearnRequest, Problem)
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    settings.data_dir.mkdir(parents=True, exist_ok=True)
+    store = JobStore(settings.database_path, synchronous=settings.sqlite_synchronous)
+    registry = Metrics(store)
+    pool = WorkerPool(settings, store, registry)
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        pool.start()
+        try:
+            yield
+        finally:
+            pool.stop()
+
+    app = FastAPI(
+        title="Keepout",
+        version="1.0.0",
+        summary="Collision-free game-theoretic spacecraft trajectories, and learning their safety parameters.",
+        lifespan=lifespan,
+    )
+    app.state.settings, app.state.store, app.state.pool, app.state.metrics = settings, store, pool, registry
+    install_problem_handler(app)
+    for module in (jobs, health, metrics):
+        app.include_router(module.router)
+    app.openapi = lambda: _openapi(app)
+    return app
+
+
+def _openapi(app: FastAPI) -> dict:
+    if app.openapi_schema is None:
+        document = get_openapi(title=app.title, version=app.version, summary=app.summary, routes=app.routes)
+        _, definitions = models_json_schema([(model, "validation") for model in _EXTRA_SCHEMAS],
+                                            ref_template="#/components/schemas/{model}")
+        schemas = document.setdefault("components", {}).setdefault("schemas", {})
+        for name, schema in definitions.get("$defs", {}).items():
+            schemas.setdefault(name, schema)
+        # FastAPI documents its own 422 body; ours is a problem document listing each field path.
+        for operations in document["paths"].values():
+            for operation in operations.values():
+                if "422" in operation["responses"]:
+                    operation["responses"]["422"] = documented(422)[422]
+        for name in ("HTTPValidationError", "ValidationError"):
+            schemas.pop(name, None)
+        app.openapi_schema = document
+    return app.openapi_schema

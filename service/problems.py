@@ -1,0 +1,164 @@
+"""RFC 9457 problem documents: every error the service answers, mapped in one place.
+
+``problem_for`` turns any exception into a ``Problem``; the single exception handler serves it as
+``application/problem+json``, and workers use the same mapping for the cause of a failed job.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Iterable
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import ValidationError
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+from core.errors import ForwardSolveError, InvalidModelError, KeepoutError, SolverFaultError
+from schemas import Problem
+
+PROBLEM_MEDIA_TYPE = "application/problem+json"
+_TYPE_BASE = "urn:keepout:problem:"
+_log = logging.getLogger("keepout.service")
+
+
+def problem_type(slug: str) -> str:
+    return _TYPE_BASE + slug
+
+
+class ServiceError(Exception):
+    """An answer other than success, with its HTTP status, problem type and title."""
+
+    status = 500
+    slug = "internal-error"
+    title = "Internal error"
+
+    def __init__(self, detail: str, *, headers: dict[str, str] | None = None, errors: list[dict[str, Any]] | None = None) -> None:
+        super().__init__(detail)
+        self.detail, self.headers, self.errors = detail, headers, errors
+
+
+class NotFound(ServiceError):
+    status, slug, title = 404, "not-found", "Not found"
+
+
+class JobNotFinished(ServiceError):
+    status, slug, title = 409, "job-not-finished", "The job has not finished"
+
+
+class JobCancelled(ServiceError):
+    status, slug, title = 409, "job-cancelled", "The job was cancelled"
+
+
+class JobAlreadyFinished(ServiceError):
+    status, slug, title = 409, "job-already-finished", "The job has already finished"
+
+
+class PayloadTooLarge(ServiceError):
+    status, slug, title = 413, "payload-too-large", "Request body too large"
+
+
+class Unauthorized(ServiceError):
+    status, slug, title = 401, "unauthorized", "API key required"
+
+
+class IdempotencyKeyReused(ServiceError):
+    status, slug, title = 422, "idempotency-key-reused", "Idempotency-Key reused with a different request"
+
+
+class NotReady(ServiceError):
+    status, slug, title = 503, "not-ready", "Service not ready"
+
+
+def validation_errors(errors: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each error as its field path (``robots.0.position_m``), a JSON pointer into the body, and what is wrong."""
+    listed = []
+    for error in errors:
+        loc = [part if isinstance(part, int) else str(part) for part in error.get("loc", ())]
+        where, path = (loc[0], loc[1:]) if loc and loc[0] in ("body", "query", "header", "path") else ("body", loc)
+        entry = {
+            "field": ".".join(str(part) for part in path) or "(root)",
+            "in": where,
+            "detail": error.get("msg", ""),
+            "type": error.get("type", ""),
+        }
+        if where == "body":
+            entry["pointer"] = "#" + "".join("/" + str(part).replace("~", "~0").replace("/", "~1") for part in path)
+        listed.append(entry)
+    return listed
+
+
+def invalid_request(error: ValidationError, where: str = "body") -> RequestValidationError:
+    """Input validated by hand (e.g. to pass limits as context) is refused like FastAPI's own validation."""
+    items = error.errors(include_url=False, include_context=False, include_input=False)
+    return RequestValidationError([{**item, "loc": (where, *item["loc"])} for item in items])
+
+
+def problem_for(exc: BaseException, *, instance: str | None = None) -> Problem:
+    """The problem document of any exception: the service's own, validation, HTTP, core errors, or a fault."""
+    if isinstance(exc, ServiceError):
+        return Problem(type=problem_type(exc.slug), title=exc.title, status=exc.status, detail=exc.detail,
+                       instance=instance, errors=exc.errors)
+    if isinstance(exc, (RequestValidationError, ValidationError)):
+        errors = validation_errors(exc.errors())
+        return Problem(type=problem_type("validation-error"), title="Invalid request", status=422,
+                       detail=f"{len(errors)} invalid field(s): " + "; ".join(f"{e['field']}: {e['detail']}" for e in errors[:5]),
+                       instance=instance, errors=errors)
+    if isinstance(exc, StarletteHTTPException):
+        slug = {404: "not-found", 405: "method-not-allowed"}.get(exc.status_code, f"http-{exc.status_code}")
+        return Problem(type=problem_type(slug), title=str(exc.detail) if exc.status_code != 404 else "Not found",
+                       status=exc.status_code, detail=str(exc.detail), instance=instance)
+    if isinstance(exc, InvalidModelError):
+        return Problem(type=problem_type("invalid-model"), title="The model cannot be solved", status=422,
+                       detail=str(exc), instance=instance)
+    if isinstance(exc, ForwardSolveError):
+        return Problem(type=problem_type("forward-solve-failed"), title="A forward solve inside learning failed",
+                       status=500, detail=str(exc), instance=instance)
+    if isinstance(exc, SolverFaultError):
+        return Problem(type=problem_type("solver-fault"), title="Solver fault", status=500, detail=str(exc), instance=instance)
+    if isinstance(exc, KeepoutError):
+        return Problem(type=problem_type("keepout-error"), title=type(exc).__name__, status=500, detail=str(exc), instance=instance)
+    return Problem(type=problem_type("internal-error"), title="Internal error", status=500,
+                   detail=f"{type(exc).__name__}: {exc}", instance=instance)
+
+
+def problem_response(problem: Problem, headers: dict[str, str] | None = None) -> JSONResponse:
+    return JSONResponse(problem.model_dump(exclude_none=True), status_code=problem.status,
+                        media_type=PROBLEM_MEDIA_TYPE, headers=headers)
+
+
+async def handle(request: Request, exc: Exception) -> JSONResponse:
+    """The one exception handler of the app."""
+    problem = problem_for(exc, instance=request.url.path)
+    if problem.status >= 500 and not isinstance(exc, ServiceError):
+        _log.error("%s %s failed", request.method, request.url.path, exc_info=exc)
+        # Do not leak internals to clients; the log has the traceback.
+        problem.detail = "unexpected error; see the server log"
+    headers = getattr(exc, "headers", None)
+    return problem_response(problem, headers)
+
+
+def install(app: FastAPI) -> None:
+    for kind in (ServiceError, RequestValidationError, ValidationError, StarletteHTTPException, KeepoutError, Exception):
+        app.add_exception_handler(kind, handle)
+
+
+def documented(*statuses: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI ``responses`` entries for problem statuses."""
+    descriptions = {
+        401: "API key missing or wrong",
+        404: "No such job",
+        409: "The job is not in a state that allows this",
+        413: "Request body larger than the configured limit",
+        422: "Invalid request: each field path and what is wrong with it",
+        503: "Storage or workers are down",
+    }
+    return {
+        status: {
+            "description": descriptions[status],
+            "content": {PROBLEM_MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/Problem"}}},
+        }
+        for status in statuses
+    }
+

@@ -1,0 +1,85 @@
+"""Every setting of the service, read once from ``KEEPOUT_*`` environment variables."""
+
+from __future__ import annotations
+
+import os
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from schemas import ScenarioLimits
+
+_DEFAULT_LIMITS = ScenarioLimits()
+# Keys nobody should deploy with; refusing them beats a service that only looks protected.
+_REFUSED_API_KEYS = {"changeme", "changethis", "secret", "password", "keepout"}
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="KEEPOUT_", extra="ignore")
+
+    host: str = "127.0.0.1"
+    port: int = Field(8000, ge=0, le=65535)
+    data_dir: Path = Path("keepout-data")
+    workers: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1), ge=0, le=256,
+                         description="Worker processes; 0 accepts jobs without running them (API-only tests).")
+    api_key: SecretStr | None = Field(None, description="When set, every /v1 and /metrics request must carry it.")
+
+    max_body_bytes: int = Field(1_000_000, ge=1024, description="Larger request bodies get 413.")
+    max_steps: int = Field(_DEFAULT_LIMITS.max_steps, ge=1)
+    max_robots: int = Field(_DEFAULT_LIMITS.max_robots, ge=1)
+    max_robot_steps: int = Field(_DEFAULT_LIMITS.max_robot_steps, ge=1)
+
+    retention_days: float | None = Field(None, gt=0, description="Finished jobs older than this are purged; None keeps them.")
+    job_timeout_s: float = Field(900.0, gt=0, description="A job running longer is stopped and failed: a hung solver.")
+    max_attempts: int = Field(2, ge=1, description="Runs of one job whose worker crashed before it is failed.")
+    recordings: bool = Field(True, description="Write a Rerun recording for every finished job.")
+    sqlite_synchronous: Literal["NORMAL", "FULL"] = Field(
+        "FULL", description="FULL makes an accepted job survive power loss, not only a killed process."
+    )
+    log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+
+    @field_validator("api_key", mode="before")
+    @classmethod
+    def _empty_key_is_none(cls, value: object) -> object:
+        return None if value == "" else value
+
+    @field_validator("api_key")
+    @classmethod
+    def _refuse_default_keys(cls, value: SecretStr | None) -> SecretStr | None:
+        if value is not None:
+            key = value.get_secret_value()
+            if key.lower() in _REFUSED_API_KEYS or len(key) < 8:
+                raise ValueError("KEEPOUT_API_KEY must be at least 8 characters and not a well-known default")
+        return value
+
+    @field_validator("data_dir")
+    @classmethod
+    def _absolute(cls, value: Path) -> Path:
+        # Workers are separate processes: give them a path that does not depend on their cwd.
+        return value.expanduser().resolve()
+
+    @model_validator(mode="after")
+    def _limits_consistent(self) -> "Settings":
+        if self.max_robot_steps < self.max_steps:
+            raise ValueError(f"max_robot_steps ({self.max_robot_steps}) must be at least max_steps ({self.max_steps})")
+        return self
+
+    @property
+    def limits(self) -> ScenarioLimits:
+        return ScenarioLimits(max_steps=self.max_steps, max_robots=self.max_robots, max_robot_steps=self.max_robot_steps)
+
+    @property
+    def database_path(self) -> Path:
+        return self.data_dir / "jobs.sqlite3"
+
+    @property
+    def recordings_dir(self) -> Path:
+        return self.data_dir / "recordings"
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

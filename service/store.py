@@ -1,0 +1,404 @@
+"""Jobs, results, recordings and idempotency keys in one SQLite database (WAL), shared by API and workers.
+
+The database is the only truth. A running job carries the ``claim`` token of the worker run that
+owns it; every write a worker makes is fenced on that token and on ``status='running'``, so a job
+cancelled, re-queued or timed out meanwhile can never be overwritten by a late worker.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import queue
+import sqlite3
+import threading
+import time
+import uuid
+from concurrent.futures import Future
+from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Literal
+
+from schemas import Job, JobKind, JobLinks, JobPage, JobStatus
+
+JOBS_PATH = "/v1/jobs"
+TERMINAL: tuple[JobStatus, ...] = ("succeeded", "failed", "cancelled")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS jobs (
+    seq         INTEGER PRIMARY KEY AUTOINCREMENT,
+    id          TEXT NOT NULL UNIQUE,
+    kind        TEXT NOT NULL,
+    status      TEXT NOT NULL,
+    progress    REAL NOT NULL DEFAULT 0,
+    message     TEXT NOT NULL DEFAULT '',
+    created_at  REAL NOT NULL,
+    started_at  REAL,
+    finished_at REAL,
+    request     TEXT NOT NULL,
+    options     TEXT NOT NULL DEFAULT '{}',
+    result      TEXT,
+    problem     TEXT,
+    recording   TEXT,
+    attempts    INTEGER NOT NULL DEFAULT 0,
+    claim       TEXT
+);
+CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs(status, seq);
+CREATE INDEX IF NOT EXISTS jobs_by_kind ON jobs(kind, seq);
+CREATE INDEX IF NOT EXISTS jobs_by_claim ON jobs(claim) WHERE claim IS NOT NULL;
+CREATE TABLE IF NOT EXISTS idempotency (
+    key         TEXT PRIMARY KEY,
+    fingerprint TEXT NOT NULL,
+    job_id      TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
+    created_at  REAL NOT NULL
+);
+"""
+
+_JOB_COLUMNS = "id, kind, status, progress, message, created_at, started_at, finished_at"
+
+
+class IdempotencyMismatch(Exception):
+    """The key was first used with another request body."""
+
+    def __init__(self, key: str, job_id: str) -> None:
+        super().__init__(key, job_id)
+        self.key, self.job_id = key, job_id
+
+
+@dataclass(frozen=True)
+class ClaimedJob:
+    id: str
+    kind: JobKind
+    request: str
+    options: dict[str, Any]
+    claim: str
+
+
+@dataclass(frozen=True)
+class StoredOutcome:
+    """What GET .../result needs: the status and whichever document the job ended with."""
+
+    status: JobStatus
+    result: str | None
+    problem: str | None
+
+
+@dataclass(frozen=True)
+class Cancelled:
+    job: Job
+    previous: JobStatus
+    claim: str | None
+
+
+def _datetime(value: float | None) -> datetime | None:
+    return None if value is None else datetime.fromtimestamp(value, tz=timezone.utc)
+
+
+def _job(row: tuple) -> Job:
+    job_id = row[0]
+    base = f"{JOBS_PATH}/{job_id}"
+    return Job(
+        id=job_id, kind=row[1], status=row[2], progress=row[3], message=row[4],
+        created_at=_datetime(row[5]), started_at=_datetime(row[6]), finished_at=_datetime(row[7]),
+        links=JobLinks(self=base, result=f"{base}/result", recording=f"{base}/recording.rrd"),
+    )
+
+
+def _encode_cursor(seq: int) -> str:
+    return base64.urlsafe_b64encode(str(seq).encode()).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str) -> int:
+    """Raises ValueError for a cursor this store did not hand out."""
+    padded = cursor + "=" * (-len(cursor) % 4)
+    try:
+        return int(base64.urlsafe_b64decode(padded.encode()).decode())
+    except (ValueError, UnicodeDecodeError) as error:
+        raise ValueError(f"not a cursor returned by this API: {cursor!r}") from error
+
+
+class JobStore:
+    """One instance per process; each thread gets its own connection (sqlite3 objects are per thread)."""
+
+    def __init__(self, path: Path, *, synchronous: Literal["NORMAL", "FULL"] = "FULL") -> None:
+        self.path = Path(path)
+        self.synchronous = synchronous
+        self._local = threading.local()
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._connection().executescript(_SCHEMA)
+        self._committer = _GroupCommitter(self)
+
+    def _connection(self) -> sqlite3.Connection:
+        db = getattr(self._local, "db", None)
+        if db is None:
+            db = sqlite3.connect(self.path, isolation_level=None, timeout=30.0)
+            db.execute("PRAGMA journal_mode=WAL")
+            # In WAL mode NORMAL survives a killed process; FULL also survives power loss.
+            db.execute(f"PRAGMA synchronous={self.synchronous}")
+            db.execute("PRAGMA foreign_keys=ON")
+            self._local.db = db
+        return db
+
+    def _transaction(self) -> _Transaction:
+        return _Transaction(self._connection())
+
+    def close(self) -> None:
+        db = getattr(self._local, "db", None)
+        if db is not None:
+            db.close()
+            self._local.db = None
+
+    # --- the API side -------------------------------------------------------------------------
+
+    def submit(self, kind: JobKind, request: str, options: dict[str, Any], *,
+               idempotency_key: str | None = None, fingerprint: str | None = None) -> tuple[Job, bool]:
+        """Queue a job; with a key already used, return its job instead. Returns (job, created).
+
+        Concurrent submissions share one transaction, so one commit (one fsync under FULL) serves many.
+        """
+        return self._committer.submit(_Submission(kind, request, options, idempotency_key, fingerprint))
+
+    @classmethod
+    def _insert(cls, db: sqlite3.Connection, item: "_Submission") -> tuple[Job, bool]:
+        if item.key is not None:
+            row = db.execute("SELECT fingerprint, job_id FROM idempotency WHERE key = ?", (item.key,)).fetchone()
+            if row is not None:
+                if row[0] != item.fingerprint:
+                    raise IdempotencyMismatch(item.key, row[1])
+                return cls._get(db, row[1]), False
+        job_id, now = str(uuid.uuid4()), time.time()
+        db.execute(
+            "INSERT INTO jobs (id, kind, status, created_at, request, options) VALUES (?, ?, 'queued', ?, ?, ?)",
+            (job_id, item.kind, now, item.request, json.dumps(item.options)),
+        )
+        if item.key is not None:
+            db.execute("INSERT INTO idempotency (key, fingerprint, job_id, created_at) VALUES (?, ?, ?, ?)",
+                       (item.key, item.fingerprint, job_id, now))
+        return cls._get(db, job_id), True
+
+    def get(self, job_id: str) -> Job | None:
+        return self._get(self._connection(), job_id)
+
+    @staticmethod
+    def _get(db: sqlite3.Connection, job_id: str) -> Job | None:
+        row = db.execute(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None else _job(row)
+
+    def page(self, *, status: JobStatus | None = None, kind: JobKind | None = None,
+             limit: int = 50, cursor: str | None = None) -> JobPage:
+        """Newest first. ``cursor`` is the ``next_cursor`` of the previous page (ValueError if forged)."""
+        where, args = [], []
+        if status is not None:
+            where.append("status = ?")
+            args.append(status)
+        if kind is not None:
+            where.append("kind = ?")
+            args.append(kind)
+        if cursor is not None:
+            where.append("seq < ?")
+            args.append(decode_cursor(cursor))
+        clause = f"WHERE {' AND '.join(where)}" if where else ""
+        rows = self._connection().execute(
+            f"SELECT {_JOB_COLUMNS}, seq FROM jobs {clause} ORDER BY seq DESC LIMIT ?", (*args, limit + 1)
+        ).fetchall()
+        more = len(rows) > limit
+        rows = rows[:limit]
+        return JobPage(data=[_job(row) for row in rows], next_cursor=_encode_cursor(rows[-1][-1]) if more else None)
+
+    def outcome(self, job_id: str) -> StoredOutcome | None:
+        row = self._connection().execute("SELECT status, result, problem FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None else StoredOutcome(*row)
+
+    def recording_of(self, job_id: str) -> tuple[JobStatus, str | None] | None:
+        row = self._connection().execute("SELECT status, recording FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None else (row[0], row[1])
+
+    def cancel(self, job_id: str) -> Cancelled | None:
+        """Queued or running -> cancelled at once. None if there is no such job."""
+        with self._transaction() as db:
+            row = db.execute("SELECT status, claim FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            if row is None:
+                return None
+            if row[0] in ("queued", "running"):
+                db.execute(
+                    "UPDATE jobs SET status = 'cancelled', finished_at = ?, message = 'cancelled by request' WHERE id = ?",
+                    (time.time(), job_id),
+                )
+            return Cancelled(job=self._get(db, job_id), previous=row[0], claim=row[1])
+
+    def delete(self, job_id: str) -> str | None:
+        """Remove a finished job with its result and idempotency keys; returns its recording file name."""
+        with self._transaction() as db:
+            row = db.execute("DELETE FROM jobs WHERE id = ? RETURNING recording", (job_id,)).fetchone()
+            return None if row is None else row[0]
+
+    def counts(self) -> dict[tuple[str, str], int]:
+        rows = self._connection().execute("SELECT kind, status, COUNT(*) FROM jobs GROUP BY kind, status").fetchall()
+        return {(kind, status): count for kind, status, count in rows}
+
+    def ping(self) -> None:
+        self._connection().execute("SELECT 1 FROM jobs LIMIT 1").fetchall()
+
+    # --- the worker side ----------------------------------------------------------------------
+
+    def claim(self, worker: str) -> ClaimedJob | None:
+        """Take the oldest queued job, or None."""
+        token = f"{worker}:{uuid.uuid4().hex[:12]}"
+        row = self._connection().execute(
+            "UPDATE jobs SET status = 'running', started_at = ?, claim = ?, attempts = attempts + 1, "
+            "progress = 0, message = 'running' "
+            "WHERE seq = (SELECT seq FROM jobs WHERE status = 'queued' ORDER BY seq LIMIT 1) "
+            "RETURNING id, kind, request, options",
+            (time.time(), token),
+        ).fetchone()
+        if row is None:
+            return None
+        return ClaimedJob(id=row[0], kind=row[1], request=row[2], options=json.loads(row[3]), claim=token)
+
+    def report_progress(self, claim: str, fraction: float, message: str) -> bool:
+        cursor = self._connection().execute(
+            "UPDATE jobs SET progress = ?, message = ? WHERE claim = ? AND status = 'running'",
+            (min(max(fraction, 0.0), 1.0), message, claim),
+        )
+        return cursor.rowcount == 1
+
+    def finish(self, claim: str, status: JobStatus, message: str, *, result: str | None = None,
+               problem: dict[str, Any] | None = None, recording: str | None = None) -> bool:
+        """Record the end of a run; False when the job is no longer this run's (cancelled meanwhile)."""
+        cursor = self._connection().execute(
+            "UPDATE jobs SET status = ?, progress = 1, message = ?, finished_at = ?, result = ?, problem = ?, "
+            "recording = ? WHERE claim = ? AND status = 'running'",
+            (status, message, time.time(), result, None if problem is None else json.dumps(problem), recording, claim),
+        )
+        return cursor.rowcount == 1
+
+    # --- the supervisor side ------------------------------------------------------------------
+
+    def running_claims(self, worker: str) -> list[str]:
+        rows = self._connection().execute(
+            "SELECT claim FROM jobs WHERE status = 'running' AND claim LIKE ? ESCAPE '\\'",
+            (worker.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + ":%",),
+        ).fetchall()
+        return [row[0] for row in rows]
+
+    def release(self, claim: str, *, max_attempts: int, problem: dict[str, Any], count_attempt: bool = True) -> JobStatus | None:
+        """A run ended without finishing (its worker died): queue it again, or fail it after max_attempts."""
+        with self._transaction() as db:
+            row = db.execute("SELECT id, attempts FROM jobs WHERE claim = ? AND status = 'running'", (claim,)).fetchone()
+            if row is None:
+                return None
+            job_id, attempts = row
+            if not count_attempt:
+                db.execute("UPDATE jobs SET attempts = attempts - 1 WHERE id = ?", (job_id,))
+                attempts -= 1
+            if attempts < max_attempts:
+                db.execute("UPDATE jobs SET status = 'queued', claim = NULL, started_at = NULL, progress = 0, "
+                           "message = 're-queued: its worker stopped' WHERE id = ?", (job_id,))
+                return "queued"
+            db.execute("UPDATE jobs SET status = 'failed', finished_at = ?, message = ?, problem = ? WHERE id = ?",
+                       (time.time(), problem.get("detail") or problem["title"], json.dumps(problem), job_id))
+            return "failed"
+
+    def fail(self, claim: str, problem: dict[str, Any]) -> bool:
+        cursor = self._connection().execute(
+            "UPDATE jobs SET status = 'failed', finished_at = ?, message = ?, problem = ? WHERE claim = ? AND status = 'running'",
+            (time.time(), problem.get("detail") or problem["title"], json.dumps(problem), claim),
+        )
+        return cursor.rowcount == 1
+
+    def requeue_interrupted(self) -> int:
+        """At start-up no run can be alive: every 'running' job was interrupted by a stop, so it runs again."""
+        cursor = self._connection().execute(
+            "UPDATE jobs SET status = 'queued', claim = NULL, started_at = NULL, progress = 0, "
+            "message = 're-queued after a restart' WHERE status = 'running'"
+        )
+        return cursor.rowcount
+
+    def queued_count(self) -> int:
+        return self._connection().execute("SELECT COUNT(*) FROM jobs WHERE status = 'queued'").fetchone()[0]
+
+    def purge_finished_before(self, cutoff: float) -> list[str]:
+        """Delete terminal jobs finished before ``cutoff`` (unix s); returns their recording file names."""
+        with self._transaction() as db:
+            rows = db.execute(
+                "DELETE FROM jobs WHERE status IN ('succeeded', 'failed', 'cancelled') AND finished_at < ? RETURNING recording",
+                (cutoff,),
+            ).fetchall()
+        return [row[0] for row in rows if row[0]]
+
+
+@dataclass(frozen=True)
+class _Submission:
+    kind: JobKind
+    request: str
+    options: dict[str, Any]
+    key: str | None
+    fingerprint: str | None
+
+
+class _GroupCommitter:
+    """One writer thread inserts every pending submission in a single transaction.
+
+    A submission blocks until its transaction has committed, so a 202 still means "durable". While
+    one commit is being synced, the submissions arriving meanwhile queue up and share the next.
+    """
+
+    _MAX_BATCH = 256
+
+    def __init__(self, store: JobStore) -> None:
+        self.store = store
+        self._pending: queue.SimpleQueue[tuple[_Submission, Future]] = queue.SimpleQueue()
+        self._thread: threading.Thread | None = None
+        self._start_lock = threading.Lock()
+
+    def submit(self, item: _Submission) -> tuple[Job, bool]:
+        if self._thread is None:
+            with self._start_lock:
+                if self._thread is None:
+                    self._thread = threading.Thread(target=self._run, name="keepout-submit-writer", daemon=True)
+                    self._thread.start()
+        future: Future = Future()
+        self._pending.put((item, future))
+        return future.result()
+
+    def _run(self) -> None:
+        while True:
+            batch = [self._pending.get()]
+            while len(batch) < self._MAX_BATCH:
+                try:
+                    batch.append(self._pending.get_nowait())
+                except queue.Empty:
+                    break
+            outcomes: list[tuple[Future, tuple[Job, bool] | BaseException]] = []
+            try:
+                with self.store._transaction() as db:
+                    for item, future in batch:
+                        try:
+                            outcomes.append((future, self.store._insert(db, item)))
+                        except IdempotencyMismatch as mismatch:  # refuses this one, writes nothing for it
+                            outcomes.append((future, mismatch))
+            except Exception as error:  # the transaction rolled back: nobody's job was queued
+                for _, future in batch:
+                    future.set_exception(error)
+                continue
+            for future, outcome in outcomes:
+                if isinstance(outcome, BaseException):
+                    future.set_exception(outcome)
+                else:
+                    future.set_result(outcome)
+
+
+class _Transaction:
+    """BEGIN IMMEDIATE takes the write lock up front, so read-then-write never deadlocks on upgrade."""
+
+    def __init__(self, db: sqlite3.Connection) -> None:
+        self.db = db
+
+    def __enter__(self) -> sqlite3.Connection:
+        self.db.execute("BEGIN IMMEDIATE")
+        return self.db
+
+    def __exit__(self, kind: type[BaseException] | None, *_: object) -> None:
+        self.db.execute("COMMIT" if kind is None else "ROLLBACK")
+

@@ -1,0 +1,362 @@
+"""The worker pool: long-lived processes that claim queued jobs from the store and run them.
+
+Processes, not threads: a segfault or a hang inside a solver kills or blocks one worker, never the
+API. Each worker keeps core's per-shape templates warm across jobs. The supervisor (a thread of the
+API process) replaces workers that exit, fails runs that exceed ``job_timeout_s``, and stops a
+cancelled run by killing its worker (SIGKILL: immediate) and starting a replacement.
+
+Wake-ups go through a counting semaphore released once per submission; a worker also polls every
+``_IDLE_POLL_S`` so a lost wake-up (or a job queued by another process) only costs latency.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import itertools
+import logging
+import multiprocessing
+import multiprocessing.connection
+import os
+import signal
+import threading
+import time
+import uuid
+from dataclasses import dataclass
+from multiprocessing.connection import Connection
+from pathlib import Path
+from typing import Any
+
+from schemas import LearnRequest, Problem, Scenario, ScenarioLimits
+from service.metrics import Metrics
+from service.problems import problem_for, problem_type
+from service.settings import Settings
+from service.store import ClaimedJob, JobStore
+
+_IDLE_POLL_S = 0.5
+_PROGRESS_INTERVAL_S = 0.25
+_SUPERVISE_TICK_S = 0.2
+_PURGE_INTERVAL_S = 60.0
+_log = logging.getLogger("keepout.workers")
+
+
+@dataclass(frozen=True)
+class WorkerConfig:
+    """What a worker process needs, picklable for the spawn start method."""
+
+    database_path: Path
+    recordings_dir: Path
+    limits: ScenarioLimits
+    recordings: bool
+    log_level: str
+
+    @classmethod
+    def of(cls, settings: Settings) -> "WorkerConfig":
+        return cls(database_path=settings.database_path, recordings_dir=settings.recordings_dir, limits=settings.limits,
+                   recordings=settings.recordings, log_level=settings.log_level)
+
+
+@dataclass
+class _Worker:
+    slot: int
+    name: str
+    process: multiprocessing.process.BaseProcess
+    conn: Connection
+    ready: bool = False  # core imported, claiming jobs
+    current: tuple[str, float] | None = None  # (claim, monotonic start) of the run in progress
+    stop_reason: str | None = None  # set when the supervisor kills it on purpose
+
+
+@dataclass(frozen=True)
+class PoolHealth:
+    configured: int
+    alive: int
+
+    @property
+    def ok(self) -> bool:
+        # One live worker still runs jobs; a replacement starting after a cancel must not flap readiness.
+        return self.configured == 0 or self.alive > 0
+
+
+class WorkerPool:
+    def __init__(self, settings: Settings, store: JobStore, metrics: Metrics) -> None:
+        self.settings, self.store, self.metrics = settings, store, metrics
+        self._context = multiprocessing.get_context("spawn")
+        self._wake = self._context.Semaphore(0)
+        self._config = WorkerConfig.of(settings)
+        self._workers: dict[int, _Worker] = {}
+        self._lock = threading.Lock()
+        self._boot = uuid.uuid4().hex[:8]
+        self._generation = itertools.count()
+        self._stopping = threading.Event()
+        self._thread: threading.Thread | None = None
+        self._next_purge = 0.0
+
+    # --- called from the API --------------------------------------------------------------------
+
+    def start(self) -> None:
+        self.settings.recordings_dir.mkdir(parents=True, exist_ok=True)
+        requeued = self.store.requeue_interrupted()
+        if requeued:
+            _log.warning("re-queued %d job(s) interrupted by the previous stop", requeued)
+        for slot in range(self.settings.workers):
+            self._spawn(slot)
+        self._thread = threading.Thread(target=self._supervise, name="keepout-supervisor", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stopping.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        with self._lock:
+            workers = list(self._workers.values())
+            self._workers.clear()
+        for worker in workers:
+            worker.process.kill()
+        for worker in workers:
+            worker.process.join(timeout=5)
+            # Runs cut short by a stop are not the job's fault: queue them again, uncounted.
+            for claim in self.store.running_claims(worker.name):
+                self.store.release(claim, max_attempts=self.settings.max_attempts, problem={}, count_attempt=False)
+            worker.conn.close()
+        self.metrics.workers_alive.set(0)
+
+    def notify(self) -> None:
+        """A job was queued: wake one idle worker."""
+        self._wake.release()
+
+    def stop_run(self, claim: str) -> bool:
+        """Kill the worker running ``claim`` (the job is already cancelled in the store); it is replaced."""
+        name = claim.rsplit(":", 1)[0]
+        with self._lock:
+            worker = next((w for w in self._workers.values() if w.name == name), None)
+            if worker is None or not worker.process.is_alive():
+                return False
+            worker.stop_reason = "cancel"
+            worker.process.kill()
+        return True
+
+    def health(self) -> PoolHealth:
+        with self._lock:
+            alive = sum(worker.ready and worker.process.is_alive() for worker in self._workers.values())
+        return PoolHealth(configured=self.settings.workers, alive=alive)
+
+    # --- the supervisor thread ------------------------------------------------------------------
+
+    def _spawn(self, slot: int) -> None:
+        receiver, sender = self._context.Pipe(duplex=False)
+        name = f"{self._boot}.{slot}.{next(self._generation)}"
+        process = self._context.Process(
+            target=worker_main, args=(name, self._config, sender, self._wake, os.getpid()),
+            name=f"keepout-worker-{slot}", daemon=True,
+        )
+        process.start()
+        sender.close()
+        with self._lock:
+            self._workers[slot] = _Worker(slot=slot, name=name, process=process, conn=receiver)
+
+    def _supervise(self) -> None:
+        while not self._stopping.is_set():
+            try:
+                self._tick()
+            except Exception:  # the supervisor must outlive any one bad event
+                _log.exception("supervisor tick failed")
+                time.sleep(_SUPERVISE_TICK_S)
+
+    def _tick(self) -> None:
+        with self._lock:
+            workers = list(self._workers.values())
+        by_handle: dict[Any, tuple[_Worker, bool]] = {}
+        for worker in workers:
+            by_handle[worker.conn] = (worker, False)
+            by_handle[worker.process.sentinel] = (worker, True)
+        ready = multiprocessing.connection.wait(list(by_handle), timeout=_SUPERVISE_TICK_S) if by_handle else []
+        if not by_handle:
+            time.sleep(_SUPERVISE_TICK_S)
+        exited = []
+        for handle in ready:
+            worker, is_sentinel = by_handle[handle]
+            if is_sentinel:
+                exited.append(worker)
+            else:
+                self._drain(worker)
+        for worker in {w.name: w for w in exited}.values():
+            self._replace(worker)
+        self._enforce_timeouts()
+        self._purge_expired()
+
+    def _drain(self, worker: _Worker) -> None:
+        try:
+            while worker.conn.poll():
+                self._on_message(worker, worker.conn.recv())
+        except (EOFError, OSError):
+            pass  # the worker is gone; its sentinel reports it
+
+    def _on_message(self, worker: _Worker, message: tuple) -> None:
+        if message[0] == "ready":
+            worker.ready = True
+            self.metrics.workers_alive.set(self.health().alive)
+        elif message[0] == "started":
+            worker.current = (message[1], time.monotonic())
+        elif message[0] == "finished":
+            _, _claim, kind, status, solve_s, run_s = message
+            worker.current = None
+            self.metrics.finished.labels(kind=kind, status=status).inc()
+            if solve_s is not None:
+                self.metrics.solve_seconds.labels(kind=kind).observe(solve_s)
+            self.metrics.run_seconds.labels(kind=kind).observe(run_s)
+
+    def _replace(self, worker: _Worker) -> None:
+        self._drain(worker)
+        worker.process.join(timeout=1)
+        code = worker.process.exitcode
+        reason = worker.stop_reason or "crash"
+        if reason == "crash":
+            _log.error("worker %s exited with code %s", worker.name, code)
+        crash = Problem(type=problem_type("worker-crashed"), title="Worker crashed", status=500,
+                        detail=f"the worker process running this job exited with code {code}, "
+                               f"{self.settings.max_attempts} time(s)").model_dump(exclude_none=True)
+        for claim in self.store.running_claims(worker.name):
+            self.store.release(claim, max_attempts=self.settings.max_attempts, problem=crash,
+                               count_attempt=worker.stop_reason is None)
+        worker.conn.close()
+        self.metrics.worker_restarts.labels(reason=reason).inc()
+        self.metrics.workers_alive.set(self.health().alive)
+        if not self._stopping.is_set():
+            self._spawn(worker.slot)
+
+    def _enforce_timeouts(self) -> None:
+        limit = self.settings.job_timeout_s
+        now = time.monotonic()
+        with self._lock:
+            overdue = [w for w in self._workers.values() if w.current is not None and now - w.current[1] > limit]
+        for worker in overdue:
+            claim = worker.current[0]
+            problem = Problem(type=problem_type("job-timeout"), title="Job timed out", status=504,
+                              detail=f"the run exceeded job_timeout_s = {limit:g} s and was stopped")
+            self.store.fail(claim, problem.model_dump(exclude_none=True))
+            worker.stop_reason, worker.current = "timeout", None
+            worker.process.kill()
+
+    def _purge_expired(self) -> None:
+        days = self.settings.retention_days
+        if days is None or time.monotonic() < self._next_purge:
+            return
+        self._next_purge = time.monotonic() + _PURGE_INTERVAL_S
+        for name in self.store.purge_finished_before(time.time() - days * 86400.0):
+            (self.settings.recordings_dir / name).unlink(missing_ok=True)
+
+
+# --- the worker process -------------------------------------------------------------------------
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """A worker must not outlive the API (kill -9 of the server): ask Linux to SIGKILL it then."""
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass  # not Linux: the parent check between jobs still applies
+    if os.getppid() != parent_pid:
+        os._exit(0)
+
+
+def worker_main(name: str, config: WorkerConfig, conn: Connection, wake: Any, parent_pid: int) -> None:
+    _die_with_parent(parent_pid)
+    # Ctrl-C reaches the whole process group; the API decides when workers stop.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    logging.basicConfig(level=config.log_level.upper(), format=f"%(asctime)s worker {name} %(levelname)s %(message)s")
+    import core  # noqa: F401  (imported once, before the first job, so no job pays for it)
+
+    store = JobStore(config.database_path, synchronous="NORMAL")
+    conn.send(("ready",))
+    while os.getppid() == parent_pid:
+        job = store.claim(name) if store.queued_count() else None
+        if job is None:
+            wake.acquire(timeout=_IDLE_POLL_S)
+            continue
+        conn.send(("started", job.claim, job.kind))
+        outcome = run_job(job, store, config)
+        conn.send(("finished", job.claim, job.kind, outcome.status, outcome.solve_s, outcome.run_s))
+
+
+@dataclass(frozen=True)
+class Outcome:
+    status: str
+    solve_s: float | None
+    run_s: float
+
+
+def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig) -> Outcome:
+    """Run one claimed job to its end and record it; every exception becomes a failed job with its problem."""
+    import core
+
+    started = time.perf_counter()
+    solve_s: float | None = None
+    result_json: str | None = None
+    recording: str | None = None
+    problem: dict[str, Any] | None = None
+    context = {"limits": config.limits}
+    try:
+        if job.kind == "solve":
+            model: Scenario | LearnRequest = Scenario.model_validate_json(job.request, context=context)
+            began = time.perf_counter()
+            result = core.solve(model, soft=bool(job.options.get("soft", False)))
+        else:
+            from core import learn  # lazily: learning pulls in more of core than solving does
+
+            model = LearnRequest.model_validate_json(job.request, context=context)
+            began = time.perf_counter()
+            result = learn(model, progress=_ProgressReporter(store, job.claim))
+        solve_s = time.perf_counter() - began
+        result_json = result.model_dump_json()
+        message = result.message
+        if result.status == "failed":
+            status = "failed"
+            problem = Problem(type=problem_type("solver-fault"), title="Solver fault", status=500,
+                              detail=result.message).model_dump(exclude_none=True)
+        else:
+            status = "succeeded"
+            if config.recordings:
+                recording, note = _record(job, model, result, config.recordings_dir)
+                message += note
+    except Exception as exc:  # a job's failure is data for the client, not a crash of the worker
+        _log.warning("job %s failed", job.id, exc_info=True)
+        problem = problem_for(exc).model_dump(exclude_none=True)
+        status, message = "failed", problem.get("detail") or problem["title"]
+    stored = store.finish(job.claim, status, message, result=result_json, problem=problem, recording=recording)
+    if not stored and recording is not None:
+        (config.recordings_dir / recording).unlink(missing_ok=True)  # cancelled meanwhile: nothing will serve it
+    return Outcome(status=status if stored else "cancelled", solve_s=solve_s, run_s=time.perf_counter() - started)
+
+
+def _record(job: ClaimedJob, model: Scenario | LearnRequest, result: Any, directory: Path) -> tuple[str | None, str]:
+    """Write the job's recording; a failure to record loses the recording, not the result."""
+    from service.recording import write_learn_recording, write_solve_recording
+
+    name = f"{job.id}.rrd"
+    try:
+        if job.kind == "solve":
+            write_solve_recording(directory / name, job.id, model, result)
+        else:
+            write_learn_recording(directory / name, job.id, model, result)
+    except Exception as exc:
+        _log.exception("recording of job %s failed", job.id)
+        return None, f" (no recording: {type(exc).__name__}: {exc})"
+    return name, ""
+
+
+class _ProgressReporter:
+    """core.learn's progress callback, written to the store at most every _PROGRESS_INTERVAL_S."""
+
+    def __init__(self, store: JobStore, claim: str) -> None:
+        self.store, self.claim = store, claim
+        self._last, self._fraction = 0.0, 0.0
+
+    def __call__(self, fraction: float, message: str) -> None:
+        # Learning reports per phase, and a phase may restart its own count: clients see progress never go back.
+        self._fraction = max(self._fraction, fraction)
+        now = time.monotonic()
+        if now - self._last >= _PROGRESS_INTERVAL_S:
+            self._last = now
+            self.store.report_progress(self.claim, self._fraction, message)
+
