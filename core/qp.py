@@ -19,9 +19,9 @@ from core.scaling import Scales, problem_scales
 
 # PIQP with a sparse LDL^T: measured fastest of the CasADi conic plugins on these problems
 # (benchmarks/). On the scaled QP (core/scaling.py) these tight tolerances cost no extra time and
-# keep the independent KKT residual near 1e-8 on the paper and velocity-sweep cases. Solved cases
-# take 10-35 iterations; the cap sends the others to the phase-1 certificate sooner.
-PIQP_OPTIONS = {"eps_abs": 1e-12, "eps_rel": 1e-12, "max_iter": 100}
+# keep the independent KKT residual near 1e-8 on the paper and velocity-sweep cases. Small cases
+# take 10-35 iterations, 6 robots x 300 steps over 100, so the cap stays at PIQP's default.
+PIQP_OPTIONS = {"eps_abs": 1e-12, "eps_rel": 1e-12, "max_iter": 250}
 IPOPT_OPTIONS = {
     "tol": 1e-12,
     "acceptable_tol": 1e-10,
@@ -160,7 +160,9 @@ class Solvers:
         n = a_sparsity.size2()
         return ca.conic(
             "highs_phase_one", "highs", {"a": a_sparsity, "h": ca.Sparsity(n, n)},
-            {"error_on_fail": False, "print_time": False, "highs": {"output_flag": False}},
+            # HiGHS's default path for this interface took minutes on 6 robots x 300 steps where its
+            # interior-point method (with crossover) takes half a second.
+            {"error_on_fail": False, "print_time": False, "highs": {"output_flag": False, "solver": "ipm"}},
         )
 
     def solve_piqp(self, p: np.ndarray, params: GameParameters, *, scaled: bool = True) -> QPSolution:
