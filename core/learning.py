@@ -3,11 +3,18 @@
 Methods:
 - ``adam``: the paper's Algorithm 1 (core.optimizers.adam) from the scenario's guess.
 - ``auto``: a contact-curve scan (core.contact_scan) for a start in the right basin, then
-  Levenberg–Marquardt on the implicit Jacobian (core.optimizers.levenberg_marquardt).
+  Levenberg–Marquardt on the implicit Jacobian (core.optimizers.levenberg_marquardt) to the
+  least-squares fit; unless the fit is exact, the answer is the flat-prior posterior mean around it
+  (core.posterior), with the posterior's equal-tailed 95% intervals.
 
-Confidence intervals are Gauss–Newton: with J = dr/dtheta at the answer, m observed components
-and n learned parameters, cov = s^2 (J'J)^-1 with s^2 = ||r||^2 / (m - n), and the 95% interval
-is theta +- 1.96 sqrt(diag cov).
+Why the posterior mean: with noise, the valley's alias minima (a different step of closest approach
+binds) are as likely as the truth's, so the least-squares fit jumps between them (median |d omega|
+7.1e-4 at sigma 5 on the paper scenario, against 4.4-4.5e-4 for the posterior mean), and its local
+curvature misses them (coverage 0.55). An exact fit (noiseless data) is reported as it is.
+
+Otherwise (``adam``, or no posterior), intervals are Gauss–Newton: with J = dr/dtheta at the
+answer, m observed components and n learned parameters, cov = s^2 (J'J)^-1 with
+s^2 = ||r||^2 / (m - n), and the 95% interval is theta +- 1.96 sqrt(diag cov).
 """
 
 from __future__ import annotations
@@ -21,16 +28,15 @@ from core.contact_scan import scan_start
 from core.errors import ForwardSolveError
 from core.inverse_problem import Evaluation, InverseProblem
 from core.optimizers import ADAM_GRADIENT_TOLERANCE, ADAM_LEARNING_RATES, Trace, adam, levenberg_marquardt
+from core.posterior import valley_posterior
 from core.solve import solve
 from schemas import LearnDiagnostics, LearnedHyperplane, LearnRequest, LearnResult
 
 NORMAL_QUANTILE_95 = 1.959963984540054
+CONFIDENCE_LEVEL = 0.95
 # `auto`: how many of the best scanned points start a short LM heat, and how long each heat is.
 RACE_STARTS = 3
 RACE_ITERATIONS = 3
-# Exploration of the confidence region: offsets along its principal axis, in standard deviations.
-EXPLORATION_SIGMAS = (-3.0, -2.0, -1.0, 1.0, 2.0, 3.0)
-EXPLORATION_ROUNDS = 2
 # A fit whose RMS residual (m, m/s) is below this is exact to the forward solver's accuracy (~1e-5).
 EXACT_FIT_RMS = 1e-4
 
@@ -71,20 +77,23 @@ def learn(
         tolerance = settings.tolerance if "tolerance" in settings.model_fields_set else ADAM_GRADIENT_TOLERANCE
         trace = adam(problem, start, max_iterations=settings.max_iterations, gradient_tolerance=tolerance,
                      learning_rates=rates, progress=progress, cancel=cancel)
+        intervals = None
     else:
         trace = _auto(problem, start, settings.max_iterations, settings.tolerance, progress, cancel)
-    return _result(request, problem, trace, started)
+        intervals = _posterior_answer(problem, trace, progress)
+    return _result(request, problem, trace, started, intervals)
 
 
 def _auto(problem, start: Evaluation, max_iterations, tolerance, progress, cancel) -> Trace:
-    """Contact-curve scan, a short LM race from the best few candidates, LM to convergence, and,
-    unless the fit is exact, an exploration of the confidence region along its long axis.
+    """Contact-curve scan, a short LM race from the best few candidates, and LM to convergence.
 
     Along the omega-rho valley the loss has local minima at kinks (a different step of closest
-    approach binds). They lie within the statistical uncertainty of each other, because that is
-    where noise can tilt the valley floor. So heats start at +-1, 2, 3 standard deviations along the
-    principal axis of the Gauss–Newton covariance, and the best heat is finished. An exact fit
-    (loss ~ 0) is globally optimal, since the loss is a sum of squares, and needs no exploration.
+    approach binds) within the statistical uncertainty of each other. Which of them the race ends
+    in matters little for an inexact fit: the posterior (_posterior_answer) integrates the whole
+    valley around it. (Exploring the valley for the lowest of them first, by LM heats along the
+    principal axis, doubled the forward solves and did not move the posterior mean: median
+    |d omega| 4.4e-4 with it, 4.5e-4 without, at sigma 5 over 20 seeds.) An exact fit (loss ~ 0)
+    is globally optimal, since the loss is a sum of squares.
     """
     if progress is not None:
         progress(0.0, "scanning the contact curve")
@@ -98,21 +107,34 @@ def _auto(problem, start: Evaluation, max_iterations, tolerance, progress, cance
     if progress is not None:
         progress(0.1, f"racing {len(entrants)} starts")
     final = _race(problem, entrants, max_iterations, tolerance, progress, cancel)
-    for _ in range(EXPLORATION_ROUNDS):
-        if final.status == "failed" or _exact_fit(problem, final.best):
-            break
-        starts = _principal_axis_starts(problem, final.best)
-        if not starts:
-            break
-        challenger = _race(problem, starts, max_iterations, tolerance, None, cancel)
-        if challenger.status == "failed" or challenger.best.loss >= final.best.loss * (1 - tolerance**2):
-            break
-        challenger.iterations += final.iterations
-        challenger.loss_history = final.loss_history + challenger.loss_history
-        final = challenger
     if final.best is not start:
         final.loss_history = [start.loss] + final.loss_history
     return final
+
+
+def _posterior_answer(problem: InverseProblem, trace: Trace, progress) -> np.ndarray | None:
+    """Replace an inexact least-squares fit by the posterior mean; return the posterior's 95% intervals.
+
+    None (the fit and its Gauss–Newton intervals stand) for a failed or exact fit, when the
+    posterior cannot be formed, or when the game at the posterior mean cannot be solved.
+    """
+    fit = trace.best
+    if trace.status == "failed" or fit.jacobian is None or _exact_fit(problem, fit):
+        return None
+    if progress is not None:
+        progress(0.9, "integrating the posterior along the valley")
+    posterior = valley_posterior(problem, fit)
+    if posterior is None:
+        return None
+    try:
+        answer = problem.evaluate(problem.project(posterior.mean))
+    except ForwardSolveError:
+        return None
+    trace.best = answer
+    trace.loss_history.append(answer.loss)
+    trace.message += (f"; reporting the posterior mean over {len(posterior.weights)} slices of the confidence "
+                      f"region's long axis (least-squares fit loss {fit.loss:.6g}, at the mean {answer.loss:.6g})")
+    return posterior.intervals(CONFIDENCE_LEVEL)
 
 
 def _race(problem, entrants: list[Evaluation], max_iterations, tolerance, progress, cancel) -> Trace:
@@ -135,23 +157,6 @@ def _race(problem, entrants: list[Evaluation], max_iterations, tolerance, progre
 def _exact_fit(problem: InverseProblem, evaluation: Evaluation) -> bool:
     rms = np.sqrt(evaluation.loss / max(evaluation.residual.size, 1))
     return rms <= EXACT_FIT_RMS
-
-
-def _principal_axis_starts(problem: InverseProblem, evaluation: Evaluation) -> list[Evaluation]:
-    covariance = _covariance(evaluation)
-    if covariance is None:
-        return []
-    scales = problem.scales
-    values, vectors = np.linalg.eigh(covariance / np.outer(scales, scales))
-    axis = vectors[:, -1] * scales * np.sqrt(max(values[-1], 0.0))
-    starts = []
-    for multiple in EXPLORATION_SIGMAS:
-        theta = problem.project(evaluation.theta + multiple * axis)
-        try:
-            starts.append(problem.evaluate(theta))
-        except ForwardSolveError:
-            continue
-    return starts
 
 
 def _covariance(evaluation: Evaluation) -> np.ndarray | None:
@@ -179,10 +184,13 @@ def _ms(started: float) -> float:
     return (time.perf_counter() - started) * 1e3
 
 
-def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, started: float) -> LearnResult:
+def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, started: float,
+            intervals: np.ndarray | None = None) -> LearnResult:
+    """The contract's result at trace.best; `intervals` (n, 2) if given, else Gauss–Newton ones there."""
     best = trace.best
     theta = best.theta
-    intervals = confidence_intervals(problem, best) if best.jacobian is not None else None
+    if intervals is None and best.jacobian is not None:
+        intervals = confidence_intervals(problem, best)
     index = {(e.kind, e.couple): j for j, e in enumerate(problem.entries) if e.kind != "initial_state"}
 
     def ci(kind: str, couple: tuple[str, str]) -> list[float] | None:

@@ -16,6 +16,8 @@ OMEGA_TOLERANCE = 1e-4  # rad/s
 RHO_TOLERANCE_M = 0.5
 REFERENCE_OMEGA_TOLERANCE = 1e-2
 REFERENCE_RHO_TOLERANCE_M = 5.0
+# A sigma-5 fit: about the median |d omega| of `auto` at that noise (noise study), half the alias's.
+NOISY_OMEGA_TOLERANCE = 5e-4
 
 
 def paper_request(observation: dict | None = None, **learn) -> dict:
@@ -60,6 +62,20 @@ def test_auto_result_carries_intervals_trajectory_and_diagnostics(paper_auto):
     assert paper_auto.diagnostics.forward_solves >= paper_auto.iterations
     assert paper_auto.diagnostics.degenerate_rows >= 0
     assert paper_auto.initial_state is None
+
+
+def test_auto_averages_the_alias_fits_of_noisy_data():
+    """sigma 5, noise-study seed 10: the least-squares fit is an alias (omega 0.0160, rho 24.7, where
+    the plane binds at two steps), whose Gauss–Newton interval excludes the truth. `auto` reports the
+    flat-prior posterior mean instead: nearer the truth, with intervals that hold it."""
+    result = core.learn(paper_request(observation_of(paper_scenario(), noise_m=5.0, seed=10)))
+    omega, rho = learned(result)
+    plane = result.hyperplanes[0]
+    assert abs(omega - PAPER_TRUTH[0]) < NOISY_OMEGA_TOLERANCE, (omega, rho, result.message)
+    assert plane.rotation_rate_ci95[0] <= PAPER_TRUTH[0] <= plane.rotation_rate_ci95[1]
+    assert plane.koz_radius_ci95[0] <= PAPER_TRUTH[1] <= plane.koz_radius_ci95[1]
+    assert result.loss_history[-1] > min(result.loss_history)  # the mean, not the least-squares fit
+    assert "posterior mean" in result.message
 
 
 def test_adam_runs_the_papers_algorithm_and_lowers_the_loss():

@@ -1,0 +1,111 @@
+"""The valley posterior: against closed-form Gaussians and a numerically integrated double well."""
+
+import numpy as np
+import pytest
+from scipy.special import ndtri
+
+from core.inverse_problem import Evaluation
+from core.posterior import valley_posterior
+
+# The slices are a quadrature of the posterior along its long axis: mean and spread to ~1%.
+QUADRATURE_RTOL = 2e-2
+# Interval ends, in standard deviations: spreading each slice over its bin widens them by ~2%.
+QUANTILE_TOLERANCE_SD = 0.06
+
+
+class ResidualProblem:
+    """The part of core.inverse_problem.InverseProblem the posterior uses, for a closed-form r(theta)."""
+
+    def __init__(self, residual, jacobian, scales):
+        self._residual, self._jacobian = residual, jacobian
+        self.scales = np.asarray(scales, dtype=float)
+        self.forward_solves = 0
+
+    def project(self, theta):
+        return np.array(theta, dtype=float)
+
+    def evaluate(self, theta, *, jacobian=True):
+        self.forward_solves += 1
+        theta = np.asarray(theta, dtype=float)
+        return Evaluation(theta, self._residual(theta), self._jacobian(theta) if jacobian else None, states=[])
+
+
+def _noise(m, seed=0):
+    return np.random.default_rng(seed).standard_normal(m)
+
+
+def linear_problem():
+    """r = A theta - b: the posterior is exactly N(theta_ls, s^2 (A'A)^-1), strongly correlated."""
+    rng = np.random.default_rng(3)
+    base = rng.standard_normal((40, 2))
+    a = base @ np.array([[1.0, 0.97], [0.0, 0.05]]) * np.array([100.0, 0.1])  # a long, tilted valley
+    b = a @ np.array([0.015, 30.0]) + _noise(40)
+    return ResidualProblem(lambda t: a @ t - b, lambda t: a, scales=[1e-2, 10.0]), a, b
+
+
+def test_linear_least_squares_posterior_is_the_gaussian():
+    problem, a, b = linear_problem()
+    fit_theta = np.linalg.lstsq(a, b, rcond=None)[0]
+    fit = problem.evaluate(fit_theta)
+    s2 = fit.loss / (a.shape[0] - 2)
+    covariance = s2 * np.linalg.inv(a.T @ a)
+
+    posterior = valley_posterior(problem, fit)
+
+    sd = np.sqrt(np.diag(covariance))
+    np.testing.assert_allclose(posterior.mean, fit_theta, atol=QUADRATURE_RTOL * sd.min())
+    np.testing.assert_allclose(posterior.covariance, covariance, rtol=QUADRATURE_RTOL, atol=QUADRATURE_RTOL * np.outer(sd, sd).min())
+    standard = (posterior.intervals(0.95) - fit_theta[:, None]) / sd[:, None]
+    np.testing.assert_allclose(standard, np.tile([ndtri(0.025), ndtri(0.975)], (2, 1)), atol=QUANTILE_TOLERANCE_SD)
+
+
+def test_equal_aliases_are_averaged_and_covered():
+    """r = [noise; k (x^2 - 1); c (y - x/2)]: a valley y = x/2 with two equally good fits x = +-1 on it.
+    The least-squares fit is one of them; the posterior mean is the integral of the double well,
+    near x = 0, and its interval holds both."""
+    noise = _noise(30)
+    k, c = 1.2, 10.0
+    residual = lambda t: np.concatenate([noise, [k * (t[0] ** 2 - 1), c * (t[1] - t[0] / 2)]])
+    jacobian = lambda t: np.vstack([np.zeros((30, 2)), [[2 * k * t[0], 0.0], [-c / 2, c]]])
+    problem = ResidualProblem(residual, jacobian, scales=[1.0, 1.0])
+    fit = problem.evaluate(np.array([1.0, 0.5]))
+    s2 = fit.loss / (32 - 2)
+
+    # The exact x-marginal: y integrates out (a Gaussian of constant width), so p(x) ∝ exp(-k^2 (x^2-1)^2 / 2 s^2).
+    x = np.linspace(-3, 3, 60001)
+    density = np.exp(-(k * (x**2 - 1)) ** 2 / (2 * s2))
+    density /= density.sum()
+    exact_sd = np.sqrt(density @ x**2)
+
+    posterior = valley_posterior(problem, fit)
+
+    assert abs(posterior.mean[0]) < 0.1 * exact_sd  # not the fit's x = 1
+    assert np.sqrt(posterior.covariance[0, 0]) == pytest.approx(exact_sd, rel=0.1)
+    low, high = posterior.intervals(0.95)[0]
+    cdf = np.cumsum(density)
+    assert low == pytest.approx(np.interp(0.025, cdf, x), abs=0.1)
+    assert high == pytest.approx(np.interp(0.975, cdf, x), abs=0.1)
+    assert low < -1 and high > 1
+
+
+def test_no_posterior_without_enough_observations():
+    residual = lambda t: np.array([t[0] - 1.0, t[1] + 2.0])
+    problem = ResidualProblem(residual, lambda t: np.eye(2), scales=[1.0, 1.0])
+    assert valley_posterior(problem, problem.evaluate(np.array([1.0, -2.0]))) is None  # m = n: no s^2
+
+
+def test_laplace_weight_counts_the_width_across_the_valley():
+    """r = [noise; a x; c e^(x/2) y]: y integrates out to a factor e^(-x/2) (the valley is wider at
+    small x), so the x-marginal is N(-s^2 / (2 a^2), s^2 / a^2), while the profile loss alone is centred at 0."""
+    noise = _noise(30, seed=1)
+    a, c = 1.0, 10.0
+    residual = lambda t: np.concatenate([noise, [a * t[0], c * np.exp(t[0] / 2) * t[1]]])
+    jacobian = lambda t: np.vstack([np.zeros((30, 2)), [[a, 0.0], [c / 2 * np.exp(t[0] / 2) * t[1], c * np.exp(t[0] / 2)]]])
+    problem = ResidualProblem(residual, jacobian, scales=[1.0, 1.0])
+    fit = problem.evaluate(np.zeros(2))
+    s2 = fit.loss / (32 - 2)
+
+    posterior = valley_posterior(problem, fit)
+
+    assert posterior.mean[0] == pytest.approx(-s2 / (2 * a**2), abs=QUADRATURE_RTOL * np.sqrt(s2) / a)
+    assert posterior.covariance[0, 0] == pytest.approx(s2 / a**2, rel=QUADRATURE_RTOL)
