@@ -312,8 +312,13 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig) -> Outcome:
         message = result.message
         if result.status == "failed":
             status = "failed"
-            problem = Problem(type=problem_type("solver-fault"), title="Solver fault", status=500,
-                              detail=result.message).model_dump(exclude_none=True)
+            if job.kind == "solve":
+                problem = Problem(type=problem_type("solver-fault"), title="Solver fault", status=500,
+                                  detail=result.message)
+            else:  # learning fails only when the request's own initial game has no solution
+                problem = Problem(type=problem_type("learn-failed"), title="Learning could not start", status=422,
+                                  detail=result.message)
+            problem = problem.model_dump(exclude_none=True)
         else:
             status = "succeeded"
             if config.recordings:

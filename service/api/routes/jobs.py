@@ -108,7 +108,12 @@ def get_job_result(job: JobDep, store: StoreDep) -> Response:
     if outcome.status == "succeeded":
         return Response(outcome.result, media_type="application/json")
     if outcome.status == "failed":
-        return problem_response(Problem.model_validate(json.loads(outcome.problem)))
+        problem = Problem.model_validate(json.loads(outcome.problem))
+        # A job's fault is an answer about that job, not a failure of this request: it is served as a
+        # 409 (the job has no result), keeping the cause's type, title and detail. Never a 5xx.
+        if problem.status >= 500:
+            problem.status = 409
+        return problem_response(problem)
     if outcome.status == "cancelled":
         raise JobCancelled(f"job {job.id} was cancelled; it has no result")
     raise JobNotFinished(f"job {job.id} is {outcome.status}; poll {job.links.self} until it has finished")
