@@ -148,10 +148,17 @@ def _race(problem, entrants: list[Evaluation], max_iterations, tolerance, progre
     if leader.status != "max_iterations":
         return leader
     final = levenberg_marquardt(problem, leader.best, max_iterations=max(max_iterations - leader.iterations, 1),
-                                tolerance=tolerance, progress=progress, cancel=cancel)
+                                tolerance=tolerance, progress=_within(progress, 0.1, 0.9), cancel=cancel)
     final.iterations += leader.iterations
     final.loss_history = leader.loss_history + final.loss_history[1:]
     return final
+
+
+def _within(progress, start: float, end: float):
+    """The optimizer's own 0..1 progress mapped into [start, end] of the whole learn, so it never goes back."""
+    if progress is None:
+        return None
+    return lambda fraction, message: progress(start + (end - start) * min(max(fraction, 0.0), 1.0), message)
 
 
 def _exact_fit(problem: InverseProblem, evaluation: Evaluation) -> bool:
