@@ -158,7 +158,7 @@ def test_progress_is_reported_and_cancel_stops():
     core.learn(paper_request(), progress=lambda fraction, message: seen.append((fraction, message)))
     assert seen and all(0.0 <= f <= 1.0 for f, _ in seen)
     noisy = []
-    core.learn(paper_request(observation_of(paper_scenario(), noise_m=1.0, seed=3)),
+    core.learn(paper_request(observation_of(paper_scenario(), noise_m=5.0, seed=10)),
                progress=lambda fraction, message: noisy.append(fraction))
     assert len(noisy) >= 3 and noisy == sorted(noisy), "progress never goes backwards"
     cancelled = core.learn(paper_request(), cancel=lambda: True)
