@@ -12,7 +12,7 @@ so the test lies in stationarity in u^r_k:  grad_u J^r - B' lam_{k+1} + nu_k = 0
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,6 +25,7 @@ class KKTReport:
     primal_infeasibility_m: float  # dynamics (m or m/s), thrust box (N), hyperplanes (m)
     dual_infeasibility: float  # most negative hyperplane multiplier
     complementarity: float  # max |mu * H| and |nu * slack|, relative like stationarity
+    margins: np.ndarray | None = field(default=None, repr=False)  # (C, K) H_{c,k}, as checked
 
     @property
     def residual(self) -> float:
@@ -34,22 +35,34 @@ class KKTReport:
         return self.residual <= tolerance
 
 
+def _couples(shape: GameShape) -> tuple[np.ndarray, np.ndarray]:
+    couples = np.array(shape.couples, dtype=int).reshape(-1, 2)
+    return couples[:, 0], couples[:, 1]
+
+
+def initial_angles(shape: GameShape, params: GameParameters) -> np.ndarray:
+    """alpha per couple: atan2 of the planar p_ego(0) - p_obstacle(0)."""
+    ego, obstacle = _couples(shape)
+    offset = params.initial_states[ego, :2] - params.initial_states[obstacle, :2]
+    return np.arctan2(offset[:, 1], offset[:, 0])
+
+
 def hyperplane_normals(shape: GameShape, params: GameParameters) -> np.ndarray:
     """(C, K+1, 2) unit normals n_k = [cos(alpha + omega k dt), sin(...)]; row k=0 is alpha itself."""
-    alphas = params.initial_angles(shape)
+    alphas = initial_angles(shape, params)
     steps = np.arange(shape.steps + 1)
     angles = alphas[:, None] + params.rotation_rate[:, None] * steps[None, :] * params.dt_s
     return np.stack([np.cos(angles), np.sin(angles)], axis=-1)
 
 
-def hyperplane_margins(shape: GameShape, params: GameParameters, states: np.ndarray) -> np.ndarray:
+def hyperplane_margins(shape: GameShape, params: GameParameters, states: np.ndarray,
+                       normals: np.ndarray | None = None) -> np.ndarray:
     """(C, K) values H_{c,k} for k=1..K, from states (N, K+1, 2*dims)."""
-    normals = hyperplane_normals(shape, params)
-    margins = np.empty((shape.n_couples, shape.steps))
-    for c, (ego, obstacle) in enumerate(shape.couples):
-        relative = states[ego, 1:, :2] - states[obstacle, 1:, :2]
-        margins[c] = np.einsum("kd,kd->k", normals[c, 1:], relative) - params.koz_radius[c]
-    return margins
+    if normals is None:
+        normals = hyperplane_normals(shape, params)
+    ego, obstacle = _couples(shape)
+    relative = states[ego, 1:, :2] - states[obstacle, 1:, :2]
+    return np.einsum("ckd,ckd->ck", normals[:, 1:], relative) - params.koz_radius[:, None]
 
 
 def kkt_report(
@@ -77,14 +90,17 @@ def kkt_report(
     grad_u = 2 * params.control_weight[:, None, None] * controls * scale
     # Shared hyperplane terms: dH/dp_ego = n_k, dH/dp_obstacle = -n_k.
     hyper_force = np.zeros_like(grad_x)
-    for c, (ego, obstacle) in enumerate(shape.couples):
-        force = hyperplane_multipliers[c][:, None] * normals[c, 1:]
-        hyper_force[ego, 1:, :2] += force
-        hyper_force[obstacle, 1:, :2] -= force
-    costate = np.zeros_like(grad_x)  # lam_k for k=1..K, backwards from x-stationarity
-    costate[:, steps] = -(grad_x[:, steps] - hyper_force[:, steps])
+    if shape.n_couples:
+        ego, obstacle = _couples(shape)
+        force = hyperplane_multipliers[:, :, None] * normals[:, 1:]
+        np.add.at(hyper_force[:, 1:, :2], ego, force)
+        np.add.at(hyper_force[:, 1:, :2], obstacle, -force)
+    # Costates lam_k for k=1..K, backwards from x-stationarity: lam_K = -r_K, lam_k = lam_{k+1} A - r_k.
+    drive = grad_x - hyper_force
+    costate = np.zeros_like(grad_x)
+    costate[:, steps] = -drive[:, steps]
     for k in range(steps - 1, 0, -1):
-        costate[:, k] = costate[:, k + 1] @ a_matrix - (grad_x[:, k] - hyper_force[:, k])
+        costate[:, k] = costate[:, k + 1] @ a_matrix - drive[:, k]
     pushed = np.einsum("nkx,nxd->nkd", costate[:, 1:], params.input_matrices)  # B' lam_{k+1}
     residual_u = grad_u - pushed + thrust_multipliers
     term_size = np.maximum(
@@ -96,13 +112,11 @@ def kkt_report(
     box_complementarity = np.maximum(thrust_multipliers, 0) * (limit - controls) + np.maximum(-thrust_multipliers, 0) * (limit + controls)
     complementarity = float((np.abs(box_complementarity) / term_size).max())
 
-    dynamics_error = 0.0
-    for r in range(n):
-        predicted = states[r, :-1] @ a_matrix.T + controls[r] @ params.input_matrices[r].T
-        dynamics_error = max(dynamics_error, float(np.abs(states[r, 1:] - predicted).max()))
-        dynamics_error = max(dynamics_error, float(np.abs(states[r, 0] - params.initial_states[r]).max()))
+    predicted = states[:, :-1] @ a_matrix.T + np.einsum("nkd,nxd->nkx", controls, params.input_matrices)
+    dynamics_error = max(float(np.abs(states[:, 1:] - predicted).max()),
+                         float(np.abs(states[:, 0] - params.initial_states).max()))
     box_violation = float(np.max(np.abs(controls) - params.max_thrust[:, None, None], initial=0.0))
-    margins = hyperplane_margins(shape, params, states)
+    margins = hyperplane_margins(shape, params, states, normals)
     hyper_violation = float(np.max(-margins, initial=0.0))
     dual = float(np.max(-hyperplane_multipliers, initial=0.0))
     if shape.n_couples:
@@ -114,4 +128,5 @@ def kkt_report(
         primal_infeasibility_m=max(dynamics_error, max(box_violation, 0.0), hyper_violation),
         dual_infeasibility=dual,
         complementarity=complementarity,
+        margins=margins,
     )

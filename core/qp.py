@@ -15,12 +15,18 @@ import casadi as ca
 import numpy as np
 
 from core.game import GameParameters, GameShape, QPTemplate, build_template
+from core.piqp_workspace import PiqpWorkspace
+from core.qp_solution import QPSolution
 from core.scaling import Scales, problem_scales
 
-# PIQP with a sparse LDL^T: measured fastest of the CasADi conic plugins on these problems
-# (benchmarks/). On the scaled QP (core/scaling.py) these tight tolerances cost no extra time and
-# keep the independent KKT residual near 1e-8 on the paper and velocity-sweep cases. Small cases
-# take 10-35 iterations, 6 robots x 300 steps over 100, so the cap stays at PIQP's default.
+__all__ = ["QPSolution", "PhaseOneResult", "Solvers", "solvers_for"]
+
+# PIQP: measured fastest of the CasADi conic plugins on these problems (benchmarks/). The game's
+# fast path calls it directly through a persistent workspace (core/piqp_workspace.py, same
+# tolerances); these options serve the soft mode's CasADi interface. On the scaled QP
+# (core/scaling.py) these tight tolerances cost no extra time and keep the independent KKT
+# residual near 1e-8 on the paper and velocity-sweep cases. Small cases take 10-35 iterations,
+# 6 robots x 300 steps over 100, so the cap stays at PIQP's default.
 PIQP_OPTIONS = {"eps_abs": 1e-12, "eps_rel": 1e-12, "max_iter": 250}
 IPOPT_OPTIONS = {
     "tol": 1e-12,
@@ -37,19 +43,6 @@ IPOPT_OPTIONS = {
 SOFT_PENALTIES = (1e3, 1e5, 1e7)
 # A phase-1 optimum below this total violation (metres, summed over rows) counts as feasible.
 FEASIBILITY_TOLERANCE_M = 1e-6
-
-
-@dataclass
-class QPSolution:
-    z: np.ndarray
-    lam_a: np.ndarray
-    lam_x: np.ndarray
-    objective: float
-    success: bool
-    solver: str
-    status_text: str
-    iterations: int | None
-    solve_ms: float
 
 
 @dataclass
@@ -81,35 +74,9 @@ class Solvers:
         self.template = template
 
     @cached_property
-    def _piqp(self) -> ca.Function:
-        t = self.template
-        return ca.conic(
-            "piqp_game", "piqp",
-            {"h": t.hessian.sparsity(), "a": t.constraint_jacobian.sparsity()},
-            {"piqp": PIQP_OPTIONS, "error_on_fail": False, "print_time": False},
-        )
-
-    @cached_property
-    def _scaled_piqp(self) -> ca.Function:
-        """(p, S, R, c) -> (z, lam_a, lam_x, objective) in original units: PIQP on the scaled QP.
-
-        Data, scaling, solve and unscaling are one CasADi call, so no matrix crosses into Python.
-        """
-        t = self.template
-        p = ca.MX.sym("p", t.layout.size)
-        columns = ca.MX.sym("S", t.shape.n_variables)
-        rows = ca.MX.sym("R", t.constraints.shape[0])
-        cost = ca.MX.sym("c")
-        h, g, a, lba, uba, lbx, ubx, f0 = t.qp_data(p)
-        col, row = ca.diag(columns), ca.diag(rows)
-        result = self._piqp(
-            h=cost * (col @ h @ col), g=cost * columns * g, a=row @ a @ col,
-            lba=rows * lba, uba=rows * uba, lbx=lbx / columns, ubx=ubx / columns,
-        )
-        return ca.Function(
-            "scaled_piqp", [p, columns, rows, cost],
-            [result["x"] * columns, result["lam_a"] * rows / cost, result["lam_x"] / (cost * columns), result["cost"] / cost + f0],
-        )
+    def _piqp_workspace(self) -> PiqpWorkspace:
+        """The fast path: a persistent PIQP workspace on the scaled QP (core/piqp_workspace.py)."""
+        return PiqpWorkspace(self.template)
 
     @cached_property
     def _ipopt(self) -> ca.Function:
@@ -172,21 +139,7 @@ class Solvers:
         else:
             n_rows = self.template.constraints.shape[0]
             scales = Scales(np.ones(self.template.shape.n_variables), np.ones(n_rows), 1.0)
-        start = time.perf_counter()
-        z, lam_a, lam_x, objective = self._scaled_piqp(p, scales.columns, scales.rows, scales.cost)
-        elapsed = (time.perf_counter() - start) * 1e3
-        stats = self._scaled_piqp.stats()
-        return QPSolution(
-            z=np.asarray(z).ravel(),
-            lam_a=np.asarray(lam_a).ravel(),
-            lam_x=np.asarray(lam_x).ravel(),
-            objective=float(objective),
-            success=bool(stats.get("success", False)),
-            solver="piqp",
-            status_text=str(stats.get("return_status", "")),
-            iterations=_iterations(stats),
-            solve_ms=elapsed,
-        )
+        return self._piqp_workspace.solve(p, scales)
 
     def solve_ipopt(self, p: np.ndarray, z_start: np.ndarray | None = None) -> QPSolution:
         t = self.template

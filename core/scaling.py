@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.game import GameParameters, GameShape
+from core.indices import indices_for
 
 
 THRUST_SHARE = 0.25
@@ -36,10 +37,11 @@ def problem_scales(shape: GameShape, params: GameParameters) -> Scales:
     if shape.n_couples:
         travel_m = max(travel_m, float(np.abs(params.koz_radius).max()))
     speed_m_s = travel_m / (shape.steps * params.dt_s)
+    index = indices_for(shape)
     columns = np.empty(shape.n_variables)
-    columns[shape.control_indices] = params.max_thrust[:, None, None]
-    columns[shape.state_indices[:, :, : shape.dims]] = travel_m
-    columns[shape.state_indices[:, :, shape.dims :]] = speed_m_s
+    columns[index.controls] = params.max_thrust[:, None, None]
+    columns[index.positions] = travel_m
+    columns[index.velocities] = speed_m_s
     # Each dynamics row is the identity on its state component minus A x - B u; scale it like that component.
     per_state = np.concatenate([np.full(shape.dims, 1.0 / travel_m), np.full(shape.dims, 1.0 / speed_m_s)])
     dynamics_rows = np.tile(per_state, shape.steps * shape.n_robots)

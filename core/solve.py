@@ -10,7 +10,8 @@ import numpy as np
 
 from core.diagnosis import describe_violations, likely_causes, violations_from_slacks
 from core.game import GameParameters, GameShape, build_template
-from core.kkt import KKTReport, hyperplane_margins, kkt_report
+from core.indices import indices_for
+from core.kkt import KKTReport, hyperplane_margins, initial_angles, kkt_report
 from core.qp import FEASIBILITY_TOLERANCE_M, PhaseOneResult, QPSolution, solvers_for
 from core.scenario_model import game_parameters, game_shape
 from schemas import Diagnostics, HyperplaneReport, RobotTrajectory, Scenario, SolveResult
@@ -45,9 +46,10 @@ def unpack(shape: GameShape, params: GameParameters, solution: QPSolution) -> Eq
     states = np.empty((n, steps + 1, shape.state_dim))
     goal_states = np.concatenate([params.goals, np.zeros_like(params.goals)], axis=1)
     states[:, 0] = params.initial_states
-    states[:, 1:] = solution.z[shape.state_indices] + goal_states[:, None, :]
-    controls = solution.z[shape.control_indices]
-    thrust_multipliers = solution.lam_x[shape.control_indices]
+    index = indices_for(shape)
+    states[:, 1:] = solution.z[index.states] + goal_states[:, None, :]
+    controls = solution.z[index.controls]
+    thrust_multipliers = solution.lam_x[index.controls]
     n_dyn = steps * n * shape.state_dim
     mu = -solution.lam_a[n_dyn:].reshape(shape.n_couples, steps) if shape.n_couples else np.zeros((0, steps))
     report = kkt_report(shape, params, states, controls, mu, thrust_multipliers)
@@ -178,22 +180,23 @@ def min_separation_m(states: np.ndarray) -> float | None:
     n = states.shape[0]
     if n < 2:
         return None
-    return float(min(
-        np.linalg.norm(states[i, :, :2] - states[j, :, :2], axis=1).min() for i in range(n) for j in range(i + 1, n)
-    ))
+    first, second = np.triu_indices(n, 1)
+    offsets = states[first, :, :2] - states[second, :, :2]
+    return float(np.sqrt(np.einsum("pkd,pkd->pk", offsets, offsets).min()))
 
 
 def _solved_result(scenario: Scenario, eq: Equilibrium, solver_note: str, started: float) -> SolveResult:
     d = scenario.dims
-    margins = hyperplane_margins(eq.shape, eq.params, eq.states)
-    alphas = eq.params.initial_angles(eq.shape)
+    margins = eq.kkt.margins if eq.kkt.margins is not None else hyperplane_margins(eq.shape, eq.params, eq.states)
+    alphas = initial_angles(eq.shape, eq.params)
+    minimum = margins.min(axis=1) if eq.shape.n_couples else np.zeros(0)
     planes = []
     for c, plane in enumerate(scenario.hyperplanes):
-        active = [k + 1 for k in range(eq.shape.steps) if margins[c, k] <= ACTIVE_MARGIN_M]
+        active = (np.flatnonzero(margins[c] <= ACTIVE_MARGIN_M) + 1).tolist()
         planes.append(HyperplaneReport(
             ego=plane.ego, obstacle=plane.obstacle,
             rotation_rate_rad_s=plane.rotation_rate_rad_s, koz_radius_m=plane.koz_radius_m,
-            alpha_rad=float(alphas[c]), min_margin_m=float(margins[c].min()), active_steps=active,
+            alpha_rad=float(alphas[c]), min_margin_m=float(minimum[c]), active_steps=active,
         ))
     robots = [
         RobotTrajectory(
