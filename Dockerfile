@@ -17,7 +17,8 @@ VOLUME ["/data"]
 EXPOSE 8000
 USER keepout
 
+# Shell form, so the port follows KEEPOUT_PORT when a deployment overrides it.
 HEALTHCHECK --interval=30s --timeout=3s --start-period=20s \
-    CMD python -c "import urllib.request, sys; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/livez', timeout=2).status != 200)"
+    CMD python -c "import urllib.request, sys; sys.exit(urllib.request.urlopen('http://127.0.0.1:${KEEPOUT_PORT:-8000}/livez', timeout=2).status != 200)"
 
 CMD ["keepout", "serve"]

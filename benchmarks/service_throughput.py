@@ -7,9 +7,9 @@ of the same scenario in this process, then submits every job at once (HTTP/1.1, 
 connections) and watches completion through ``GET /v1/jobs`` (one client polling the list, as a
 dashboard would; per-job polling by 200 clients would measure the poller, not the service).
 
-Reported: jobs/s end to end (first submit to last completion seen), p50/p99 submit-to-done as the
-client saw it and as the server recorded it (created_at -> finished_at), and the service's overhead
-per job over the bare solve.
+Every time reported comes from the server's own timestamps (``created_at`` -> ``finished_at``), so the
+list poll's granularity (``LIST_POLL_S``) is in none of them: jobs/s end to end (first job accepted to
+last job finished), p50/p99 submit-to-done, and the service's overhead per job over the bare solve.
 """
 
 from __future__ import annotations
@@ -18,8 +18,6 @@ import argparse
 import asyncio
 import json
 import os
-import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -48,31 +46,31 @@ def bare_solve_ms(scenario: dict, repeats: int) -> float:
     return (time.perf_counter() - started) / repeats * 1e3
 
 
-async def run_load(base_url: str, scenario: dict, jobs: int, concurrency: int) -> tuple[dict[str, float], dict[str, float], float]:
+async def run_load(base_url: str, scenario: dict, jobs: int, concurrency: int) -> tuple[list[float], float]:
+    """Submit ``jobs`` at once; returns each job's submit-to-done seconds and the seconds from the first
+    job accepted to the last finished, all on the server's clock."""
     limits = httpx.Limits(max_connections=concurrency, max_keepalive_connections=concurrency)
     async with httpx.AsyncClient(base_url=base_url, limits=limits, timeout=60.0) as client:
-        submitted: dict[str, float] = {}
-        done: dict[str, float] = {}
+        submitted: set[str] = set()
+        done: set[str] = set()
         body = json.dumps(scenario).encode()
         headers = {"content-type": "application/json"}
         earlier = {job["id"] for job in (await client.get("/v1/jobs", params={"limit": 1000})).json()["data"]}
         start = time.perf_counter()
 
         async def submit_one() -> None:
-            began = time.perf_counter()
             response = await client.post("/v1/solve", content=body, headers=headers)
             response.raise_for_status()
-            submitted[response.json()["id"]] = began
+            submitted.add(response.json()["id"])
 
-        async def watch() -> None:
+        async def watch() -> None:  # only to know when every job is done; no time is taken here
             while len(done) < jobs:
                 page = (await client.get("/v1/jobs", params={"kind": "solve", "limit": 1000})).json()
-                now = time.perf_counter()
                 for job in page["data"]:
                     if job["status"] in ("succeeded", "failed", "cancelled") and job["id"] not in done and job["id"] not in earlier:
                         if job["status"] != "succeeded":
                             raise SystemExit(f"job {job['id']} ended {job['status']}: {job['message']}")
-                        done[job["id"]] = now
+                        done.add(job["id"])
                 await asyncio.sleep(LIST_POLL_S)
 
         watcher = asyncio.create_task(watch())
@@ -80,14 +78,13 @@ async def run_load(base_url: str, scenario: dict, jobs: int, concurrency: int) -
         submit_s = time.perf_counter() - start
         await asyncio.wait_for(watcher, timeout=300)
         page = (await client.get("/v1/jobs", params={"kind": "solve", "limit": 1000})).json()
-        server_s = {
-            job["id"]: (datetime.fromisoformat(job["finished_at"]) - datetime.fromisoformat(job["created_at"])).total_seconds()
-            for job in page["data"] if job["id"] in submitted
-        }
-        client_s = {job_id: done[job_id] - submitted[job_id] for job_id in submitted}
-        elapsed = max(done.values()) - start
+        ours = [job for job in page["data"] if job["id"] in submitted]
+        created = [datetime.fromisoformat(job["created_at"]) for job in ours]
+        finished = [datetime.fromisoformat(job["finished_at"]) for job in ours]
+        latencies_s = [(end - begin).total_seconds() for begin, end in zip(created, finished)]
+        elapsed = (max(finished) - min(created)).total_seconds()
     print(f"submitted {jobs} jobs in {submit_s:.2f} s ({jobs / submit_s:.0f} submissions/s)")
-    return client_s, server_s, elapsed
+    return latencies_s, elapsed
 
 
 def cpu_seconds(pid: int) -> float:
@@ -109,6 +106,7 @@ def main() -> int:
     parser.add_argument("--no-recordings", action="store_true", help="measure without writing Rerun recordings")
     args = parser.parse_args()
 
+    cores = len(os.sched_getaffinity(0))  # what this process (and the server it starts) may run on
     scenario = json.loads((ROOT / "examples" / "paper_2robot.json").read_text())
     bare_ms = bare_solve_ms(scenario, repeats=100)
     with tempfile.TemporaryDirectory(prefix="keepout-bench-") as tmp:
@@ -119,25 +117,24 @@ def main() -> int:
             asyncio.run(run_load(server.base_url, scenario, args.workers * 2, args.concurrency))
             workers = server.worker_pids()
             before = {pid: cpu_seconds(pid) for pid in (server.process.pid, os.getpid(), *workers)}
-            client_s, server_s, elapsed = asyncio.run(run_load(server.base_url, scenario, args.jobs, args.concurrency))
+            latencies_s, elapsed = asyncio.run(run_load(server.base_url, scenario, args.jobs, args.concurrency))
             used = {pid: cpu_seconds(pid) - start for pid, start in before.items()}
         finally:
             server.stop()
 
-    client_ms = [1e3 * v for v in client_s.values()]
-    server_ms = [1e3 * server_s[job_id] for job_id in client_s]
+    latency_ms = [1e3 * v for v in latencies_s]
     rate = args.jobs / elapsed
-    per_job_ms = 1e3 * elapsed * args.workers / args.jobs  # worker-time each job cost, end to end
+    busy = min(args.workers, cores)  # processes that can run at once
+    per_job_ms = 1e3 * elapsed * busy / args.jobs  # worker-time each job cost, end to end
     rows = [
         ("jobs", f"{args.jobs}"),
         ("workers (processes)", f"{args.workers}"),
-        ("cores", f"{os.cpu_count()}"),
+        ("cores available", f"{cores}"),
         ("recordings", "off" if args.no_recordings else "on"),
         ("throughput, end to end", f"{rate:.1f} jobs/s"),
-        ("submit-to-done p50 / p99 (client)", f"{percentile(client_ms, 0.5):.0f} / {percentile(client_ms, 0.99):.0f} ms"),
-        ("submit-to-done p50 / p99 (server)", f"{percentile(server_ms, 0.5):.0f} / {percentile(server_ms, 0.99):.0f} ms"),
-        ("bare core.solve (warm, this process)", f"{bare_ms:.2f} ms/job -> {args.workers * 1e3 / bare_ms:.0f} jobs/s on {args.workers} cores"),
-        ("service cost per job (elapsed x workers / jobs)", f"{per_job_ms:.2f} ms"),
+        ("submit-to-done p50 / p99 (server clock)", f"{percentile(latency_ms, 0.5):.0f} / {percentile(latency_ms, 0.99):.0f} ms"),
+        ("bare core.solve (warm, this process)", f"{bare_ms:.2f} ms/job -> {busy * 1e3 / bare_ms:.0f} jobs/s on {busy} core(s)"),
+        (f"service cost per job (elapsed x {busy} / jobs)", f"{per_job_ms:.2f} ms"),
         ("overhead over bare core.solve", f"{per_job_ms - bare_ms:.2f} ms/job ({per_job_ms / bare_ms:.1f}x)"),
         ("CPU per job: API process", f"{1e3 * used[server.process.pid] / args.jobs:.2f} ms"),
         ("CPU per job: workers", f"{1e3 * sum(used[pid] for pid in workers) / args.jobs:.2f} ms"),

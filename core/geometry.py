@@ -4,6 +4,11 @@ The rotating hyperplane of couple (ego, obstacle) at step k has the unit normal
 ``n_k = [cos(alpha + omega * t_k), sin(alpha + omega * t_k)]`` with ``t_k = k * dt``; the ego must keep
 ``n_k . (p_ego - p_obstacle) >= rho``. Its boundary line touches the keep-out circle of radius rho at
 ``p_obstacle + rho * n_k`` and runs along ``[-sin, cos]``; it is drawn as a segment of that line.
+In 3D the constraint is planar (on x, y only), so the keep-out zone is a vertical cylinder.
+
+The normals are not ``core.kkt.hyperplane_normals``: that needs a ``GameShape`` and ``GameParameters``
+built from a Scenario, takes alpha from the initial states, and for a learn job the scenario holds the
+initial guess, not the learned rotation rate. A result carries its own alpha and omega; they are used.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ class HyperplaneGeometry:
     ego: str
     obstacle: str
     koz_radius_m: float
+    koz_length_m: float  # 3D: cylinder length, every robot's z range plus a radius each side; 0 in 2D
     centres_m: np.ndarray  # (K+1, dims): the obstacle, centre of the keep-out zone
     normals: np.ndarray  # (K+1, 2): n_k
     tangent_points_m: np.ndarray  # (K+1, dims): p_obstacle + rho * n_k (z of the obstacle in 3D)
@@ -34,7 +40,7 @@ class HyperplaneGeometry:
 @dataclass(frozen=True)
 class ThrustArrows:
     origins_m: np.ndarray  # (K, dims): position at the step the thrust is applied
-    vectors_m: np.ndarray  # (K, dims): thrust scaled by ``SceneGeometry.thrust_scale_m_per_n``
+    vectors_m: np.ndarray  # (K, dims): thrust scaled so the longest arrow is THRUST_ARROW_FRACTION of the scene
 
 
 @dataclass(frozen=True)
@@ -44,8 +50,6 @@ class SceneGeometry:
     positions_m: dict[str, np.ndarray]  # robot id -> (K+1, dims)
     thrust: dict[str, ThrustArrows]
     hyperplanes: list[HyperplaneGeometry]
-    thrust_scale_m_per_n: float
-    z_range_m: tuple[float, float]  # lowest and highest z over all robots (0, 0 in 2D): spans 3D cylinders
 
 
 def scene_geometry(result: SolveResult) -> SceneGeometry:
@@ -61,16 +65,15 @@ def scene_geometry(result: SolveResult) -> SceneGeometry:
         robot.id: ThrustArrows(origins_m=positions[robot.id][:-1], vectors_m=scale * np.asarray(robot.thrust_n, dtype=float).reshape(-1, dims))
         for robot in result.robots
     }
+    z_span = float(np.ptp(everything[:, 2])) if dims == 3 else None
     planes = [_hyperplane(plane.ego, plane.obstacle, plane.alpha_rad, plane.rotation_rate_rad_s, plane.koz_radius_m, times,
-                          positions[plane.obstacle])
+                          positions[plane.obstacle], z_span)
               for plane in result.hyperplanes if plane.obstacle in positions]
-    z = everything[:, 2] if dims == 3 else np.zeros(1)
-    return SceneGeometry(dims=dims, times_s=times, positions_m=positions, thrust=thrust, hyperplanes=planes,
-                         thrust_scale_m_per_n=scale, z_range_m=(float(z.min()), float(z.max())))
+    return SceneGeometry(dims=dims, times_s=times, positions_m=positions, thrust=thrust, hyperplanes=planes)
 
 
 def _hyperplane(ego: str, obstacle: str, alpha: float, omega: float, rho: float, times: np.ndarray,
-                centres: np.ndarray) -> HyperplaneGeometry:
+                centres: np.ndarray, z_span: float | None) -> HyperplaneGeometry:
     angle = alpha + omega * times
     normals = np.stack([np.cos(angle), np.sin(angle)], axis=1)
     along = np.stack([-normals[:, 1], normals[:, 0]], axis=1)
@@ -80,8 +83,9 @@ def _hyperplane(ego: str, obstacle: str, alpha: float, omega: float, rho: float,
     ends = np.stack([tangent, tangent], axis=1)
     ends[:, 0, :2] -= half * along
     ends[:, 1, :2] += half * along
-    return HyperplaneGeometry(ego=ego, obstacle=obstacle, koz_radius_m=rho, centres_m=centres, normals=normals,
-                              tangent_points_m=tangent, segments_m=ends)
+    length = 0.0 if z_span is None else z_span + 2 * rho
+    return HyperplaneGeometry(ego=ego, obstacle=obstacle, koz_radius_m=rho, koz_length_m=length, centres_m=centres,
+                              normals=normals, tangent_points_m=tangent, segments_m=ends)
 
 
 def observed_tracks(observation: Observation) -> dict[str, tuple[np.ndarray, np.ndarray]]:

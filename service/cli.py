@@ -31,10 +31,11 @@ def _fail(code: int, message: str) -> int:
 
 
 def format_validation_error(error: ValidationError) -> str:
+    from service.problems import field_path  # here: the problems module imports FastAPI, which solve/learn never need
+
     lines = [f"invalid input ({error.error_count()} problem(s)):"]
     for item in error.errors():
-        path = ".".join(str(part) for part in item["loc"]) or "(root)"
-        lines.append(f"  {path}: {item['msg']}")
+        lines.append(f"  {field_path(item['loc'])}: {item['msg']}")
     return "\n".join(lines)
 
 

@@ -1,7 +1,8 @@
 """Typed dependencies of the routes: settings, store, pool, the API key check, job lookup, request bodies.
 
 Dependencies that do not block are ``async``: FastAPI runs every sync dependency in its thread pool,
-and a hop per lookup costs more than the lookup itself.
+and a hop per lookup costs more than the lookup itself. Validating a body is CPU work, so it is a
+sync dependency: it runs in the thread pool, not on the event loop.
 """
 
 from __future__ import annotations
@@ -19,10 +20,11 @@ from schemas import Job, LearnRequest, Scenario
 from service.metrics import Metrics
 from service.problems import NotFound, PayloadTooLarge, Unauthorized, invalid_request
 from service.settings import Settings
-from service.store import JobStore
+from service.store import JobStore, StoredOutcome, StoredRecording
 from service.workers import WorkerPool
 
 _Model = TypeVar("_Model", bound=BaseModel)
+_Found = TypeVar("_Found")
 
 
 async def get_app_settings(request: Request) -> Settings:
@@ -64,14 +66,32 @@ async def require_api_key(
                            headers={"WWW-Authenticate": 'Bearer realm="keepout"'})
 
 
-def get_job(job_id: Annotated[str, Path(description="The job id returned by POST /v1/solve or /v1/learn.")], store: StoreDep) -> Job:
-    job = store.get(job_id)
-    if job is None:
+JobIdDep = Annotated[str, Path(description="The job id returned by POST /v1/solve or /v1/learn.")]
+
+
+def found(value: _Found | None, job_id: str) -> _Found:
+    """The one 404 for a job: ``value`` is what a store lookup of ``job_id`` returned."""
+    if value is None:
         raise NotFound(f"no job with id {job_id!r}")
-    return job
+    return value
+
+
+# Each of these is the request's only lookup of the job: one query, with what the route needs.
+def get_job(job_id: JobIdDep, store: StoreDep) -> Job:
+    return found(store.get(job_id), job_id)
+
+
+def get_outcome(job_id: JobIdDep, store: StoreDep) -> StoredOutcome:
+    return found(store.outcome(job_id), job_id)
+
+
+def get_recording(job_id: JobIdDep, store: StoreDep) -> StoredRecording:
+    return found(store.recording_of(job_id), job_id)
 
 
 JobDep = Annotated[Job, Depends(get_job)]
+OutcomeDep = Annotated[StoredOutcome, Depends(get_outcome)]
+RecordingDep = Annotated[StoredRecording, Depends(get_recording)]
 IdempotencyKeyDep = Annotated[
     str | None,
     Header(alias="Idempotency-Key", min_length=1, max_length=255,
@@ -81,9 +101,8 @@ IdempotencyKeyDep = Annotated[
 
 @dataclass(frozen=True)
 class Submission:
-    """A validated request body with what idempotency compares: the fingerprint of its canonical JSON."""
+    """A validated request body: its canonical JSON (what is stored, and what idempotency compares)."""
 
-    model: Any
     canonical: str
 
     def fingerprint(self, kind: str, options: dict[str, Any]) -> str:
@@ -103,28 +122,29 @@ async def _read_limited(request: Request, limit: int) -> bytes:
     return bytes(body)
 
 
-async def _submission(request: Request, settings: Settings, model: type[_Model]) -> Submission:
-    raw = await _read_limited(request, settings.max_body_bytes)
-    try:
-        data = json.loads(raw)
-    except (json.JSONDecodeError, UnicodeDecodeError) as error:
-        raise invalid_request(ValidationError.from_exception_data(model.__name__, [
-            {"type": "json_invalid", "loc": (), "input": "", "ctx": {"error": str(error)}},
-        ])) from error
+async def raw_body(request: Request, settings: SettingsDep) -> bytes:
+    return await _read_limited(request, settings.max_body_bytes)
+
+
+RawBodyDep = Annotated[bytes, Depends(raw_body)]
+
+
+def _submission(raw: bytes, settings: Settings, model: type[_Model]) -> Submission:
     try:
         # Validated here rather than by FastAPI so that the configured limits reach the model as context.
-        validated = model.model_validate(data, context={"limits": settings.limits})
+        # From the bytes: pydantic's parser refuses invalid JSON and deep nesting as a ValidationError.
+        validated = model.model_validate_json(raw, context={"limits": settings.limits})
     except ValidationError as error:
         raise invalid_request(error) from error
-    return Submission(model=validated, canonical=json.dumps(data, sort_keys=True, separators=(",", ":")))
+    return Submission(canonical=validated.model_dump_json())
 
 
-async def scenario_body(request: Request, settings: SettingsDep) -> Submission:
-    return await _submission(request, settings, Scenario)
+def scenario_body(raw: RawBodyDep, settings: SettingsDep) -> Submission:
+    return _submission(raw, settings, Scenario)
 
 
-async def learn_body(request: Request, settings: SettingsDep) -> Submission:
-    return await _submission(request, settings, LearnRequest)
+def learn_body(raw: RawBodyDep, settings: SettingsDep) -> Submission:
+    return _submission(raw, settings, LearnRequest)
 
 
 ScenarioBody = Annotated[Submission, Depends(scenario_body)]

@@ -12,7 +12,7 @@ from pydantic.json_schema import models_json_schema
 from schemas import LearnRequest, Problem, Scenario
 from service.api.routes import health, jobs, metrics
 from service.metrics import Metrics
-from service.problems import documented, install as install_problem_handler
+from service.problems import EVERY_OPERATION, documented, install as install_problem_handler
 from service.settings import Settings, get_settings
 from service.store import JobStore
 from service.workers import WorkerPool
@@ -42,6 +42,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version="1.0.0",
         summary="Collision-free game-theoretic spacecraft trajectories, and learning their safety parameters.",
         lifespan=lifespan,
+        # Issue 4: every operation documents the same problem responses, whether or not it can answer
+        # each of them (a probe never answers 401); routes add their own (202, 503) on top.
+        responses=documented(*EVERY_OPERATION),
     )
     app.state.settings, app.state.store, app.state.pool, app.state.metrics = settings, store, pool, registry
     install_problem_handler(app)
@@ -59,11 +62,7 @@ def _openapi(app: FastAPI) -> dict:
         schemas = document.setdefault("components", {}).setdefault("schemas", {})
         for name, schema in definitions.get("$defs", {}).items():
             schemas.setdefault(name, schema)
-        # FastAPI documents its own 422 body; ours is a problem document listing each field path.
-        for operations in document["paths"].values():
-            for operation in operations.values():
-                if "422" in operation["responses"]:
-                    operation["responses"]["422"] = documented(422)[422]
+        # Every operation documents our 422 (a problem listing each field path), so FastAPI's own is unused.
         for name in ("HTTPValidationError", "ValidationError"):
             schemas.pop(name, None)
         app.openapi_schema = document

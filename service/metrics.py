@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Iterator
+from typing import Iterator, get_args
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from prometheus_client.core import GaugeMetricFamily
 from prometheus_client.registry import Collector
 
+from schemas import JobKind, JobStatus
 from service.store import JobStore
 
 _SECONDS_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0, 60.0, 300.0, 900.0)
@@ -22,8 +23,8 @@ class _JobsByState(Collector):
     def collect(self) -> Iterator[GaugeMetricFamily]:
         family = GaugeMetricFamily("keepout_jobs", "Jobs in the store by kind and status.", labels=["kind", "status"])
         counts = self.store.counts()
-        for kind in ("solve", "learn"):
-            for status in ("queued", "running", "succeeded", "failed", "cancelled"):
+        for kind in get_args(JobKind):
+            for status in get_args(JobStatus):
                 family.add_metric([kind, status], counts.get((kind, status), 0))
         yield family
 

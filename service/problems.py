@@ -71,6 +71,63 @@ class NotReady(ServiceError):
     status, slug, title = 503, "not-ready", "Service not ready"
 
 
+# --- the causes a job fails with, stored with the job (``failure``) and served by ``JobFailed`` -------
+
+
+class SolverFault(ServiceError):
+    status, slug, title = 500, "solver-fault", "Solver fault"
+
+
+class LearnFailed(ServiceError):
+    """Learning fails only when the request's own initial game has no solution: the request's fault."""
+
+    status, slug, title = 422, "learn-failed", "Learning could not start"
+
+
+class JobTimedOut(ServiceError):
+    status, slug, title = 504, "job-timeout", "Job timed out"
+
+
+class WorkerCrashed(ServiceError):
+    status, slug, title = 500, "worker-crashed", "Worker crashed"
+
+
+class JobFailed(ServiceError):
+    """GET .../result of a failed job: the stored cause, served by ``problem_for`` as ``served_failure``."""
+
+    status, slug, title = 409, "job-failed", "The job failed"
+
+    def __init__(self, stored: str) -> None:
+        self.stored = Problem.model_validate_json(stored)
+        super().__init__(self.stored.detail or self.stored.title)
+
+
+def failure(exc: BaseException) -> dict[str, Any]:
+    """The problem document a failed job is stored with."""
+    return problem_for(exc).model_dump(exclude_none=True)
+
+
+def failure_message(problem: dict[str, Any]) -> str:
+    """The one-line ``message`` of a job that failed with ``problem``."""
+    return problem.get("detail") or problem["title"]
+
+
+def served_failure(stored: Problem, *, instance: str | None = None) -> Problem:
+    """A failed job's cause as GET .../result answers it.
+
+    A job's fault is an answer about that job, not a failure of this request: a 5xx cause is served as
+    409 (the job has no result), keeping its type, title and detail. A 4xx cause (the request could not
+    be learned from) keeps its status. Never a 5xx.
+    """
+    status = 409 if stored.status >= 500 else stored.status
+    return stored.model_copy(update={"status": status, "instance": instance})
+
+
+def field_path(loc: Iterable[Any], *, root: str = "(root)") -> str:
+    """A validation error's location as a dotted field path: ``robots.0.position_m``."""
+    return ".".join(str(part) for part in loc) or root
+
+
 def validation_errors(errors: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     """Each error as its field path (``robots.0.position_m``), a JSON pointer into the body, and what is wrong."""
     listed = []
@@ -78,7 +135,7 @@ def validation_errors(errors: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
         loc = [part if isinstance(part, int) else str(part) for part in error.get("loc", ())]
         where, path = (loc[0], loc[1:]) if loc and loc[0] in ("body", "query", "header", "path") else ("body", loc)
         entry = {
-            "field": ".".join(str(part) for part in path) or "(root)",
+            "field": field_path(path),
             "in": where,
             "detail": error.get("msg", ""),
             "type": error.get("type", ""),
@@ -95,8 +152,16 @@ def invalid_request(error: ValidationError, where: str = "body") -> RequestValid
     return RequestValidationError([{**item, "loc": (where, *item["loc"])} for item in items])
 
 
+def invalid_parameter(name: str, value: Any, error: Exception, where: str = "query") -> RequestValidationError:
+    """A parameter refused after FastAPI's own validation, reported like FastAPI's own refusals."""
+    return invalid_request(ValidationError.from_exception_data(name, [
+        {"type": "value_error", "loc": (name,), "input": value, "ctx": {"error": str(error)}}]), where=where)
+
+
 def problem_for(exc: BaseException, *, instance: str | None = None) -> Problem:
     """The problem document of any exception: the service's own, validation, HTTP, core errors, or a fault."""
+    if isinstance(exc, JobFailed):
+        return served_failure(exc.stored, instance=instance)
     if isinstance(exc, ServiceError):
         return Problem(type=problem_type(exc.slug), title=exc.title, status=exc.status, detail=exc.detail,
                        instance=instance, errors=exc.errors)
@@ -116,7 +181,7 @@ def problem_for(exc: BaseException, *, instance: str | None = None) -> Problem:
         return Problem(type=problem_type("forward-solve-failed"), title="A forward solve inside learning failed",
                        status=500, detail=str(exc), instance=instance)
     if isinstance(exc, SolverFaultError):
-        return Problem(type=problem_type("solver-fault"), title="Solver fault", status=500, detail=str(exc), instance=instance)
+        return problem_for(SolverFault(str(exc)), instance=instance)
     if isinstance(exc, KeepoutError):
         return Problem(type=problem_type("keepout-error"), title=type(exc).__name__, status=500, detail=str(exc), instance=instance)
     return Problem(type=problem_type("internal-error"), title="Internal error", status=500,
@@ -144,11 +209,15 @@ def install(app: FastAPI) -> None:
         app.add_exception_handler(kind, handle)
 
 
+# Issue 4's contract: every operation documents these problem responses.
+EVERY_OPERATION = (401, 404, 409, 413, 422)
+
+
 def documented(*statuses: int) -> dict[int | str, dict[str, Any]]:
     """OpenAPI ``responses`` entries for problem statuses."""
     descriptions = {
         401: "API key missing or wrong",
-        404: "No such job",
+        404: "No such job (or path)",
         409: "The job is not in a state that allows this",
         413: "Request body larger than the configured limit",
         422: "Invalid request: each field path and what is wrong with it",

@@ -25,6 +25,7 @@ import rerun.blueprint as rrb
 
 from core.geometry import SceneGeometry, observed_tracks, scene_geometry
 from schemas import Demonstration, Diagnostics, LearnRequest, LearnResult, Scenario, SolveResult
+from service.workers import PARTIAL_SUFFIX
 
 APPLICATION_ID = "keepout"
 _PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -54,10 +55,13 @@ def write_learn_recording(path: Path, job_id: str, request: LearnRequest, result
 
 
 class _recording:
-    """Log into ``<path>.partial``; rename to ``path`` only once flushed and closed, so a served file is whole."""
+    """Log into ``<path>.partial``; rename to ``path`` only once flushed and closed, so a served file is whole.
+
+    A kill mid-write leaves the partial file; the worker pool sweeps those.
+    """
 
     def __init__(self, path: Path, job_id: str, blueprint: rrb.Blueprint) -> None:
-        self.path, self.partial = path, path.with_name(path.name + ".partial")
+        self.path, self.partial = path, path.with_name(path.name + PARTIAL_SUFFIX)
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=job_id, send_properties=False)
         self.rec.save(self.partial, default_blueprint=blueprint)
 
@@ -117,9 +121,8 @@ def _log_hyperplanes(rec: rr.RecordingStream, geometry: SceneGeometry, time: lis
     for plane in geometry.hyperplanes:
         couple = f"{plane.ego}-{plane.obstacle}"
         if three_d:
-            low, high = geometry.z_range_m
             rec.log(f"world/koz/{couple}", rr.Cylinders3D.from_fields(
-                radii=[plane.koz_radius_m], lengths=[high - low + 2 * plane.koz_radius_m], colors=[_KOZ_COLOUR]), static=True)
+                radii=[plane.koz_radius_m], lengths=[plane.koz_length_m], colors=[_KOZ_COLOUR]), static=True)
             rec.send_columns(f"world/koz/{couple}", indexes=time, columns=rr.Cylinders3D.columns(centers=plane.centres_m))
         else:
             rec.log(f"world/koz/{couple}", rr.Ellipses2D.from_fields(

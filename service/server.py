@@ -9,7 +9,9 @@ from pathlib import Path
 import uvicorn
 from pydantic import ValidationError
 
+from service.lock import DataDirectoryInUse, DataDirectoryLock
 from service.main import create_app
+from service.problems import field_path
 from service.settings import Settings
 
 
@@ -22,9 +24,20 @@ def run(*, host: str | None = None, port: int | None = None, data_dir: str | Pat
         settings = Settings(**overrides)
     except ValidationError as error:
         for item in error.errors():
-            field = ".".join(str(part) for part in item["loc"]) or "settings"
-            print(f"error: invalid setting {field}: {item['msg']}", file=sys.stderr)
+            print(f"error: invalid setting {field_path(item['loc'], root='settings')}: {item['msg']}", file=sys.stderr)
         return 2
+    try:
+        lock = DataDirectoryLock(settings.data_dir).acquire()
+    except DataDirectoryInUse as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    try:
+        return _serve(settings)
+    finally:
+        lock.release()
+
+
+def _serve(settings: Settings) -> int:
     app = create_app(settings)
     server = uvicorn.Server(uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=settings.log_level,

@@ -21,9 +21,13 @@ from pathlib import Path
 from typing import Any, Literal
 
 from schemas import Job, JobKind, JobLinks, JobPage, JobStatus
+from service.problems import failure_message
 
 JOBS_PATH = "/v1/jobs"
+ACTIVE: tuple[JobStatus, ...] = ("queued", "running")
 TERMINAL: tuple[JobStatus, ...] = ("succeeded", "failed", "cancelled")
+# Cursors carry a job's seq, a positive SQLite INTEGER.
+_MAX_SEQ = 2**63
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -56,6 +60,8 @@ CREATE TABLE IF NOT EXISTS idempotency (
 """
 
 _JOB_COLUMNS = "id, kind, status, progress, message, created_at, started_at, finished_at"
+_N_JOB_COLUMNS = 8
+_TERMINAL_SQL = "(" + ", ".join(f"'{status}'" for status in TERMINAL) + ")"
 
 
 class IdempotencyMismatch(Exception):
@@ -77,11 +83,23 @@ class ClaimedJob:
 
 @dataclass(frozen=True)
 class StoredOutcome:
-    """What GET .../result needs: the status and whichever document the job ended with."""
+    """What GET .../result needs: the job and whichever document it ended with."""
 
-    status: JobStatus
+    job: Job
     result: str | None
     problem: str | None
+
+    @property
+    def status(self) -> JobStatus:
+        return self.job.status
+
+
+@dataclass(frozen=True)
+class StoredRecording:
+    """What GET .../recording.rrd needs: the job and its recording's file name, if it has one."""
+
+    job: Job
+    recording: str | None
 
 
 @dataclass(frozen=True)
@@ -109,13 +127,35 @@ def _encode_cursor(seq: int) -> str:
     return base64.urlsafe_b64encode(str(seq).encode()).decode().rstrip("=")
 
 
+class InvalidCursor(ValueError):
+    """A ``cursor`` this store did not hand out."""
+
+
 def decode_cursor(cursor: str) -> int:
-    """Raises ValueError for a cursor this store did not hand out."""
+    """The seq a cursor points below; InvalidCursor (a ValueError) for a cursor this store did not hand out."""
     padded = cursor + "=" * (-len(cursor) % 4)
     try:
-        return int(base64.urlsafe_b64decode(padded.encode()).decode())
+        seq = int(base64.urlsafe_b64decode(padded.encode()).decode())
     except (ValueError, UnicodeDecodeError) as error:
-        raise ValueError(f"not a cursor returned by this API: {cursor!r}") from error
+        raise InvalidCursor(f"not a cursor returned by this API: {cursor!r}") from error
+    if not 0 < seq < _MAX_SEQ:  # SQLite would overflow on it
+        raise InvalidCursor(f"not a cursor returned by this API: {cursor!r} (expected a position in 1..2**63-1)")
+    return seq
+
+
+def _requeue(db: sqlite3.Connection, where: str, args: tuple, message: str) -> int:
+    """Queue running jobs again (``where`` picks them): unclaimed, not started, no progress."""
+    cursor = db.execute("UPDATE jobs SET status = 'queued', claim = NULL, started_at = NULL, progress = 0, message = ? "
+                        f"WHERE status = 'running' AND {where}", (message, *args))
+    return cursor.rowcount
+
+
+def _fail(db: sqlite3.Connection, where: str, args: tuple, problem: dict[str, Any]) -> int:
+    """Fail running jobs (``where`` picks them) with ``problem``."""
+    cursor = db.execute("UPDATE jobs SET status = 'failed', finished_at = ?, message = ?, problem = ? "
+                        f"WHERE status = 'running' AND {where}",
+                        (time.time(), failure_message(problem), json.dumps(problem), *args))
+    return cursor.rowcount
 
 
 class JobStore:
@@ -187,7 +227,7 @@ class JobStore:
 
     def page(self, *, status: JobStatus | None = None, kind: JobKind | None = None,
              limit: int = 50, cursor: str | None = None) -> JobPage:
-        """Newest first. ``cursor`` is the ``next_cursor`` of the previous page (ValueError if forged)."""
+        """Newest first. ``cursor`` is the ``next_cursor`` of the previous page (InvalidCursor if forged)."""
         where, args = [], []
         if status is not None:
             where.append("status = ?")
@@ -207,12 +247,12 @@ class JobStore:
         return JobPage(data=[_job(row) for row in rows], next_cursor=_encode_cursor(rows[-1][-1]) if more else None)
 
     def outcome(self, job_id: str) -> StoredOutcome | None:
-        row = self._connection().execute("SELECT status, result, problem FROM jobs WHERE id = ?", (job_id,)).fetchone()
-        return None if row is None else StoredOutcome(*row)
+        row = self._connection().execute(f"SELECT {_JOB_COLUMNS}, result, problem FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None else StoredOutcome(_job(row), *row[_N_JOB_COLUMNS:])
 
-    def recording_of(self, job_id: str) -> tuple[JobStatus, str | None] | None:
-        row = self._connection().execute("SELECT status, recording FROM jobs WHERE id = ?", (job_id,)).fetchone()
-        return None if row is None else (row[0], row[1])
+    def recording_of(self, job_id: str) -> StoredRecording | None:
+        row = self._connection().execute(f"SELECT {_JOB_COLUMNS}, recording FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None else StoredRecording(_job(row), row[_N_JOB_COLUMNS])
 
     def cancel(self, job_id: str) -> Cancelled | None:
         """Queued or running -> cancelled at once. None if there is no such job."""
@@ -220,7 +260,7 @@ class JobStore:
             row = db.execute("SELECT status, claim FROM jobs WHERE id = ?", (job_id,)).fetchone()
             if row is None:
                 return None
-            if row[0] in ("queued", "running"):
+            if row[0] in ACTIVE:
                 db.execute(
                     "UPDATE jobs SET status = 'cancelled', finished_at = ?, message = 'cancelled by request' WHERE id = ?",
                     (time.time(), job_id),
@@ -293,27 +333,26 @@ class JobStore:
                 db.execute("UPDATE jobs SET attempts = attempts - 1 WHERE id = ?", (job_id,))
                 attempts -= 1
             if attempts < max_attempts:
-                db.execute("UPDATE jobs SET status = 'queued', claim = NULL, started_at = NULL, progress = 0, "
-                           "message = 're-queued: its worker stopped' WHERE id = ?", (job_id,))
+                _requeue(db, "id = ?", (job_id,), "re-queued: its worker stopped")
                 return "queued"
-            db.execute("UPDATE jobs SET status = 'failed', finished_at = ?, message = ?, problem = ? WHERE id = ?",
-                       (time.time(), problem.get("detail") or problem["title"], json.dumps(problem), job_id))
+            _fail(db, "id = ?", (job_id,), problem)
             return "failed"
 
     def fail(self, claim: str, problem: dict[str, Any]) -> bool:
-        cursor = self._connection().execute(
-            "UPDATE jobs SET status = 'failed', finished_at = ?, message = ?, problem = ? WHERE claim = ? AND status = 'running'",
-            (time.time(), problem.get("detail") or problem["title"], json.dumps(problem), claim),
-        )
-        return cursor.rowcount == 1
+        """Fail this run's job; False when the job is no longer this run's (finished or cancelled meanwhile)."""
+        return _fail(self._connection(), "claim = ?", (claim,), problem) == 1
 
-    def requeue_interrupted(self) -> int:
-        """At start-up no run can be alive: every 'running' job was interrupted by a stop, so it runs again."""
-        cursor = self._connection().execute(
-            "UPDATE jobs SET status = 'queued', claim = NULL, started_at = NULL, progress = 0, "
-            "message = 're-queued after a restart' WHERE status = 'running'"
-        )
-        return cursor.rowcount
+    def requeue_interrupted(self, *, max_attempts: int, problem: dict[str, Any]) -> tuple[int, int]:
+        """At start-up no run can be alive (one server per data directory): every 'running' job was cut short.
+
+        A graceful stop has already re-queued its runs uncounted, so what is left was stopped by a kill
+        of the whole server. Such a run counts as an attempt: a job that takes the server down with it
+        runs again until ``max_attempts``, then fails with ``problem``. Returns (re-queued, failed).
+        """
+        with self._transaction() as db:
+            requeued = _requeue(db, "attempts < ?", (max_attempts,), "re-queued after a restart")
+            failed = _fail(db, "1", (), problem)
+        return requeued, failed
 
     def queued_count(self) -> int:
         return self._connection().execute("SELECT COUNT(*) FROM jobs WHERE status = 'queued'").fetchone()[0]
@@ -322,7 +361,7 @@ class JobStore:
         """Delete terminal jobs finished before ``cutoff`` (unix s); returns their recording file names."""
         with self._transaction() as db:
             rows = db.execute(
-                "DELETE FROM jobs WHERE status IN ('succeeded', 'failed', 'cancelled') AND finished_at < ? RETURNING recording",
+                f"DELETE FROM jobs WHERE status IN {_TERMINAL_SQL} AND finished_at < ? RETURNING recording",
                 (cutoff,),
             ).fetchall()
         return [row[0] for row in rows if row[0]]
@@ -400,5 +439,15 @@ class _Transaction:
         return self.db
 
     def __exit__(self, kind: type[BaseException] | None, *_: object) -> None:
-        self.db.execute("COMMIT" if kind is None else "ROLLBACK")
+        if kind is not None:
+            self.db.execute("ROLLBACK")
+            return
+        try:
+            self.db.execute("COMMIT")
+        except BaseException:
+            # A failed COMMIT (disk full, I/O error, a deferred constraint) can leave the transaction
+            # open; this connection is reused, so roll it back or every later BEGIN fails.
+            if self.db.in_transaction:
+                self.db.execute("ROLLBACK")
+            raise
 

@@ -7,6 +7,9 @@ cancelled run by killing its worker (SIGKILL: immediate) and starting a replacem
 
 Wake-ups go through a counting semaphore released once per submission; a worker also polls every
 ``_IDLE_POLL_S`` so a lost wake-up (or a job queued by another process) only costs latency.
+
+A worker is killed for a run (cancel, timeout) only while it is still running that claim: between
+two messages it may already be on its next job.
 """
 
 from __future__ import annotations
@@ -26,16 +29,18 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
-from schemas import LearnRequest, Problem, Scenario, ScenarioLimits
+from schemas import LearnRequest, Scenario, ScenarioLimits
 from service.metrics import Metrics
-from service.problems import problem_for, problem_type
+from service.problems import JobTimedOut, LearnFailed, SolverFault, WorkerCrashed, failure, failure_message
 from service.settings import Settings
 from service.store import ClaimedJob, JobStore
 
 _IDLE_POLL_S = 0.5
 _PROGRESS_INTERVAL_S = 0.25
 _SUPERVISE_TICK_S = 0.2
-_PURGE_INTERVAL_S = 60.0
+_HOUSEKEEPING_INTERVAL_S = 60.0
+# service.recording writes <id>.rrd as <id>.rrd.partial, renamed once whole: a kill mid-write leaves one.
+PARTIAL_SUFFIX = ".partial"
 _log = logging.getLogger("keepout.workers")
 
 
@@ -64,6 +69,15 @@ class _Worker:
     ready: bool = False  # core imported, claiming jobs
     current: tuple[str, float] | None = None  # (claim, monotonic start) of the run in progress
     stop_reason: str | None = None  # set when the supervisor kills it on purpose
+    cancelled_claim: str | None = None  # cancelled before its "started" message was read: kill when it is
+
+    def kill_if_running(self, claim: str, reason: str) -> bool:
+        """Kill the process if its run in progress is ``claim``; call with the pool's lock held."""
+        if self.current is None or self.current[0] != claim or not self.process.is_alive():
+            return False
+        self.stop_reason, self.current = reason, None
+        self.process.kill()
+        return True
 
 
 @dataclass(frozen=True)
@@ -89,15 +103,19 @@ class WorkerPool:
         self._generation = itertools.count()
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
-        self._next_purge = 0.0
+        self._next_housekeeping = 0.0
 
     # --- called from the API --------------------------------------------------------------------
 
     def start(self) -> None:
         self.settings.recordings_dir.mkdir(parents=True, exist_ok=True)
-        requeued = self.store.requeue_interrupted()
-        if requeued:
-            _log.warning("re-queued %d job(s) interrupted by the previous stop", requeued)
+        _sweep_partials(self.settings.recordings_dir, older_than_s=0.0)  # no run is alive yet
+        crashed = failure(WorkerCrashed(
+            f"the server stopped while running this job, {self.settings.max_attempts} time(s)"))
+        requeued, failed = self.store.requeue_interrupted(max_attempts=self.settings.max_attempts, problem=crashed)
+        if requeued or failed:
+            _log.warning("of the job(s) interrupted by the previous stop, %d re-queued and %d failed after "
+                         "max_attempts = %d", requeued, failed, self.settings.max_attempts)
         for slot in range(self.settings.workers):
             self._spawn(slot)
         self._thread = threading.Thread(target=self._supervise, name="keepout-supervisor", daemon=True)
@@ -125,15 +143,19 @@ class WorkerPool:
         self._wake.release()
 
     def stop_run(self, claim: str) -> bool:
-        """Kill the worker running ``claim`` (the job is already cancelled in the store); it is replaced."""
+        """Kill the worker running ``claim`` (the job is already cancelled in the store); it is replaced.
+
+        If the worker's "started" message for ``claim`` has not been read yet, the kill happens when it is.
+        """
         name = claim.rsplit(":", 1)[0]
         with self._lock:
             worker = next((w for w in self._workers.values() if w.name == name), None)
-            if worker is None or not worker.process.is_alive():
+            if worker is None:
                 return False
-            worker.stop_reason = "cancel"
-            worker.process.kill()
-        return True
+            if worker.kill_if_running(claim, "cancel"):
+                return True
+            worker.cancelled_claim = claim
+        return False
 
     def health(self) -> PoolHealth:
         with self._lock:
@@ -182,7 +204,7 @@ class WorkerPool:
         for worker in {w.name: w for w in exited}.values():
             self._replace(worker)
         self._enforce_timeouts()
-        self._purge_expired()
+        self._housekeeping()
 
     def _drain(self, worker: _Worker) -> None:
         try:
@@ -196,10 +218,16 @@ class WorkerPool:
             worker.ready = True
             self.metrics.workers_alive.set(self.health().alive)
         elif message[0] == "started":
-            worker.current = (message[1], time.monotonic())
+            with self._lock:
+                worker.current = (message[1], time.monotonic())
+                if worker.cancelled_claim == message[1]:
+                    worker.kill_if_running(message[1], "cancel")
         elif message[0] == "finished":
-            _, _claim, kind, status, solve_s, run_s = message
-            worker.current = None
+            _, claim, kind, status, solve_s, run_s = message
+            with self._lock:
+                worker.current = None
+                if worker.cancelled_claim == claim:
+                    worker.cancelled_claim = None
             self.metrics.finished.labels(kind=kind, status=status).inc()
             if solve_s is not None:
                 self.metrics.solve_seconds.labels(kind=kind).observe(solve_s)
@@ -212,9 +240,8 @@ class WorkerPool:
         reason = worker.stop_reason or "crash"
         if reason == "crash":
             _log.error("worker %s exited with code %s", worker.name, code)
-        crash = Problem(type=problem_type("worker-crashed"), title="Worker crashed", status=500,
-                        detail=f"the worker process running this job exited with code {code}, "
-                               f"{self.settings.max_attempts} time(s)").model_dump(exclude_none=True)
+        crash = failure(WorkerCrashed(f"the worker process running this job exited with code {code}, "
+                                      f"{self.settings.max_attempts} time(s)"))
         for claim in self.store.running_claims(worker.name):
             self.store.release(claim, max_attempts=self.settings.max_attempts, problem=crash,
                                count_attempt=worker.stop_reason is None)
@@ -228,22 +255,36 @@ class WorkerPool:
         limit = self.settings.job_timeout_s
         now = time.monotonic()
         with self._lock:
-            overdue = [w for w in self._workers.values() if w.current is not None and now - w.current[1] > limit]
-        for worker in overdue:
-            claim = worker.current[0]
-            problem = Problem(type=problem_type("job-timeout"), title="Job timed out", status=504,
-                              detail=f"the run exceeded job_timeout_s = {limit:g} s and was stopped")
-            self.store.fail(claim, problem.model_dump(exclude_none=True))
-            worker.stop_reason, worker.current = "timeout", None
-            worker.process.kill()
+            overdue = [(w, w.current[0]) for w in self._workers.values() if w.current is not None and now - w.current[1] > limit]
+        for worker, claim in overdue:
+            timed_out = failure(JobTimedOut(f"the run exceeded job_timeout_s = {limit:g} s and was stopped"))
+            # Fenced on the claim: False when the run finished meanwhile, and then its worker is left alone.
+            if self.store.fail(claim, timed_out):
+                with self._lock:
+                    worker.kill_if_running(claim, "timeout")
 
-    def _purge_expired(self) -> None:
-        days = self.settings.retention_days
-        if days is None or time.monotonic() < self._next_purge:
+    def _housekeeping(self, *, force: bool = False) -> None:
+        """Every _HOUSEKEEPING_INTERVAL_S: sweep orphaned partial recordings, purge jobs past retention."""
+        if not force and time.monotonic() < self._next_housekeeping:
             return
-        self._next_purge = time.monotonic() + _PURGE_INTERVAL_S
-        for name in self.store.purge_finished_before(time.time() - days * 86400.0):
-            (self.settings.recordings_dir / name).unlink(missing_ok=True)
+        self._next_housekeeping = time.monotonic() + _HOUSEKEEPING_INTERVAL_S
+        # A run is stopped after job_timeout_s, so a partial file untouched for longer has no writer left.
+        _sweep_partials(self.settings.recordings_dir, older_than_s=self.settings.job_timeout_s)
+        days = self.settings.retention_days
+        if days is not None:
+            for name in self.store.purge_finished_before(time.time() - days * 86400.0):
+                (self.settings.recordings_dir / name).unlink(missing_ok=True)
+
+
+def _sweep_partials(directory: Path, *, older_than_s: float) -> None:
+    cutoff = time.time() - older_than_s
+    for path in directory.glob(f"*{PARTIAL_SUFFIX}"):
+        try:
+            if path.stat().st_mtime <= cutoff:
+                path.unlink()
+                _log.warning("removed %s, a recording left unfinished by a stopped run", path.name)
+        except FileNotFoundError:
+            pass  # renamed or removed meanwhile
 
 
 # --- the worker process -------------------------------------------------------------------------
@@ -312,13 +353,7 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig) -> Outcome:
         message = result.message
         if result.status == "failed":
             status = "failed"
-            if job.kind == "solve":
-                problem = Problem(type=problem_type("solver-fault"), title="Solver fault", status=500,
-                                  detail=result.message)
-            else:  # learning fails only when the request's own initial game has no solution
-                problem = Problem(type=problem_type("learn-failed"), title="Learning could not start", status=422,
-                                  detail=result.message)
-            problem = problem.model_dump(exclude_none=True)
+            problem = failure(SolverFault(result.message) if job.kind == "solve" else LearnFailed(result.message))
         else:
             status = "succeeded"
             if config.recordings:
@@ -326,8 +361,8 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig) -> Outcome:
                 message += note
     except Exception as exc:  # a job's failure is data for the client, not a crash of the worker
         _log.warning("job %s failed", job.id, exc_info=True)
-        problem = problem_for(exc).model_dump(exclude_none=True)
-        status, message = "failed", problem.get("detail") or problem["title"]
+        problem = failure(exc)
+        status, message = "failed", failure_message(problem)
     stored = store.finish(job.claim, status, message, result=result_json, problem=problem, recording=recording)
     if not stored and recording is not None:
         (config.recordings_dir / recording).unlink(missing_ok=True)  # cancelled meanwhile: nothing will serve it

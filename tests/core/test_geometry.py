@@ -7,7 +7,7 @@ import numpy as np
 import core
 from core.geometry import observed_tracks, scene_geometry
 from schemas import Observation
-from tests.builders import observation_of, paper_scenario
+from tests.builders import example, observation_of, paper_scenario
 
 TOL = 1e-9
 
@@ -40,3 +40,11 @@ def test_observed_tracks_drop_missing_steps():
     observation = Observation.model_validate(observation_of(paper_scenario(), missing_steps=(3, 7)))
     times, positions = observed_tracks(observation)["r1"]
     assert len(times) == len(positions) == len(observation.times_s) - 2 and 3 * 5.0 not in times
+
+
+def test_3d_keep_out_cylinders_span_every_robots_z_plus_a_radius_each_side():
+    geometry = scene_geometry(core.solve(example("3d_2robot")))
+    z = np.concatenate([positions[:, 2] for positions in geometry.positions_m.values()])
+    for plane in geometry.hyperplanes:
+        assert np.isclose(plane.koz_length_m, np.ptp(z) + 2 * plane.koz_radius_m)
+    assert all(plane.koz_length_m == 0.0 for plane in scene_geometry(core.solve(paper_scenario())).hyperplanes)

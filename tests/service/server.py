@@ -19,6 +19,11 @@ JOB_TIMEOUT_S = 30.0
 POLL_INTERVAL_S = 0.02
 TERMINAL = ("succeeded", "failed", "cancelled")
 API_KEY = "test-key-0123456789"
+# What a solve recording of a two-robot scenario (r1, r2, one couple) contains.
+SOLVE_ENTITIES = {
+    "/world/robots/r1", "/world/robots/r2", "/world/paths/r1", "/world/paths/r2", "/world/goals/r1", "/world/goals/r2",
+    "/world/koz/r1-r2", "/world/hyperplanes/r1-r2", "/world/thrust/r1", "/world/thrust/r2",
+}
 
 
 def free_port() -> int:
@@ -155,3 +160,14 @@ def _normalise(key: str) -> str:
     name, labels = key[:-1].split("{", 1)
     parts = sorted(part for part in labels.split(",") if part)
     return name + "{" + ",".join(parts) + "}"
+
+
+def verify_rrd(path: Path) -> None:
+    verified = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60)
+    assert verified.returncode == 0, f"rrd verify failed:\n{verified.stdout}\n{verified.stderr}"
+
+
+def entity_paths(path: Path) -> set[str]:
+    from rerun.chunk import RrdReader  # here: the benchmark imports this module and needs no rerun
+
+    return {chunk.entity_path for chunk in RrdReader(path).stream()}

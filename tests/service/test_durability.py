@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import os
 import signal
+import subprocess
+import sys
 import time
+
+import httpx
 
 from tests.builders import paper_scenario
 from tests.service.scenarios import slow_scenario
-from tests.service.server import API_KEY, Server, metric, pid_alive, submit, wait_for
+from tests.service.server import API_KEY, ROOT, Server, free_port, metric, pid_alive, submit, wait_for
 
 WORKER_EXIT_DEADLINE_S = 5.0
 
@@ -51,3 +55,18 @@ def test_crashed_workers_are_replaced_and_their_job_runs_again(server, client):
     done = wait_for(client, job, timeout=30.0)
     assert done["status"] == "succeeded", done
     assert metric(client, "keepout_worker_restarts_total", reason="crash") == crashes + 2
+
+
+def test_a_second_server_on_the_same_data_directory_refuses_to_start(tmp_path):
+    data = tmp_path / "data"
+    first = Server(data_dir=data, workers=0, env={}).start()
+    try:
+        second = subprocess.run(
+            [sys.executable, "-m", "service.cli", "serve", "--port", str(free_port()), "--data-dir", str(data), "--workers", "0"],
+            cwd=ROOT, capture_output=True, text=True, timeout=20, env={**os.environ, "KEEPOUT_LOG_LEVEL": "warning"},
+        )
+        assert second.returncode != 0
+        assert str(data) in second.stderr and "another keepout serve" in second.stderr, second.stderr
+        assert first.process.poll() is None and httpx.get(f"{first.base_url}/readyz").status_code == 200
+    finally:
+        first.stop()

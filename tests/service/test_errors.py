@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 
 from tests.builders import paper_scenario, modified
@@ -65,9 +66,10 @@ def test_oversized_body_is_413_with_or_without_content_length(client):
 def test_api_key_is_required(anonymous, client):
     body = problem(anonymous.post("/v1/solve", json=paper_scenario()), 401)
     assert "Authorization: Bearer" in body["detail"]
-    assert problem(anonymous.get("/v1/jobs"), 401)
-    assert problem(anonymous.get("/metrics"), 401)
-    assert problem(anonymous.get("/v1/jobs", headers={"X-API-Key": "wrong-key-123"}), 401)
+    for refused in (anonymous.get("/v1/jobs"), anonymous.get("/metrics"),
+                    anonymous.get("/v1/jobs", headers={"X-API-Key": "wrong-key-123"})):
+        assert problem(refused, 401)["type"] == "urn:keepout:problem:unauthorized"
+        assert refused.headers["www-authenticate"].startswith("Bearer")
     assert anonymous.get("/livez").status_code == 200, "probes stay open"
     assert anonymous.get("/readyz").status_code == 200
     assert client.get("/v1/jobs").status_code == 200
@@ -91,12 +93,25 @@ def test_openapi_has_stable_operation_ids_and_documented_problems(client):
     operations = {op["operationId"]: (path, method, op) for path, ops in document["paths"].items() for method, op in ops.items()}
     assert {"submit_solve", "submit_learn", "get_job", "list_jobs", "get_job_result", "get_job_recording", "cancel_job",
             "livez", "readyz", "metrics"} <= set(operations)
+    for name, (_, _, operation) in operations.items():  # issue 4: the same problem responses everywhere
+        assert {"401", "404", "409", "413", "422"} <= set(operation["responses"]), name
+        assert operation["responses"]["422"]["content"][PROBLEM]["schema"]["$ref"].endswith("/Problem"), name
     for name in ("submit_solve", "submit_learn"):
-        assert {"202", "401", "413", "422"} <= set(operations[name][2]["responses"])
-    for name in ("get_job", "get_job_result", "get_job_recording", "cancel_job"):
-        assert {"401", "404"} <= set(operations[name][2]["responses"])
-    for name in ("get_job_result", "get_job_recording", "cancel_job"):
-        assert "409" in operations[name][2]["responses"]
+        assert "202" in operations[name][2]["responses"]
+    assert "HTTPValidationError" not in document["components"]["schemas"]
     body = operations["submit_solve"][2]["requestBody"]["content"]["application/json"]["schema"]
     assert body == {"$ref": "#/components/schemas/Scenario"} and "Scenario" in document["components"]["schemas"]
     assert operations["get_job"][2]["responses"]["404"]["content"][PROBLEM]["schema"]["$ref"].endswith("/Problem")
+
+
+def test_a_deeply_nested_body_is_422_not_a_crash(client):
+    nested = b"[" * 50_000 + b"]" * 50_000  # under the 200000-byte limit
+    body = problem(client.post("/v1/solve", content=nested), 422)
+    assert body["errors"][0]["type"] == "json_invalid" and "recursion" in body["errors"][0]["detail"]
+
+
+def test_cursors_out_of_the_sequence_range_are_422(client):
+    for seq in (2**70, 2**63, 0, -5):
+        cursor = base64.urlsafe_b64encode(str(seq).encode()).decode().rstrip("=")
+        (error,) = problem(client.get("/v1/jobs", params={"cursor": cursor}), 422)["errors"]
+        assert error["field"] == "cursor" and error["in"] == "query", seq

@@ -6,8 +6,7 @@ import pytest
 from rerun.chunk import RrdReader
 
 from tests.service.scenarios import infeasible_scenario, paper_learn_request
-from tests.service.server import submit, wait_for
-from tests.service.test_solve_api import SOLVE_ENTITIES, verify_rrd
+from tests.service.server import SOLVE_ENTITIES, submit, verify_rrd, wait_for
 
 # Noiseless data: the paper's (omega, rho) are recovered to this relative error.
 RECOVERY_REL_TOL = 1e-3

@@ -2,32 +2,15 @@
 
 from __future__ import annotations
 
-import subprocess
-import sys
-
 import numpy as np
-import pytest
 from rerun.chunk import RrdReader
 
 from tests.builders import paper_scenario
 from tests.service.scenarios import infeasible_scenario
-from tests.service.server import submit, wait_for
+from tests.service.server import SOLVE_ENTITIES, entity_paths, submit, verify_rrd, wait_for
 
 # Hyperplane rows hold to the solver's tolerance; a planar distance below rho by more is a collision.
 SEPARATION_TOLERANCE_M = 1e-6
-SOLVE_ENTITIES = {
-    "/world/robots/r1", "/world/robots/r2", "/world/paths/r1", "/world/paths/r2", "/world/goals/r1", "/world/goals/r2",
-    "/world/koz/r1-r2", "/world/hyperplanes/r1-r2", "/world/thrust/r1", "/world/thrust/r2",
-}
-
-
-def entity_paths(path) -> set[str]:
-    return {chunk.entity_path for chunk in RrdReader(path).stream()}
-
-
-def verify_rrd(path) -> None:
-    verified = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(path)], capture_output=True, text=True, timeout=60)
-    assert verified.returncode == 0, f"rrd verify failed:\n{verified.stdout}\n{verified.stderr}"
 
 
 def test_paper_scenario_solves_collision_free_with_a_verified_recording(client, tmp_path):

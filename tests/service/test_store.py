@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import base64
+import sqlite3
 import threading
 import time
 
 import pytest
 
-from service.store import IdempotencyMismatch, JobStore
+from service.store import IdempotencyMismatch, JobStore, decode_cursor
 
 
 @pytest.fixture
@@ -50,7 +52,7 @@ def test_crashed_runs_are_requeued_then_failed_after_max_attempts(store):
 def test_restart_requeues_interrupted_runs(store):
     running, waiting = queue(store, 2)
     store.claim("old-boot")
-    assert store.requeue_interrupted() == 1
+    assert store.requeue_interrupted(max_attempts=2, problem={"title": "stopped"}) == (1, 0)
     assert store.get(running).status == "queued" and store.get(waiting).status == "queued"
 
 
@@ -93,3 +95,31 @@ def test_pages_are_newest_first_and_forged_cursors_refused(store):
     assert [j.id for j in first.data + second.data] == ids[::-1] and second.next_cursor is None
     with pytest.raises(ValueError, match="not a cursor"):
         store.page(cursor="%%%")
+
+
+@pytest.mark.parametrize("seq", [0, -1, 2**63, 2**70])
+def test_cursors_outside_the_sequence_range_are_refused(seq):
+    forged = base64.urlsafe_b64encode(str(seq).encode()).decode()
+    with pytest.raises(ValueError, match="not a cursor"):
+        decode_cursor(forged)
+
+
+def test_a_failed_commit_rolls_back_and_leaves_the_store_usable(store):
+    with pytest.raises(sqlite3.IntegrityError):
+        with store._transaction() as db:
+            # Deferred foreign keys are checked by COMMIT itself: this COMMIT fails.
+            db.execute("PRAGMA defer_foreign_keys = ON")
+            db.execute("INSERT INTO idempotency (key, fingerprint, job_id, created_at) VALUES ('k', 'f', 'no-such-job', 0)")
+    assert not store._connection().in_transaction
+    assert len(queue(store, 2)) == 2, "later transactions on the same connection still begin"
+    assert store.cancel(store.page().data[0].id).job.status == "cancelled"
+
+
+def test_restarts_count_attempts_so_a_job_that_kills_the_server_is_failed(store):
+    (job_id,) = queue(store)
+    crash = {"type": "urn:keepout:problem:server-stopped", "title": "Server stopped", "status": 500, "detail": "twice"}
+    store.claim("boot-1")  # attempt 1, then the server dies
+    assert store.requeue_interrupted(max_attempts=2, problem=crash) == (1, 0)
+    store.claim("boot-2")  # attempt 2, and it dies again
+    assert store.requeue_interrupted(max_attempts=2, problem=crash) == (0, 1)
+    assert store.get(job_id).status == "failed" and store.get(job_id).message == "twice"

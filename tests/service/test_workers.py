@@ -49,6 +49,6 @@ def test_a_solved_job_stores_its_result_and_recording(setup):
     job, _ = store.submit("solve", json.dumps(paper_scenario()), {"soft": False})
     assert run_job(store.claim("w"), store, config).status == "succeeded"
     assert json.loads(store.outcome(job.id).result)["status"] == "solved"
-    status, name = store.recording_of(job.id)
-    assert (config.recordings_dir / name).stat().st_size > 0
+    stored = store.recording_of(job.id)
+    assert stored.job.status == "succeeded" and (config.recordings_dir / stored.recording).stat().st_size > 0
     assert not list(config.recordings_dir.glob("*.partial")), "only whole recordings are left"

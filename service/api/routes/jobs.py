@@ -2,37 +2,38 @@
 
 from __future__ import annotations
 
-import json
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Response
 from fastapi.responses import FileResponse
-from pydantic import ValidationError
 
-from schemas import Job, JobKind, JobPage, JobStatus, LearnRequest, LearnResult, Problem, Scenario, SolveResult
+from schemas import Job, JobKind, JobPage, JobStatus, LearnRequest, LearnResult, Scenario, SolveResult
 from service.deps import (
     IdempotencyKeyDep,
     JobDep,
+    JobIdDep,
     LearnBody,
     MetricsDep,
+    OutcomeDep,
     PoolDep,
+    RecordingDep,
     ScenarioBody,
     SettingsDep,
     StoreDep,
     Submission,
+    found,
     require_api_key,
 )
 from service.problems import (
     IdempotencyKeyReused,
     JobAlreadyFinished,
     JobCancelled,
+    JobFailed,
     JobNotFinished,
     NotFound,
-    documented,
-    invalid_request,
-    problem_response,
+    invalid_parameter,
 )
-from service.store import IdempotencyMismatch, decode_cursor
+from service.store import ACTIVE, IdempotencyMismatch, InvalidCursor
 
 router = APIRouter(prefix="/v1", tags=["jobs"], dependencies=[Depends(require_api_key)])
 
@@ -47,7 +48,7 @@ def _body_schema(model: type) -> dict:
 def _accept(kind: JobKind, submission: Submission, options: dict, key: str | None,
             store: StoreDep, pool: PoolDep, metrics: MetricsDep, response: Response) -> Job:
     try:
-        job, created = store.submit(kind, submission.model.model_dump_json(), options, idempotency_key=key,
+        job, created = store.submit(kind, submission.canonical, options, idempotency_key=key,
                                     fingerprint=submission.fingerprint(kind, options))
     except IdempotencyMismatch as mismatch:
         raise IdempotencyKeyReused(
@@ -64,7 +65,7 @@ def _accept(kind: JobKind, submission: Submission, options: dict, key: str | Non
 
 @router.post("/solve", status_code=202, response_model=Job, operation_id="submit_solve",
              summary="Queue a forward solve of a scenario",
-             responses={**_ACCEPTED, **documented(401, 413, 422)}, openapi_extra=_body_schema(Scenario))
+             responses=_ACCEPTED, openapi_extra=_body_schema(Scenario))
 def submit_solve(submission: ScenarioBody, store: StoreDep, pool: PoolDep, metrics: MetricsDep, response: Response,
                  idempotency_key: IdempotencyKeyDep = None,
                  soft: Annotated[bool, Query(description="If infeasible, return the least-violating plan.")] = False) -> Job:
@@ -73,85 +74,66 @@ def submit_solve(submission: ScenarioBody, store: StoreDep, pool: PoolDep, metri
 
 @router.post("/learn", status_code=202, response_model=Job, operation_id="submit_learn",
              summary="Queue learning hyperplane parameters from observed trajectories",
-             responses={**_ACCEPTED, **documented(401, 413, 422)}, openapi_extra=_body_schema(LearnRequest))
+             responses=_ACCEPTED, openapi_extra=_body_schema(LearnRequest))
 def submit_learn(submission: LearnBody, store: StoreDep, pool: PoolDep, metrics: MetricsDep, response: Response,
                  idempotency_key: IdempotencyKeyDep = None) -> Job:
     return _accept("learn", submission, {}, idempotency_key, store, pool, metrics, response)
 
 
-@router.get("/jobs", response_model=JobPage, operation_id="list_jobs", summary="A page of jobs, newest first",
-            responses=documented(401, 422))
+@router.get("/jobs", response_model=JobPage, operation_id="list_jobs", summary="A page of jobs, newest first")
 def list_jobs(store: StoreDep, status: JobStatus | None = None, kind: JobKind | None = None,
               limit: Annotated[int, Query(ge=1, le=1000)] = 50,
               cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None) -> JobPage:
-    if cursor is not None:
-        try:
-            decode_cursor(cursor)
-        except ValueError as error:
-            raise invalid_request(ValidationError.from_exception_data("cursor", [
-                {"type": "value_error", "loc": ("cursor",), "input": cursor, "ctx": {"error": str(error)}}]), where="query") from error
-    return store.page(status=status, kind=kind, limit=limit, cursor=cursor)
+    try:
+        return store.page(status=status, kind=kind, limit=limit, cursor=cursor)
+    except InvalidCursor as error:
+        raise invalid_parameter("cursor", cursor, error) from error
 
 
-@router.get("/jobs/{job_id}", response_model=Job, operation_id="get_job", summary="One job",
-            responses=documented(401, 404))
+@router.get("/jobs/{job_id}", response_model=Job, operation_id="get_job", summary="One job")
 def get_job(job: JobDep) -> Job:
     return job
 
 
 @router.get("/jobs/{job_id}/result", operation_id="get_job_result", summary="The result of a finished job",
-            response_model=SolveResult | LearnResult, responses=documented(401, 404, 409))
-def get_job_result(job: JobDep, store: StoreDep) -> Response:
-    outcome = store.outcome(job.id)
-    if outcome is None:
-        raise NotFound(f"no job with id {job.id!r}")
-    if outcome.status == "succeeded":
+            response_model=SolveResult | LearnResult)
+def get_job_result(outcome: OutcomeDep) -> Response:
+    job = outcome.job
+    if job.status == "succeeded":
         return Response(outcome.result, media_type="application/json")
-    if outcome.status == "failed":
-        problem = Problem.model_validate(json.loads(outcome.problem))
-        # A job's fault is an answer about that job, not a failure of this request: it is served as a
-        # 409 (the job has no result), keeping the cause's type, title and detail. Never a 5xx.
-        if problem.status >= 500:
-            problem.status = 409
-        return problem_response(problem)
-    if outcome.status == "cancelled":
+    if job.status == "failed":
+        raise JobFailed(outcome.problem)
+    if job.status == "cancelled":
         raise JobCancelled(f"job {job.id} was cancelled; it has no result")
-    raise JobNotFinished(f"job {job.id} is {outcome.status}; poll {job.links.self} until it has finished")
+    raise JobNotFinished(f"job {job.id} is {job.status}; poll {job.links.self} until it has finished")
 
 
 @router.get("/jobs/{job_id}/recording.rrd", operation_id="get_job_recording", summary="The job's Rerun recording",
             response_class=FileResponse, responses={
-                200: {"description": "The Rerun recording (.rrd)", "content": {"application/octet-stream": {}}},
-                **documented(401, 404, 409)})
-def get_job_recording(job: JobDep, store: StoreDep, settings: SettingsDep) -> FileResponse:
-    found = store.recording_of(job.id)
-    if found is None:
-        raise NotFound(f"no job with id {job.id!r}")
-    status, name = found
-    if status in ("queued", "running"):
-        raise JobNotFinished(f"job {job.id} is {status}; its recording is written when it finishes")
-    path = settings.recordings_dir / name if name else None
+                200: {"description": "The Rerun recording (.rrd)", "content": {"application/octet-stream": {}}}})
+def get_job_recording(stored: RecordingDep, settings: SettingsDep) -> FileResponse:
+    job = stored.job
+    if job.status in ACTIVE:
+        raise JobNotFinished(f"job {job.id} is {job.status}; its recording is written when it finishes")
+    path = settings.recordings_dir / stored.recording if stored.recording else None
     if path is None or not path.is_file():
-        raise NotFound(f"job {job.id} ({status}) has no recording")
+        raise NotFound(f"job {job.id} ({job.status}) has no recording")
     return FileResponse(path, media_type="application/octet-stream", filename=f"{job.id}.rrd")
 
 
 @router.delete("/jobs/{job_id}", response_model=Job, operation_id="cancel_job",
                summary="Cancel a job (a running one stops within 1 s); with purge=true also delete it",
-               responses={204: {"description": "Purged: the job, its result and recording are deleted."},
-                          **documented(401, 404, 409)})
-def cancel_job(job: JobDep, store: StoreDep, pool: PoolDep, settings: SettingsDep,
+               responses={204: {"description": "Purged: the job, its result and recording are deleted."}})
+def cancel_job(job_id: JobIdDep, store: StoreDep, pool: PoolDep, settings: SettingsDep,
                purge: Annotated[bool, Query(description="Delete the job, its result and recording.")] = False) -> Job | Response:
-    cancelled = store.cancel(job.id)
-    if cancelled is None:
-        raise NotFound(f"no job with id {job.id!r}")
+    cancelled = found(store.cancel(job_id), job_id)  # the lookup is the cancel's own transaction
     if cancelled.previous == "running" and cancelled.claim is not None:
         pool.stop_run(cancelled.claim)
     if purge:
-        recording = store.delete(job.id)
+        recording = store.delete(job_id)
         if recording:
             (settings.recordings_dir / recording).unlink(missing_ok=True)
         return Response(status_code=204)
-    if cancelled.previous not in ("queued", "running"):
-        raise JobAlreadyFinished(f"job {job.id} is already {cancelled.previous}; DELETE with ?purge=true removes it")
+    if cancelled.previous not in ACTIVE:
+        raise JobAlreadyFinished(f"job {job_id} is already {cancelled.previous}; DELETE with ?purge=true removes it")
     return cancelled.job
