@@ -23,7 +23,7 @@ from core.game import GameParameters, GameShape
 class KKTReport:
     stationarity: float  # relative to the size of the terms that must cancel
     primal_infeasibility_m: float  # dynamics (m or m/s), thrust box (N), hyperplanes (m)
-    dual_infeasibility: float  # most negative hyperplane multiplier
+    dual_infeasibility: float  # most negative hyperplane multiplier, relative to the multipliers' scale
     complementarity: float  # max |mu * H| and |nu * slack|, relative like stationarity
     margins: np.ndarray | None = field(default=None, repr=False)  # (C, K) H_{c,k}, as checked
 
@@ -118,11 +118,15 @@ def kkt_report(
     box_violation = float(np.max(np.abs(controls) - params.max_thrust[:, None, None], initial=0.0))
     margins = hyperplane_margins(shape, params, states, normals)
     hyper_violation = float(np.max(-margins, initial=0.0))
-    dual = float(np.max(-hyperplane_multipliers, initial=0.0))
+    # mu is in cost per metre, like the costates' position part: judge its sign and mu*H against
+    # that scale (never below the largest mu itself) and the problem's length scale, so neither
+    # check turns absolute when the weights are small.
+    mu_scale = max(float(np.abs(hyperplane_multipliers).max(initial=0.0)), float(np.abs(costate[:, 1:, :d]).max()), 1e-300)
+    dual = float(np.max(-hyperplane_multipliers, initial=0.0)) / mu_scale
     if shape.n_couples:
-        # mu is in units of cost per metre: compare mu*H with the cost gradients it balances.
-        mu_scale = max(float(np.abs(hyperplane_multipliers).max()), 1e-12)
-        complementarity = max(complementarity, float(np.abs(hyperplane_multipliers * margins).max() / max(mu_scale, 1.0)))
+        travel_m = float(np.abs(params.initial_states[:, :d] - params.goals).max(initial=0.0))
+        length_m = max(travel_m, float(params.koz_radius.max()), 1.0)
+        complementarity = max(complementarity, float(np.abs(hyperplane_multipliers * margins).max()) / (mu_scale * length_m))
     return KKTReport(
         stationarity=stationarity,
         primal_infeasibility_m=max(dynamics_error, max(box_violation, 0.0), hyper_violation),

@@ -18,6 +18,11 @@ from schemas import Diagnostics, HyperplaneReport, RobotTrajectory, Scenario, So
 
 # Accept a fast-path answer only when the independent per-robot KKT check agrees.
 KKT_TOLERANCE = 1e-6
+# Above this ratio of goal to thrust curvature, double precision cannot resolve the thrust
+# gradients next to the goal gradients (the paper's ratio is 4e8; 4e11 still solved, 4e12 did not).
+CONDITIONING_LIMIT = 1e12
+# PIQP verdicts after which only the phase-1 certificate is worth running.
+INFEASIBILITY_VERDICTS = ("primal infeasible", "dual infeasible")
 # A hyperplane row is reported active when its margin is below this many metres.
 ACTIVE_MARGIN_M = 1e-6
 
@@ -79,10 +84,11 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
     """
     solvers = solvers_for(shape)
     p = params.pack(build_template(shape).layout)
-    notes = []
+    notes, warm_start = [], None
     for scaled in (True, False):
-        # Raw PIQP is the second try, when the scaled answer was not accurate enough: the thrust
-        # gradients can be resolved better unscaled.
+        # Raw PIQP is the second try: badly conditioned weights (goal_weight 1e3, control_weight
+        # 1e-8 on the paper) stall the scaled problem but not the raw one, and vice versa for the
+        # velocity sweep.
         fast = solvers.solve_piqp(p, params, scaled=scaled)
         label = "piqp" if scaled else "piqp-unscaled"
         if fast.success:
@@ -90,9 +96,11 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
             if equilibrium.kkt.is_optimal(KKT_TOLERANCE):
                 return Outcome(equilibrium, None, label if not notes else f"{label} ({notes[0]})")
             notes.append(f"{label} answered with KKT residual {equilibrium.kkt.residual:.2e}")
+            warm_start = fast.z
         else:
             notes.append(f"{label} stopped with '{fast.status_text}'")
-            break  # an infeasibility or iteration-limit verdict goes straight to the certificate
+            if fast.status_text in INFEASIBILITY_VERDICTS:
+                break  # the certificate decides; a second PIQP run would only repeat the verdict
     note = "; ".join(notes)
     certificate = solvers.phase_one(p)
     outcome = Outcome(None, certificate, note)
@@ -101,15 +109,20 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
         return outcome
     if outcome.infeasible:
         return outcome
-    fallback = solvers.solve_ipopt(p, fast.z if fast.success else certificate.z)
-    fallback.solver = "ipopt-fallback"
-    if fallback.success:
-        equilibrium = unpack(shape, params, fallback)
-        if equilibrium.kkt.is_optimal(KKT_TOLERANCE):
-            return Outcome(equilibrium, certificate, f"ipopt-fallback ({note})")
-        note += f"; ipopt answered with KKT residual {equilibrium.kkt.residual:.2e}"
-    else:
-        note += f"; ipopt stopped with '{fallback.status_text}'"
+    # Not from the phase-1 point: a vertex of the LP sits on many bounds at once and IPOPT stopped
+    # short of the KKT tolerance from there (paper, goal_weight 1e3); from zero it does not.
+    starts = [warm_start, None] if warm_start is not None else [None]
+    for z_start in starts:
+        fallback = solvers.solve_ipopt(p, z_start)
+        fallback.solver = "ipopt-fallback"
+        start_label = "warm" if z_start is not None else "cold"
+        if fallback.success:
+            equilibrium = unpack(shape, params, fallback)
+            if equilibrium.kkt.is_optimal(KKT_TOLERANCE):
+                return Outcome(equilibrium, certificate, f"ipopt-fallback ({note})")
+            note += f"; ipopt ({start_label}) answered with KKT residual {equilibrium.kkt.residual:.2e}"
+        else:
+            note += f"; ipopt ({start_label}) stopped with '{fallback.status_text}'"
     outcome.note = note
     return outcome
 
@@ -133,7 +146,7 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
             f" although phase 1 finds it feasible (violation {outcome.certificate.total_violation_m:.1e} m)")
         return SolveResult(
             status="failed",
-            message=f"Solver fault{violation}: {outcome.note}.",
+            message=f"Solver fault{violation}: {outcome.note}.{_conditioning_hint(scenario)}",
             diagnostics=Diagnostics(solver="highs-phase1", solve_ms=elapsed),
         )
     certificate = outcome.certificate
@@ -169,6 +182,18 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
     # The per-robot KKT system of the hard game does not hold for a plan that violates it.
     result.diagnostics.kkt_residual = None
     return result
+
+
+def _conditioning_hint(scenario: Scenario) -> str:
+    """Name the likely cause when goal and thrust weights differ by so much that no solver can resolve both."""
+    travel_m = max(max(abs(a - b) for a, b in zip(r.position_m, r.goal_m)) for r in scenario.robots)
+    goal = scenario.cost.goal_weight * max(travel_m, 1.0) ** 2
+    thrust = min(r.control_weight * r.max_thrust_n**2 for r in scenario.robots)
+    ratio = goal / thrust
+    if ratio < CONDITIONING_LIMIT:
+        return ""
+    return (f" The weights are badly conditioned: goal_weight*travel^2 / (control_weight*max_thrust_n^2) = {ratio:.1e}"
+            f" (above {CONDITIONING_LIMIT:.0e}); bring goal_weight and control_weight closer together.")
 
 
 def _times(scenario: Scenario) -> list[float]:

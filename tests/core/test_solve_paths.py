@@ -41,7 +41,8 @@ def test_ipopt_fallback_answers_when_the_fast_path_fails(monkeypatch):
     monkeypatch.setattr(core.qp.Solvers, "solve_piqp", failing)
     result = core.solve(paper_scenario())
     assert result.status == "solved"
-    assert result.diagnostics.solver.startswith("ipopt-fallback (piqp stopped with 'max iterations reached')")
+    assert result.diagnostics.solver.startswith("ipopt-fallback (piqp stopped with 'max iterations reached'")
+    assert "piqp-unscaled stopped with" in result.diagnostics.solver  # an iteration limit earns the raw retry
     assert result.diagnostics.kkt_residual <= 1e-6
     assert result.diagnostics.objective == pytest.approx(reference.diagnostics.objective, rel=OBJECTIVE_RTOL)
 
@@ -65,3 +66,41 @@ def test_single_robot_without_couples():
     result = core.solve(scenario)
     assert result.status == "solved" and result.diagnostics.min_separation_m is None
     assert abs(result.robots[0].positions_m[-1][1] + 100) < 1.0
+
+
+@pytest.mark.parametrize("goal_weight", [1e-4, 1.0, 1e3])
+def test_a_range_of_goal_weights_is_solved_to_the_kkt_tolerance(goal_weight):
+    scenario = paper_scenario()
+    scenario["cost"]["goal_weight"] = goal_weight
+    result = core.solve(scenario)
+    assert result.status == "solved", result.message
+    assert result.diagnostics.kkt_residual <= 1e-6
+
+
+def test_weights_beyond_double_precision_fail_with_the_cause_named():
+    scenario = paper_scenario()
+    for robot in scenario["robots"]:
+        robot["control_weight"] = 1e-8  # goal/thrust curvature ratio 4e12
+    result = core.solve(scenario)
+    if result.status == "solved":  # a better solver path would be welcome; then it must be exact
+        assert result.diagnostics.kkt_residual <= 1e-6
+    else:
+        assert result.status == "failed" and "badly conditioned" in result.message and "4.0e+12" in result.message
+
+
+def test_kkt_check_catches_a_multiplier_on_a_row_far_from_its_bound():
+    from core.scenario_model import game_parameters
+    from core.solve import as_scenario, solve_game
+    from core.kkt import kkt_report
+
+    scenario = as_scenario(paper_scenario())
+    shape, params = game_shape(scenario), game_parameters(scenario)
+    equilibrium = solve_game(shape, params).equilibrium
+    assert equilibrium.kkt.is_optimal(1e-6)
+    margins = equilibrium.kkt.margins
+    far = int(margins[0].argmax())  # tens of metres from binding
+    assert margins[0, far] > 10.0
+    multipliers = equilibrium.hyperplane_multipliers.copy()
+    multipliers[0, far] = multipliers.max()
+    report = kkt_report(shape, params, equilibrium.states, equilibrium.controls, multipliers, equilibrium.thrust_multipliers)
+    assert report.complementarity > 1e-3 and not report.is_optimal(1e-6)
