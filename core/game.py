@@ -165,7 +165,6 @@ class QPTemplate:
     upper: np.ndarray
     lower_bounds: ca.SX
     upper_bounds: ca.SX
-    hyperplane_values: ca.SX
 
     @property
     def n_dynamics_rows(self) -> int:
@@ -202,10 +201,6 @@ class QPTemplate:
             ["p"],
             ["h", "g", "a", "lba", "uba", "lbx", "ubx", "f0"],
         )
-
-    @cached_property
-    def hyperplane_function(self) -> ca.Function:
-        return ca.Function("hyperplanes", [self.z, self.p], [self.hyperplane_values])
 
 
 def _hyperplane_rows(shape: GameShape, p_sym: dict[str, ca.SX], positions) -> list[ca.SX]:
@@ -283,5 +278,4 @@ def build_template(shape: GameShape) -> QPTemplate:
         upper=upper,
         lower_bounds=-upper_bounds,
         upper_bounds=upper_bounds,
-        hyperplane_values=ca.vertcat(*hyperplanes) if hyperplanes else ca.SX(0, 1),
     )

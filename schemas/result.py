@@ -21,7 +21,7 @@ class HyperplaneReport(BaseModel):
     koz_radius_m: float
     alpha_rad: float = Field(description="Initial angle of the normal, atan2 of p_ego(0) - p_obstacle(0).")
     min_margin_m: float | None = Field(description="min over k=1..K of n_k.(p_ego - p_obstacle) - rho; negative = violated.")
-    active_steps: list[int] = Field(description="Steps k where the constraint binds (margin ~ 0 with a positive multiplier).")
+    active_steps: list[int] = Field(description="Steps k where the constraint binds: margin within 1e-6 m of zero.")
 
 
 class Violation(BaseModel):
@@ -34,7 +34,7 @@ class Violation(BaseModel):
 class Diagnostics(BaseModel):
     objective: float | None = None
     kkt_residual: float | None = Field(None, description="Per-robot KKT residual, computed independently of the solver.")
-    min_separation_m: float | None = Field(None, description="Smallest planar distance over hyperplane couples and steps k=1..K.")
+    min_separation_m: float | None = Field(None, description="Smallest planar distance between any two robots over k=0..K (coupled or not).")
     solver: str = Field(description="Which path answered, e.g. 'piqp', 'ipopt-fallback', 'highs-phase1'.")
     iterations: int | None = None
     solve_ms: float

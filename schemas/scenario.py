@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 
@@ -28,42 +28,48 @@ def _limits(info: ValidationInfo) -> ScenarioLimits:
     return limits if isinstance(limits, ScenarioLimits) else ScenarioLimits()
 
 
+# Physical bounds: far beyond close-proximity operations, but small enough that squares and products
+# in the solver stay finite (1e200 m would overflow to inf instead of naming the field).
+Metres = Annotated[float, Field(ge=-1e7, le=1e7)]
+MetresPerSecond = Annotated[float, Field(ge=-1e5, le=1e5)]
+
+
 class StrictModel(BaseModel):
     # Unknown fields are refused: a misspelt "koz_radius" silently ignored would be worse than an error.
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class Orbit(StrictModel):
-    altitude_km: float = Field(400.0, gt=0.0, description="Altitude of the circular reference orbit.")
+    altitude_km: float = Field(400.0, gt=0.0, le=1e6, description="Altitude of the circular reference orbit.")
 
 
 class CostSpec(StrictModel):
     goal_cost: Literal["terminal", "running"] = "terminal"
-    goal_weight: float = Field(1.0, ge=0.0, description="w in w*||p - g||^2 (1/m^2).")
+    goal_weight: float = Field(1.0, ge=0.0, le=1e12, description="w in w*||p - g||^2 (1/m^2).")
 
 
 class RobotSpec(StrictModel):
     id: str = Field(min_length=1, max_length=64)
-    mass_kg: float = Field(100.0, gt=0.0)
-    max_thrust_n: float = Field(1.0, gt=0.0, description="Per-axis thrust limit |u|_inf <= u_max.")
-    position_m: list[float]
-    velocity_m_s: list[float]
-    goal_m: list[float]
-    control_weight: float = Field(1e-4, gt=0.0, description="xi in xi*||u||^2 (1/N^2); > 0 keeps the QP strictly convex.")
+    mass_kg: float = Field(100.0, gt=0.0, le=1e9)
+    max_thrust_n: float = Field(1.0, gt=0.0, le=1e9, description="Per-axis thrust limit |u|_inf <= u_max.")
+    position_m: list[Metres]
+    velocity_m_s: list[MetresPerSecond]
+    goal_m: list[Metres]
+    control_weight: float = Field(1e-4, gt=0.0, le=1e12, description="xi in xi*||u||^2 (1/N^2); > 0 keeps the QP strictly convex.")
 
 
 class HyperplaneSpec(StrictModel):
     ego: str = Field(description="Robot that must stay outside the keep-out zone.")
     obstacle: str = Field(description="Robot at the centre of the keep-out zone.")
-    rotation_rate_rad_s: float
-    koz_radius_m: float = Field(gt=0.0)
+    rotation_rate_rad_s: float = Field(ge=-100.0, le=100.0)
+    koz_radius_m: float = Field(gt=0.0, le=1e7)
 
 
 class Scenario(StrictModel):
     name: str | None = None
     dims: Literal[2, 3]
     orbit: Orbit = Field(default_factory=Orbit)
-    dt_s: float = Field(gt=0.0)
+    dt_s: float = Field(gt=0.0, le=1e6)
     steps: int = Field(ge=1, description="K: states k=0..K, controls k=0..K-1.")
     cost: CostSpec = Field(default_factory=CostSpec)
     robots: list[RobotSpec] = Field(min_length=1)

@@ -92,6 +92,10 @@ def test_no_hyperplanes_means_straight_to_goal():
     result = core.solve(scenario)
     assert result.status == "solved" and result.hyperplanes == []
     assert result.diagnostics.kkt_residual <= KKT_TOLERANCE
+    for robot, spec in zip(result.robots, scenario["robots"]):
+        assert np.linalg.norm(np.array(robot.positions_m[-1]) - spec["goal_m"]) <= GOAL_TOLERANCE_M
+    # Unhindered, each robot's plan is cheaper than the paper's, where r1 must go around r2.
+    assert result.diagnostics.objective < core.solve(paper_scenario()).diagnostics.objective
 
 
 def test_running_cost_matches_ipopt():

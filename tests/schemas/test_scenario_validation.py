@@ -120,3 +120,12 @@ def test_unknown_fields_and_dims():
     data = paper_scenario()
     data["dims"] = 4
     assert "dims" in error_paths(data)
+
+
+def test_huge_finite_values_are_refused_with_the_field_named():
+    data = paper_scenario()
+    data["robots"][0]["position_m"] = [1e200, 100.0]
+    data["robots"][1]["velocity_m_s"] = [0.0, 1e9]
+    data["cost"]["goal_weight"] = 1e300
+    paths = error_paths(data)
+    assert {"robots.0.position_m.0", "robots.1.velocity_m_s.1", "cost.goal_weight"} <= set(paths)
