@@ -79,6 +79,12 @@ class Solvers:
         return PiqpWorkspace(self.template)
 
     @cached_property
+    def _variable_bounds(self) -> ca.Function:
+        """p -> (lbx, ubx): the thrust boxes alone, for the IPOPT fallback."""
+        t = self.template
+        return ca.Function("variable_bounds", [t.p], [t.lower_bounds, t.upper_bounds])
+
+    @cached_property
     def _ipopt(self) -> ca.Function:
         t = self.template
         nlp = {"x": t.z, "p": t.p, "f": t.cost, "g": t.constraints}
@@ -143,7 +149,7 @@ class Solvers:
 
     def solve_ipopt(self, p: np.ndarray, z_start: np.ndarray | None = None) -> QPSolution:
         t = self.template
-        _, _, _, _, _, lbx, ubx, _ = t.qp_data(p)
+        lbx, ubx = self._variable_bounds(p)
         start = time.perf_counter()
         result = self._ipopt(
             x0=np.zeros(t.shape.n_variables) if z_start is None else z_start,
