@@ -19,6 +19,11 @@ from core.inverse_problem import MIN_KOZ_RADIUS_M, InverseProblem
 # Fine grid on which rho_max is evaluated (numpy only), and how many of its feasible points are solved.
 CURVE_POINTS = 801
 CANDIDATES = 12
+# Passes of the per-couple (coordinate-wise) scans when several omegas are learned.
+COORDINATE_SWEEPS = 3
+# Golden-section steps that refine each couple's omega below the grid's spacing (a kink of the
+# loss, where the truth of a couple binding at two steps sits, needs more than the grid).
+GOLDEN_STEPS = 14
 # Half width (steps) of the local quadratic smoothing of the observed relative positions.
 SMOOTHING_HALF_WIDTH = 3
 # The scan covers rotation rates up to two full turns of the plane over the horizon.
@@ -106,14 +111,63 @@ def scan_start(problem: InverseProblem, theta: np.ndarray, loss_at_theta: float)
         if _place_radii(problem, trial, {k: v[0] for k, v in curves.items()}, rho_idx):
             candidates.append(trial)
 
+    scored += _solved(problem, _spread(candidates))
+    if len(omega_idx) > 1:
+        scored += _coordinate_sweeps(problem, _released(problem, theta, rho_idx), omegas, curves, rho_idx)
+    return sorted(scored, key=lambda pair: pair[0])
+
+
+def _spread(candidates: list[np.ndarray]) -> list[np.ndarray]:
+    """At most CANDIDATES of them, evenly spread over the list (i.e. over omega)."""
     if len(candidates) > CANDIDATES:
         picks = np.unique(np.linspace(0, len(candidates) - 1, CANDIDATES).round().astype(int))
         candidates = [candidates[i] for i in picks]
+    return candidates
+
+
+def _solved(problem: InverseProblem, candidates: list[np.ndarray]) -> list[tuple[float, np.ndarray]]:
+    scored = []
     for trial in candidates:
         loss, _ = problem.loss_or_inf(trial)
         if np.isfinite(loss):
             scored.append((loss, trial))
-    return sorted(scored, key=lambda pair: pair[0])
+    return scored
+
+
+def _coordinate_sweeps(problem: InverseProblem, best: tuple[float, np.ndarray], omegas: np.ndarray,
+                       curves: dict, rho_idx: list[int]) -> list[tuple[float, np.ndarray]]:
+    """Each learned omega along its own couple's contact curve, the others held at the best point so far.
+
+    The diagonal scan above gives every couple the same omega; couples with different rates need
+    their own 1-D scans. A couple's curve depends on its own omega only, so the curves computed on
+    the grid serve every sweep; each scan solves at most CANDIDATES points.
+    """
+    own_curves: dict[int, set] = {}
+    for demo in problem.demos:
+        for c, t in demo.omega_of.items():
+            own_curves.setdefault(t, set()).add(demo.rho_of.get(c, t))
+    scored = []
+    for _ in range(COORDINATE_SWEEPS):
+        improved = False
+        for t, keys in sorted(own_curves.items()):
+            candidates, peaks = [], []
+            for j, omega in enumerate(omegas):
+                trial = np.array(best[1])
+                trial[t] = omega
+                radii = {key: curves[key][j] for key in keys if key in curves}
+                if _place_radii(problem, trial, radii, rho_idx):
+                    if any(_is_peak(curves[key], j) for key in keys if key in curves):
+                        peaks.append(len(candidates))
+                    candidates.append(trial)
+            found = _zoomed(problem, candidates, peaks)
+            if found:
+                found += _golden(problem, min(found, key=lambda pair: pair[0]), t, keys, rho_idx, omegas[1] - omegas[0])
+            scored += found
+            if found and (lowest := min(found, key=lambda pair: pair[0]))[0] < best[0]:
+                best, improved = lowest, True
+        if not improved:
+            break
+    return scored
 
 
 def _place_radii(problem: InverseProblem, trial: np.ndarray, radii: dict, rho_idx: list[int]) -> bool:
@@ -136,3 +190,72 @@ def _fixed_radius(problem: InverseProblem, omega_key: int, theta: np.ndarray) ->
             if t == omega_key:
                 return float(demo.params_at(theta).koz_radius[c])
     return 0.0
+
+
+def _is_peak(curve: np.ndarray, j: int) -> bool:
+    """A local maximum of rho_max: where two steps of closest approach bind at once (a kink), which
+    is where a couple that binds at two steps has its truth."""
+    return 0 < j < len(curve) - 1 and curve[j] >= curve[j - 1] and curve[j] >= curve[j + 1]
+
+
+def _zoomed(problem: InverseProblem, candidates: list[np.ndarray], peaks: list[int]) -> list[tuple[float, np.ndarray]]:
+    """A 1-D search along one curve: CANDIDATES points spread over it plus its peaks, then again
+    between the best one's neighbours, until the grid's resolution is reached (a few levels)."""
+    losses: dict[int, float] = {}
+    lo, hi = 0, len(candidates) - 1
+    while hi >= lo:
+        picks = np.unique(np.linspace(lo, hi, min(CANDIDATES, hi - lo + 1)).round().astype(int))
+        picks = np.union1d(picks, np.array([i for i in peaks if lo <= i <= hi], dtype=int)).astype(int)
+        for i in picks:
+            if i not in losses:
+                losses[int(i)] = problem.loss_or_inf(candidates[i])[0]
+        level = [i for i in picks if np.isfinite(losses[i])]
+        if not level:
+            break
+        where = int(np.searchsorted(picks, min(level, key=losses.get)))
+        if all(j in losses for j in range(lo, hi + 1)):
+            break  # every grid point in the range is solved
+        lo, hi = int(picks[max(where - 1, 0)]), int(picks[min(where + 1, len(picks) - 1)])
+        peaks = []  # the peaks are for the first level only: a zoom stays between its neighbours
+    return [(loss, candidates[i]) for i, loss in losses.items() if np.isfinite(loss)]
+
+
+def _released(problem: InverseProblem, theta: np.ndarray, rho_idx: list[int]) -> tuple[float, np.ndarray]:
+    """theta with every learned rho at its minimum (no learned plane binds), and its loss: the sweeps'
+    start, so that each couple is first scanned without the guesses of the others pushing the robots."""
+    trial = np.array(theta)
+    trial[rho_idx] = MIN_KOZ_RADIUS_M
+    loss, _ = problem.loss_or_inf(trial)
+    return loss, trial
+
+
+def _golden(problem: InverseProblem, best: tuple[float, np.ndarray], t: int, keys: set, rho_idx: list[int],
+            spacing: float) -> list[tuple[float, np.ndarray]]:
+    """Golden-section search of omega[t] within one grid spacing of ``best``, its rho(s) on the curve."""
+    scored: list[tuple[float, np.ndarray]] = []
+
+    def at(omega: float) -> float:
+        trial = np.array(best[1])
+        trial[t] = omega
+        radii = {key: curve[0] for key, curve in _contact_radius(problem, trial, np.array([omega])).items() if key in keys}
+        if not _place_radii(problem, trial, radii, rho_idx):
+            return np.inf
+        loss, _ = problem.loss_or_inf(trial)
+        if np.isfinite(loss):
+            scored.append((loss, trial))
+        return loss
+
+    ratio = (np.sqrt(5.0) - 1.0) / 2.0
+    lo, hi = best[1][t] - spacing, best[1][t] + spacing
+    x1, x2 = hi - ratio * (hi - lo), lo + ratio * (hi - lo)
+    f1, f2 = at(x1), at(x2)
+    for _ in range(GOLDEN_STEPS - 2):
+        if f1 <= f2:
+            hi, x2, f2 = x2, x1, f1
+            x1 = hi - ratio * (hi - lo)
+            f1 = at(x1)
+        else:
+            lo, x1, f1 = x1, x2, f2
+            x2 = lo + ratio * (hi - lo)
+            f2 = at(x2)
+    return scored

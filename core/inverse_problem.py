@@ -94,6 +94,9 @@ class Evaluation:
     states: list[np.ndarray]  # per demonstration, (N, K+1, 2*dims)
     degenerate_rows: int = 0
     active_sets: list[tuple] = field(default_factory=list)
+    # Per demonstration (with the Jacobian only): couples none of whose rows binds with a nonzero
+    # multiplier. Their (omega, rho) have at most a one-sided effect: the data bound, not determine, them.
+    unbound_couples: list[frozenset] = field(default_factory=list)
 
     @property
     def loss(self) -> float:
@@ -166,14 +169,19 @@ class InverseProblem:
         ``jacobian=False`` skips the derivative and uses the solver's states as they come (accurate
         to ~1e-5 m), which is all a coarse scan needs.
         """
-        residuals, blocks, all_states, degenerate, actives = [], [], [], 0, []
+        residuals, blocks, all_states, degenerate, actives, unbound = [], [], [], 0, [], []
         for demo in self.demos:
             params = demo.params_at(theta)
             self.forward_solves += 1
             if jacobian:
                 cols, thetas = demo.columns
                 _, sens = solve_with_sensitivity(demo.shape, params, cols)
+                if not sens.confirmed:
+                    # The active set did not settle: its derivative (and its states) may be of the
+                    # wrong piece. The optimizers treat this as a failed step.
+                    raise ForwardSolveError("the active set of the equilibrium did not settle, so there is no trustworthy gradient")
                 states = sens.states
+                unbound.append(_unbound_couples(demo.shape, sens.active_set))
                 degenerate += sens.active_set.n_degenerate
                 actives.append((tuple(sens.active_set.hyperplane_rows), tuple(sens.active_set.box_entries)))
                 block = np.zeros((int(demo.mask.sum()), len(theta)))
@@ -194,6 +202,7 @@ class InverseProblem:
             states=all_states,
             degenerate_rows=degenerate,
             active_sets=actives,
+            unbound_couples=unbound,
         )
 
     def loss_or_inf(self, theta: np.ndarray, *, jacobian: bool = False) -> tuple[float, Evaluation | None]:
@@ -229,3 +238,11 @@ def _observation_arrays(scenario: Scenario, demo: Demonstration, shape: GameShap
                 if row is not None:
                     observed[i, k, offset:offset + d] = row
     return observed, ~np.isnan(observed)
+
+
+def _unbound_couples(shape: GameShape, active) -> frozenset:
+    """Couples without a strongly binding row (active and not degenerate)."""
+    strong = set(np.asarray(active.hyperplane_rows, dtype=int).tolist()) - set(
+        np.asarray(active.degenerate_hyperplane_rows, dtype=int).tolist())
+    bound = {row // shape.steps for row in strong}
+    return frozenset(c for c in range(shape.n_couples) if c not in bound)

@@ -39,6 +39,15 @@ RACE_STARTS = 3
 RACE_ITERATIONS = 3
 # A fit whose RMS residual (m, m/s) is below this is exact to the forward solver's accuracy (~1e-5).
 EXACT_FIT_RMS = 1e-4
+# A parameter whose scaled Jacobian column, or whose null direction, is below this fraction of the
+# largest singular value is undetermined by the data: it gets no interval.
+UNDETERMINED_RELATIVE = 1e-6
+NULL_DIRECTION_SHARE = 0.1
+# The probe of one-sided parameters at an exact fit: step (in typical scales) and the share of the
+# predicted loss rise below which a side counts as flat (a real kink side rose by ~1e-2 of it, a flat
+# side by ~1e-13: solver noise).
+ONE_SIDED_STEP = 1e-3
+ONE_SIDED_SHARE = 1e-4
 
 
 def _as_request(request: LearnRequest | dict[str, Any]) -> LearnRequest:
@@ -81,7 +90,47 @@ def learn(
     else:
         trace = _auto(problem, start, settings.max_iterations, settings.tolerance, progress, cancel)
         intervals = _posterior_answer(problem, trace, progress)
+    _qualify_inexact_fit(problem, trace)
     return _result(request, problem, trace, started, intervals)
+
+
+def _qualify_inexact_fit(problem: InverseProblem, trace: Trace) -> None:
+    """A stop that is not an exact fit says its fit RMS; on noiseless-looking data it is not 'converged'.
+
+    Data that obey the dynamics exactly (dynamics_misfit ~ 0) are an equilibrium's, so the truth
+    fits them exactly: an inexact fit there is a local minimum, not the answer.
+    """
+    if trace.status == "failed" or _exact_fit(problem, trace.best):
+        return
+    rms = np.sqrt(trace.best.loss / max(trace.best.residual.size, 1))
+    misfit = dynamics_misfit(problem)
+    trace.message += f"; the fit is not exact (RMS residual {rms:.3g})"
+    if trace.status == "converged" and misfit is not None and misfit <= EXACT_FIT_RMS:
+        trace.status = "max_iterations"
+        trace.message += (f", yet the observation obeys the dynamics to {misfit:.1e} (noiseless-looking), so this is "
+                          "a local minimum, not the equilibrium that produced the data")
+
+
+def dynamics_misfit(problem: InverseProblem) -> float | None:
+    """RMS of the part of x~_{k+1} - A x~_k outside range(B), over consecutive fully observed states.
+
+    ~0 for an equilibrium's trajectory (noiseless data), ~sigma for noisy data; None without such pairs.
+    """
+    parts = []
+    for demo in problem.demos:
+        a = demo.base.state_matrix
+        for i, b in enumerate(demo.base.input_matrices):
+            outside = np.eye(a.shape[0]) - b @ np.linalg.pinv(b)
+            x = demo.observed[i]
+            full = demo.mask[i].all(axis=1)
+            pairs = full[:-1] & full[1:]
+            if pairs.any():
+                jump = x[1:][pairs] - x[:-1][pairs] @ a.T
+                parts.append((jump @ outside.T).ravel())
+    if not parts:
+        return None
+    values = np.concatenate(parts)
+    return float(np.sqrt(np.mean(values**2)))
 
 
 def _auto(problem, start: Evaluation, max_iterations, tolerance, progress, cancel) -> Trace:
@@ -124,7 +173,7 @@ def _posterior_answer(problem: InverseProblem, trace: Trace, progress) -> np.nda
     if progress is not None:
         progress(0.9, "integrating the posterior along the valley")
     posterior = valley_posterior(problem, fit)
-    if posterior is None:
+    if posterior is None or not np.all(np.isfinite(posterior.mean)):
         return None
     try:
         answer = problem.evaluate(problem.project(posterior.mean))
@@ -166,25 +215,107 @@ def _exact_fit(problem: InverseProblem, evaluation: Evaluation) -> bool:
     return rms <= EXACT_FIT_RMS
 
 
-def _covariance(evaluation: Evaluation) -> np.ndarray | None:
-    """s^2 (J'J)^-1 with s^2 = ||r||^2 / (m - n); None when too few observations or J'J is singular."""
+def undetermined(problem: InverseProblem, evaluation: Evaluation) -> np.ndarray:
+    """Which parameters the data cannot determine at this fit (bool per theta entry).
+
+    In the parameters' typical scales (J_s = J diag(scale)), a column of J_s that is near zero
+    relative to the largest (e.g. rho of a couple that never binds: the equilibrium does not move
+    with it), or a parameter that carries a near-null right singular vector of J_s (a direction
+    the data do not see), is undetermined.
+    """
+    jac = evaluation.jacobian
+    n = len(evaluation.theta)
+    if jac is None or n == 0:
+        return np.zeros(n, dtype=bool)
+    scaled = jac * problem.scales[None, :]
+    norms = np.linalg.norm(scaled, axis=0)
+    top = float(norms.max(initial=0.0))
+    if top == 0.0:
+        return np.ones(n, dtype=bool)
+    weak = norms <= UNDETERMINED_RELATIVE * top
+    if evaluation.unbound_couples:
+        # A plane parameter all of whose couples are unbound (no row binds with a nonzero multiplier)
+        # moves the equilibrium at most one way: its column may be nonzero, yet it is not determined.
+        touched: dict[int, bool] = {}
+        for demo, unbound in zip(problem.demos, evaluation.unbound_couples):
+            for of in (demo.omega_of, demo.rho_of):
+                for c, t in of.items():
+                    touched[t] = touched.get(t, True) and c in unbound
+        for t, free in touched.items():
+            weak[t] |= free
+    keep = np.flatnonzero(~weak)
+    _, singular, vt = np.linalg.svd(scaled[:, keep], full_matrices=False)
+    for value, vector in zip(singular, vt):
+        if value <= UNDETERMINED_RELATIVE * singular[0]:
+            weak[keep[np.abs(vector) > NULL_DIRECTION_SHARE]] = True
+    return weak
+
+
+def _one_sided(problem: InverseProblem, evaluation: Evaluation) -> np.ndarray:
+    """At an exact fit, plane parameters that the data bound from one side only (bool per entry).
+
+    A plane that touches the data (its contact radius) with rows in the active set has a nonzero
+    column of J, yet moving it the other way changes nothing: the data only bound it. Probe each
+    omega/rho a small step both ways (2 solves each, no derivative): a side whose loss rises by less
+    than ONE_SIDED_SHARE of the Gauss–Newton prediction ||J_j delta||^2 marks it undetermined.
+    Only exact fits are probed: elsewhere the reported point is not a minimum and the posterior's
+    intervals stand.
+    """
+    flags = np.zeros(len(evaluation.theta), dtype=bool)
+    if evaluation.jacobian is None or not _exact_fit(problem, evaluation):
+        return flags
+    for j, entry in enumerate(problem.entries):
+        if entry.kind == "initial_state":
+            continue
+        delta = ONE_SIDED_STEP * entry.typical_scale
+        predicted = float(np.sum((evaluation.jacobian[:, j] * delta) ** 2))
+        if predicted <= 0.0:
+            continue
+        for sign in (1.0, -1.0):
+            theta = np.array(evaluation.theta)
+            theta[j] += sign * delta
+            loss, _ = problem.loss_or_inf(problem.project(theta))
+            if np.isfinite(loss) and loss - evaluation.loss < ONE_SIDED_SHARE * predicted:
+                flags[j] = True
+    return flags
+
+
+def _covariance(evaluation: Evaluation, free: np.ndarray | None = None) -> np.ndarray | None:
+    """s^2 (J'J)^-1 with s^2 = ||r||^2 / (m - n) over the ``free`` columns (default all; the others are
+    NaN); None when too few observations or J'J is singular."""
     jac, res = evaluation.jacobian, evaluation.residual
     m, n = jac.shape
-    if m <= n:
+    free = np.ones(n, dtype=bool) if free is None else free
+    k = int(free.sum())
+    if m <= k or k == 0:
         return None
+    sub = jac[:, free]
     try:
-        return float(res @ res) / (m - n) * np.linalg.inv(jac.T @ jac)
+        inner = float(res @ res) / (m - k) * np.linalg.inv(sub.T @ sub)
     except np.linalg.LinAlgError:
         return None
+    covariance = np.full((n, n), np.nan)
+    covariance[np.ix_(free, free)] = inner
+    return covariance
 
 
 def confidence_intervals(problem: InverseProblem, evaluation: Evaluation) -> np.ndarray | None:
-    """(n, 2) Gauss–Newton 95% intervals theta +- 1.96 sqrt(diag cov), or None (see _covariance)."""
-    covariance = _covariance(evaluation)
+    """(n, 2) Gauss–Newton 95% intervals theta +- 1.96 sqrt(diag cov), or None (see _covariance).
+
+    Rows of undetermined parameters (see `undetermined`) are NaN: no interval.
+    """
+    covariance = _covariance(evaluation, ~undetermined(problem, evaluation))
     if covariance is None:
         return None
     half = NORMAL_QUANTILE_95 * np.sqrt(np.maximum(np.diag(covariance), 0.0))
+    half[np.isnan(np.diag(covariance))] = np.nan
     return np.stack([evaluation.theta - half, evaluation.theta + half], axis=1)
+
+
+def _describe(entry) -> str:
+    if entry.kind == "initial_state":
+        return f"initial_state of {entry.robot} (demonstration {entry.demonstration}, component {entry.component})"
+    return f"{entry.kind} of {entry.couple}" if entry.couple else f"shared {entry.kind}"
 
 
 def _ms(started: float) -> float:
@@ -198,11 +329,21 @@ def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, starte
     theta = best.theta
     if intervals is None and best.jacobian is not None:
         intervals = confidence_intervals(problem, best)
+    message = trace.message
+    if intervals is not None and best.jacobian is not None:
+        intervals = np.array(intervals, dtype=float)
+        intervals[undetermined(problem, best) | _one_sided(problem, best)] = np.nan
+        blind = [_describe(e) for e, row in zip(problem.entries, intervals) if not np.all(np.isfinite(row))]
+        if blind:
+            message += (f"; no interval for {', '.join(blind)}: the data do not determine "
+                        f"{'it' if len(blind) == 1 else 'them'} (e.g. a couple whose plane never binds)")
     index = {(e.kind, e.couple): j for j, e in enumerate(problem.entries) if e.kind != "initial_state"}
 
     def ci(kind: str, couple: tuple[str, str]) -> list[float] | None:
         j = index.get((kind, couple), index.get((kind, None)))
-        return None if j is None or intervals is None else intervals[j].tolist()
+        if j is None or intervals is None or not np.all(np.isfinite(intervals[j])):
+            return None
+        return intervals[j].tolist()
 
     hyperplanes, seen = [], set()
     for d, demo in enumerate(problem.demos):
@@ -237,7 +378,7 @@ def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, starte
     trajectory = solve(problem.scenario_at(0, theta))
     return LearnResult(
         status=trace.status,
-        message=trace.message,
+        message=message,
         hyperplanes=hyperplanes,
         initial_state=initial_state,
         loss_history=trace.loss_history,

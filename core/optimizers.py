@@ -104,9 +104,13 @@ def levenberg_marquardt(
         trace.loss_history.append(current.loss)
         if progress is not None:
             progress(iteration / max_iterations, f"LM iteration {iteration}: loss {current.loss:.6g}")
-        if change < tolerance or reduction < tolerance**2:
+        if change < tolerance:
             trace.status = "converged"
             trace.message = f"relative step {change:.1e} below tolerance {tolerance:g}"
+            break
+        if reduction < tolerance**2:
+            trace.status = "converged"
+            trace.message = f"relative loss reduction {reduction:.1e} below tolerance^2 {tolerance**2:g}"
             break
     else:
         trace.message = f"stopped after {max_iterations} iterations"

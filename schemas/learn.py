@@ -122,10 +122,18 @@ def check_observation(scenario: Scenario, observation: Observation, prefix: tupl
             observation.times_s[:5],
         )
     known = {robot.id for robot in scenario.robots}
-    observed_any = False
+    observed_any = observed_after_start = False
+    first_index: dict[str, int] = {}
     for index, robot in enumerate(observation.robots):
         if robot.id not in known:
             errors.add(prefix + ("robots", index, "id"), "unknown_robot", f"no robot has id {robot.id!r}; known ids: {sorted(known)}", robot.id)
+        if robot.id in first_index:
+            errors.add(
+                prefix + ("robots", index, "id"), "duplicate_robot",
+                f"robot id {robot.id!r} is observed twice: first at observation.robots[{first_index[robot.id]}]", robot.id,
+            )
+        else:
+            first_index[robot.id] = index
         for field in ("positions_m", "velocities_m_s"):
             rows = getattr(robot, field)
             if rows is None:
@@ -136,11 +144,17 @@ def check_observation(scenario: Scenario, observation: Observation, prefix: tupl
                 if row is None:
                     continue
                 observed_any = True
+                observed_after_start = observed_after_start or step >= 1
                 if len(row) != scenario.dims:
                     errors.add(prefix + ("robots", index, field, step), "wrong_length", f"expected {scenario.dims} components, got {len(row)}", row)
                     break
     if not observed_any:
         errors.add(prefix + ("robots",), "no_data", "every step of every robot is missing: nothing to learn from", None)
+    elif not observed_after_start:
+        errors.add(
+            prefix + ("robots",), "no_data_after_start",
+            "only step k=0 is observed, which the parameters do not affect: observe at least one step k >= 1", None,
+        )
     errors.raise_if_any()
 
 

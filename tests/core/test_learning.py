@@ -1,11 +1,19 @@
 """The inverse game: recovering (omega, rho) from observed equilibria, with the paper's Adam and with `auto`."""
 
 import copy
+import dataclasses
 
+import numpy as np
 import pytest
 from pydantic import ValidationError
 
 import core
+import core.inverse_problem
+import core.learning
+from core.errors import ForwardSolveError
+from core.inverse_problem import Evaluation, InverseProblem
+from core.optimizers import levenberg_marquardt
+from schemas import LearnRequest
 from tests.builders import observation_of, paper_scenario, reference_scenario, with_hyperplanes
 
 PAPER_TRUTH = (0.015, 30.0)
@@ -59,8 +67,8 @@ def test_auto_result_carries_intervals_trajectory_and_diagnostics(paper_auto):
     assert plane.koz_radius_ci95[0] <= rho <= plane.koz_radius_ci95[1]
     assert paper_auto.trajectory.status == "solved"
     assert paper_auto.trajectory.hyperplanes[0].koz_radius_m == pytest.approx(rho)
-    assert paper_auto.diagnostics.forward_solves >= paper_auto.iterations
-    assert paper_auto.diagnostics.degenerate_rows >= 0
+    # An exact fit at the truth: every binding row has a clearly nonzero multiplier.
+    assert paper_auto.diagnostics.degenerate_rows == 0
     assert paper_auto.initial_state is None
 
 
@@ -198,3 +206,130 @@ def test_bad_input_names_the_field():
 
     rate = paper_request(method="adam", learning_rates={"omega": 1e-3})
     assert ("learn", "learning_rates", "omega") in _error_locations(rate)
+
+
+def test_forward_solves_counts_every_forward_solve(monkeypatch):
+    """diagnostics.forward_solves is the number of games actually solved, and `auto` stays cheap."""
+    calls = []
+    for name in ("solve_with_sensitivity", "solve_game"):
+        real = getattr(core.inverse_problem, name)
+        monkeypatch.setattr(core.inverse_problem, name,
+                            lambda *a, _real=real, **k: calls.append(1) or _real(*a, **k))
+    result = core.learn(paper_request())
+    assert result.diagnostics.forward_solves == len(calls)
+    assert result.iterations + 1 <= result.diagnostics.forward_solves <= 60
+
+
+DISTINCT_RATES = (0.01, 0.02, 0.012)  # per couple (r1,r2), (r1,r3), (r2,r3)
+
+
+def _distinct_rates_truth() -> dict:
+    truth = reference_scenario(3)
+    for plane, rate in zip(truth["hyperplanes"], DISTINCT_RATES):
+        plane["rotation_rate_rad_s"] = rate
+    return truth
+
+
+def test_auto_recovers_a_distinct_rate_per_couple():
+    """Three couples with different omegas: the global phase scans each couple's own contact curve.
+    (r1, r2) never binds at the truth (checked), so its (omega, rho) are not determined: no interval."""
+    truth = _distinct_rates_truth()
+    binding = {(h.ego, h.obstacle): h.active_steps for h in core.solve(truth).hyperplanes}
+    assert binding[("r1", "r2")] == [] and binding[("r1", "r3")] and binding[("r2", "r3")]
+    result = core.learn({"scenario": with_hyperplanes(truth, *PAPER_GUESS), "observation": observation_of(truth)})
+    assert result.status == "converged", result.message
+    assert result.fit_rms_m < 1e-3
+    planes = {(p.ego, p.obstacle): p for p in result.hyperplanes}
+    for couple, rate in ((("r1", "r3"), 0.02), (("r2", "r3"), 0.012)):
+        assert abs(planes[couple].rotation_rate_rad_s - rate) < 1e-5, (couple, planes[couple], result.message)
+        assert abs(planes[couple].koz_radius_m - 20.0) < 1e-2, (couple, planes[couple])
+    assert planes[("r1", "r2")].rotation_rate_ci95 is None and planes[("r1", "r2")].koz_radius_ci95 is None
+
+
+def test_an_inexact_fit_of_noiseless_data_is_not_reported_converged(monkeypatch):
+    """Without the global phase, LM from the guess stalls in a local minimum of noiseless data."""
+    monkeypatch.setattr(core.learning, "scan_start", lambda problem, theta, loss: [(loss, theta)])
+    truth = _distinct_rates_truth()
+    result = core.learn({"scenario": with_hyperplanes(truth, *PAPER_GUESS), "observation": observation_of(truth)})
+    assert result.fit_rms_m > 0.1  # the stall this test is about
+    assert result.status != "converged", result.message
+    assert "not exact" in result.message and "RMS" in result.message
+
+
+def test_a_radius_the_data_cannot_determine_gets_no_interval():
+    """Learning only rho on the 3-robot reference set-up: (r1, r2) never binds, so its rho has no interval."""
+    truth = reference_scenario(3)
+    binding = {(h.ego, h.obstacle): h.active_steps for h in core.solve(truth).hyperplanes}
+    assert binding[("r1", "r2")] == [] and binding[("r1", "r3")] and binding[("r2", "r3")]
+    result = core.learn({"scenario": with_hyperplanes(truth, 0.015, 10.0), "observation": observation_of(truth),
+                         "learn": {"parameters": ["koz_radius"]}})
+    planes = {(p.ego, p.obstacle): p for p in result.hyperplanes}
+    assert planes[("r1", "r2")].koz_radius_ci95 is None
+    assert "no interval for koz_radius of ('r1', 'r2')" in result.message
+    for couple in (("r1", "r3"), ("r2", "r3")):
+        low, high = planes[couple].koz_radius_ci95
+        assert low <= 20.0 + 1e-3 and high >= 20.0 - 1e-3 and high > low
+    # The (r1, r2) plane sits on its contact radius: it touches the data with a zero multiplier.
+    assert result.diagnostics.degenerate_rows == 1
+
+
+def test_an_unsettled_active_set_is_a_failed_forward_solve(monkeypatch):
+    real = core.inverse_problem.solve_with_sensitivity
+
+    def unsettled(*args, **kwargs):
+        equilibrium, sens = real(*args, **kwargs)
+        return equilibrium, dataclasses.replace(sens, confirmed=False)
+
+    monkeypatch.setattr(core.inverse_problem, "solve_with_sensitivity", unsettled)
+    request = LearnRequest.model_validate(paper_request())
+    problem = InverseProblem(request.all_demonstrations(), request.learn)
+    with pytest.raises(ForwardSolveError, match="did not settle"):
+        problem.evaluate(problem.theta0)
+    assert core.learn(paper_request()).status == "failed"
+
+
+class _LinearProblem:
+    """r(theta) = [theta - 1, offset]: a one-parameter least-squares problem for the optimizer alone."""
+
+    scales = np.array([1.0])
+
+    def __init__(self, offset: float) -> None:
+        self.offset = offset
+
+    def project(self, theta):
+        return np.array(theta, dtype=float)
+
+    def evaluate(self, theta):
+        theta = np.array(theta, dtype=float)
+        return Evaluation(theta=theta, residual=np.array([theta[0] - 1.0, self.offset]),
+                          jacobian=np.array([[1.0], [0.0]]), states=[])
+
+
+def test_lm_names_the_stop_test_that_fired():
+    # A big constant residual: the first step is whole (relative size 1) but cuts the loss by ~1e-14.
+    problem = _LinearProblem(offset=1e7)
+    trace = levenberg_marquardt(problem, problem.evaluate([0.0]), max_iterations=10, tolerance=1e-6)
+    assert trace.status == "converged"
+    assert "loss reduction" in trace.message and "relative step" not in trace.message, trace.message
+    # No constant residual: the loss keeps falling by large factors until the step is tiny.
+    problem = _LinearProblem(offset=0.0)
+    trace = levenberg_marquardt(problem, problem.evaluate([0.0]), max_iterations=50, tolerance=1e-6)
+    assert "relative step" in trace.message and "loss reduction" not in trace.message, trace.message
+
+
+def test_duplicate_robot_ids_in_an_observation_are_rejected():
+    request = paper_request()
+    robots = request["observation"]["robots"]
+    robots.append(copy.deepcopy(robots[0]))  # r1 again, at index 2
+    with pytest.raises(ValidationError) as caught:
+        core.learn(request)
+    errors = [e for e in caught.value.errors() if e["loc"] == ("observation", "robots", 2, "id")]
+    assert errors and "observation.robots[0]" in errors[0]["msg"], caught.value.errors()
+
+
+def test_an_observation_of_step_zero_only_is_rejected():
+    request = paper_request()
+    for robot in request["observation"]["robots"]:
+        for field in ("positions_m", "velocities_m_s"):
+            robot[field] = [robot[field][0]] + [None] * (len(robot[field]) - 1)
+    assert ("observation", "robots") in _error_locations(request)
