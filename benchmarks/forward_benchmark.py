@@ -15,7 +15,7 @@ import time
 import core
 from core.reference import solve_with_opti
 from core.solve import as_scenario
-from tests.builders import paper_scenario, reference_scenario
+from core.experiments.scenarios import paper_scenario, reference_scenario
 
 SCENARIOS = {
     "paper 2-robot (K=44)": paper_scenario,

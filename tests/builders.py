@@ -1,69 +1,20 @@
-"""Scenario builders shared by the tests (one place, so every test speaks of the same set-ups)."""
+"""Builders shared by the tests: the experiments' set-ups (core/experiments/scenarios.py) and small edits of them."""
 
 from __future__ import annotations
 
 import copy
-import json
-import math
-from pathlib import Path
 
-EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
-
-
-def paper_scenario() -> dict:
-    """MODEL.md Table I: two planar robots crossing, one couple (r1 ego, r2 obstacle), omega 0.015, rho 30."""
-    return json.loads((EXAMPLES / "paper_2robot.json").read_text())
-
-
-def example(name: str) -> dict:
-    return json.loads((EXAMPLES / f"{name}.json").read_text())
-
-
-def reference_scenario(n_robots: int, *, rotation_rate: float = 0.015, koz_radius: float = 20.0) -> dict:
-    """The reference code's set-up: robots on a half circle of radius 100 m, goals opposite, all pairs i<j."""
-    robots = []
-    for i in range(n_robots):
-        c, s = math.cos(math.pi * i / n_robots), math.sin(math.pi * i / n_robots)
-        robots.append({"id": f"r{i + 1}", "position_m": [-100 * c, -100 * s], "velocity_m_s": [0.0, 0.0], "goal_m": [100 * c, 100 * s]})
-    planes = [
-        {"ego": f"r{i + 1}", "obstacle": f"r{j + 1}", "rotation_rate_rad_s": rotation_rate, "koz_radius_m": koz_radius}
-        for i in range(n_robots) for j in range(i + 1, n_robots)
-    ]
-    return {
-        "name": f"reference-{n_robots}robot", "dims": 2, "dt_s": 10.0, "steps": 15,
-        "cost": {"goal_cost": "running", "goal_weight": 10.0}, "robots": robots, "hyperplanes": planes,
-    }
+from core.experiments.scenarios import (  # noqa: F401  (re-exported for the tests)
+    EXAMPLES,
+    example,
+    observation_of,
+    paper_scenario,
+    reference_scenario,
+    with_hyperplanes,
+)
 
 
 def modified(scenario: dict, **changes) -> dict:
     result = copy.deepcopy(scenario)
     result.update(changes)
-    return result
-
-
-def observation_of(scenario: dict, *, noise_m: float = 0.0, seed: int = 0, velocities: bool = True,
-                   missing_steps: tuple[int, ...] = ()) -> dict:
-    """The equilibrium of ``scenario`` as an observation, with N(0, noise^2) on every state component
-    (positions and velocities alike, as in the paper), optionally without velocities or with steps missing."""
-    import numpy as np
-
-    import core
-
-    result = core.solve(scenario)
-    assert result.status == "solved", result.message
-    rng = np.random.default_rng(seed)
-    robots = []
-    for robot in result.robots:
-        positions = np.array(robot.positions_m) + noise_m * rng.standard_normal(np.shape(robot.positions_m))
-        speeds = np.array(robot.velocities_m_s) + noise_m * rng.standard_normal(np.shape(robot.velocities_m_s))
-        rows = lambda values: [None if k in missing_steps else row for k, row in enumerate(values.tolist())]
-        robots.append({"id": robot.id, "positions_m": rows(positions), "velocities_m_s": rows(speeds) if velocities else None})
-    return {"times_s": result.times_s, "robots": robots}
-
-
-def with_hyperplanes(scenario: dict, rotation_rate: float, koz_radius: float) -> dict:
-    """A copy whose every couple has the given (omega, rho): e.g. the initial guess of a learn request."""
-    result = copy.deepcopy(scenario)
-    for plane in result["hyperplanes"]:
-        plane["rotation_rate_rad_s"], plane["koz_radius_m"] = rotation_rate, koz_radius
     return result

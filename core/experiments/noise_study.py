@@ -12,26 +12,13 @@ coverage of the 95% intervals, and the median time per learn.
 from __future__ import annotations
 
 import argparse
-import copy
-import json
-from pathlib import Path
 
 import numpy as np
 
 import core
+from core.experiments.scenarios import observation_of, paper_scenario, with_hyperplanes
 
-EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "paper_2robot.json"
 GUESS = (0.008, 10.0)
-
-
-def noisy_observation(truth_result, sigma: float, seed: int) -> dict:
-    rng = np.random.default_rng(seed)
-    robots = []
-    for robot in truth_result.robots:
-        positions = np.array(robot.positions_m) + sigma * rng.standard_normal(np.shape(robot.positions_m))
-        velocities = np.array(robot.velocities_m_s) + sigma * rng.standard_normal(np.shape(robot.velocities_m_s))
-        robots.append({"id": robot.id, "positions_m": positions.tolist(), "velocities_m_s": velocities.tolist()})
-    return {"times_s": truth_result.times_s, "robots": robots}
 
 
 def reconstruction_error_m2(truth_result, learned_result) -> float:
@@ -49,17 +36,17 @@ def _quartiles(values) -> str:
 
 
 def run(sigmas, seeds: int, methods) -> list[dict]:
-    truth = json.loads(EXAMPLE.read_text())
+    truth = paper_scenario()
     omega_true, rho_true = truth["hyperplanes"][0]["rotation_rate_rad_s"], truth["hyperplanes"][0]["koz_radius_m"]
-    guess = copy.deepcopy(truth)
-    guess["hyperplanes"][0]["rotation_rate_rad_s"], guess["hyperplanes"][0]["koz_radius_m"] = GUESS
+    guess = with_hyperplanes(truth, *GUESS)
     truth_result = core.solve(truth)
     rows = []
     for sigma in sigmas:
         for method in methods:
             omegas, rhos, errors, covered, times = [], [], [], [], []
             for seed in range(seeds):
-                request = {"scenario": guess, "observation": noisy_observation(truth_result, sigma, seed), "learn": {"method": method}}
+                observation = observation_of(truth, noise_m=sigma, seed=seed)
+                request = {"scenario": guess, "observation": observation, "learn": {"method": method}}
                 result = core.learn(request)
                 plane = result.hyperplanes[0]
                 omegas.append(plane.rotation_rate_rad_s)
