@@ -139,12 +139,9 @@ class GameParameters:
 
     def initial_angles(self, shape: GameShape) -> np.ndarray:
         """alpha per couple: atan2 of the planar p_ego(0) - p_obstacle(0), fixed for the horizon."""
-        return np.array(
-            [
-                np.arctan2(*(self.initial_states[i, 1::-1] - self.initial_states[j, 1::-1]))
-                for i, j in shape.couples
-            ]
-        )
+        couples = np.array(shape.couples, dtype=int).reshape(-1, 2)
+        offset = self.initial_states[couples[:, 0], :2] - self.initial_states[couples[:, 1], :2]
+        return np.arctan2(offset[:, 1], offset[:, 0])
 
 
 @dataclass

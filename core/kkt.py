@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.game import GameParameters, GameShape
+from core.indices import indices_for
 
 
 @dataclass
@@ -35,21 +36,9 @@ class KKTReport:
         return self.residual <= tolerance
 
 
-def _couples(shape: GameShape) -> tuple[np.ndarray, np.ndarray]:
-    couples = np.array(shape.couples, dtype=int).reshape(-1, 2)
-    return couples[:, 0], couples[:, 1]
-
-
-def initial_angles(shape: GameShape, params: GameParameters) -> np.ndarray:
-    """alpha per couple: atan2 of the planar p_ego(0) - p_obstacle(0)."""
-    ego, obstacle = _couples(shape)
-    offset = params.initial_states[ego, :2] - params.initial_states[obstacle, :2]
-    return np.arctan2(offset[:, 1], offset[:, 0])
-
-
 def hyperplane_normals(shape: GameShape, params: GameParameters) -> np.ndarray:
     """(C, K+1, 2) unit normals n_k = [cos(alpha + omega k dt), sin(...)]; row k=0 is alpha itself."""
-    alphas = initial_angles(shape, params)
+    alphas = params.initial_angles(shape)
     steps = np.arange(shape.steps + 1)
     angles = alphas[:, None] + params.rotation_rate[:, None] * steps[None, :] * params.dt_s
     return np.stack([np.cos(angles), np.sin(angles)], axis=-1)
@@ -60,7 +49,7 @@ def hyperplane_margins(shape: GameShape, params: GameParameters, states: np.ndar
     """(C, K) values H_{c,k} for k=1..K, from states (N, K+1, 2*dims)."""
     if normals is None:
         normals = hyperplane_normals(shape, params)
-    ego, obstacle = _couples(shape)
+    ego, obstacle = indices_for(shape).ego, indices_for(shape).obstacle
     relative = states[ego, 1:, :2] - states[obstacle, 1:, :2]
     return np.einsum("ckd,ckd->ck", normals[:, 1:], relative) - params.koz_radius[:, None]
 
@@ -91,7 +80,7 @@ def kkt_report(
     # Shared hyperplane terms: dH/dp_ego = n_k, dH/dp_obstacle = -n_k.
     hyper_force = np.zeros_like(grad_x)
     if shape.n_couples:
-        ego, obstacle = _couples(shape)
+        ego, obstacle = indices_for(shape).ego, indices_for(shape).obstacle
         force = hyperplane_multipliers[:, :, None] * normals[:, 1:]
         np.add.at(hyper_force[:, 1:, :2], ego, force)
         np.add.at(hyper_force[:, 1:, :2], obstacle, -force)

@@ -27,8 +27,10 @@ from core.game import QPTemplate
 from core.qp_solution import QPSolution
 from core.scaling import Scales
 
-# The tight tolerances of the CasADi path (core/qp.py's PIQP_OPTIONS): at 1e-10 the paper's
-# independent KKT residual already rises to ~3e-7, too close to the 1e-6 acceptance threshold.
+# Tight tolerances: on the scaled QP they cost no extra time and keep the independent KKT residual
+# near 1e-8 on the paper and velocity-sweep cases; at 1e-10 the paper's already rises to ~3e-7, too
+# close to the 1e-6 acceptance threshold. Small cases take 10-35 iterations, 6 robots x 300 steps
+# over 100, so the cap stays at PIQP's default.
 EPS = 1e-12
 MAX_ITER = 250
 # PIQP's KKT factorization, by cost form (medians of 30 solves, same run, iterations in brackets):

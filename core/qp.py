@@ -15,19 +15,16 @@ import casadi as ca
 import numpy as np
 
 from core.game import GameParameters, GameShape, QPTemplate, build_template
-from core.piqp_workspace import PiqpWorkspace
+from core.piqp_workspace import MAX_ITER as PIQP_MAX_ITERATIONS, EPS as PIQP_TOLERANCE, PiqpWorkspace
 from core.qp_solution import QPSolution
 from core.scaling import Scales, problem_scales
 
 __all__ = ["QPSolution", "PhaseOneResult", "Solvers", "solvers_for"]
 
 # PIQP: measured fastest of the CasADi conic plugins on these problems (benchmarks/). The game's
-# fast path calls it directly through a persistent workspace (core/piqp_workspace.py, same
-# tolerances); these options serve the soft mode's CasADi interface. On the scaled QP
-# (core/scaling.py) these tight tolerances cost no extra time and keep the independent KKT
-# residual near 1e-8 on the paper and velocity-sweep cases. Small cases take 10-35 iterations,
-# 6 robots x 300 steps over 100, so the cap stays at PIQP's default.
-PIQP_OPTIONS = {"eps_abs": 1e-12, "eps_rel": 1e-12, "max_iter": 250}
+# fast path calls it directly through a persistent workspace (core/piqp_workspace.py, where its
+# tolerances are explained); the soft mode's CasADi interface uses the same ones.
+PIQP_OPTIONS = {"eps_abs": PIQP_TOLERANCE, "eps_rel": PIQP_TOLERANCE, "max_iter": PIQP_MAX_ITERATIONS}
 IPOPT_OPTIONS = {
     "tol": 1e-12,
     "acceptable_tol": 1e-10,

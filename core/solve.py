@@ -11,7 +11,7 @@ import numpy as np
 from core.diagnosis import describe_violations, likely_causes, violations_from_slacks
 from core.game import GameParameters, GameShape, build_template
 from core.indices import indices_for
-from core.kkt import KKTReport, hyperplane_margins, initial_angles, kkt_report
+from core.kkt import KKTReport, hyperplane_margins, kkt_report
 from core.qp import FEASIBILITY_TOLERANCE_M, PhaseOneResult, QPSolution, solvers_for
 from core.scenario_model import game_parameters, game_shape
 from schemas import Diagnostics, HyperplaneReport, RobotTrajectory, Scenario, SolveResult
@@ -213,7 +213,7 @@ def min_separation_m(states: np.ndarray) -> float | None:
 def _solved_result(scenario: Scenario, eq: Equilibrium, solver_note: str, started: float) -> SolveResult:
     d = scenario.dims
     margins = eq.kkt.margins if eq.kkt.margins is not None else hyperplane_margins(eq.shape, eq.params, eq.states)
-    alphas = initial_angles(eq.shape, eq.params)
+    alphas = eq.params.initial_angles(eq.shape)
     minimum = margins.min(axis=1) if eq.shape.n_couples else np.zeros(0)
     planes = []
     for c, plane in enumerate(scenario.hyperplanes):
