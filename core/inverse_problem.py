@@ -19,8 +19,7 @@ import numpy as np
 from core.errors import ForwardSolveError
 from core.game import GameParameters, GameShape, build_template
 from core.scenario_model import game_parameters, game_shape
-from core.sensitivity import solve_with_sensitivity
-from core.solve import solve_game
+from core.sensitivity import solve_with_sensitivity, solved_equilibrium
 from schemas import Demonstration, LearnSettings, Scenario
 
 # rho is kept positive: the schema requires it, and rho <= 0 makes the hyperplane meaningless.
@@ -189,10 +188,7 @@ class InverseProblem:
                 np.add.at(block.T, thetas, sens.dstates_dp[demo.mask].T)
                 blocks.append(block)
             else:
-                outcome = solve_game(demo.shape, params)
-                if outcome.equilibrium is None:
-                    raise ForwardSolveError(f"forward solve failed: {outcome.note}")
-                states = outcome.equilibrium.states
+                states = solved_equilibrium(demo.shape, params).states
             residuals.append(states[demo.mask] - demo.observed[demo.mask])
             all_states.append(states)
         return Evaluation(

@@ -29,8 +29,9 @@ import scipy.sparse.linalg as spla
 
 from core.errors import ForwardSolveError
 from core.game import GameParameters, GameShape, QPTemplate, build_template
+from core.indices import indices_for
 from core.qp import QPSolution
-from core.solve import KKT_TOLERANCE, Equilibrium, solve_game
+from core.solve import KKT_TOLERANCE, Equilibrium, solve_game, states_from_z
 
 # Complementarity is judged on normalized quantities: a gap over the problem's length (or thrust)
 # scale, a multiplier over the largest multiplier / cost-gradient entry. A row binds when its
@@ -342,7 +343,7 @@ def equilibrium_sensitivity(equilibrium: Equilibrium, columns: np.ndarray | slic
         dstates_dp=_state_derivative(shape, template, columns, dz_dp),
         active_set=ActiveSet(active.rows[d:] - d, active.boxes, active.sides, degenerate_rows, degenerate_boxes),
         z=active.z,
-        states=_states(shape, equilibrium.params, active.z),
+        states=states_from_z(shape, equilibrium.params, active.z),
         confirmed=confirmed,
         regularized=active.regularized,
     )
@@ -365,29 +366,21 @@ def _state_derivative(shape: GameShape, template: QPTemplate, columns: np.ndarra
             j = position.get(goal_start + i * d + a)
             if j is not None:
                 out[i, 1:, a, j] += 1.0
-    out[:, 1:] += dz_dp[_state_rows(shape)]
+    out[:, 1:] += dz_dp[indices_for(shape).states]
     return out
-
-
-def _states(shape: GameShape, params: GameParameters, z: np.ndarray) -> np.ndarray:
-    goal_states = np.concatenate([params.goals, np.zeros_like(params.goals)], axis=1)
-    states = np.empty((shape.n_robots, shape.steps + 1, shape.state_dim))
-    states[:, 0] = params.initial_states
-    states[:, 1:] = z[_state_rows(shape)] + goal_states[:, None, :]
-    return states
-
-
-@lru_cache(maxsize=64)
-def _state_rows(shape: GameShape) -> np.ndarray:
-    """(N, K, 2*dims) positions in z of every robot's shifted state x_k - x_goal, k=1..K."""
-    return np.stack([np.stack([shape.state_index(k, i) for k in range(1, shape.steps + 1)]) for i in range(shape.n_robots)])
 
 
 def solve_with_sensitivity(
     shape: GameShape, params: GameParameters, columns: np.ndarray | slice
 ) -> tuple[Equilibrium, Sensitivity]:
     """Forward solve, then its derivative; raises ForwardSolveError instead of differentiating a failure."""
+    equilibrium = solved_equilibrium(shape, params)
+    return equilibrium, equilibrium_sensitivity(equilibrium, columns)
+
+
+def solved_equilibrium(shape: GameShape, params: GameParameters) -> Equilibrium:
+    """The forward solve's equilibrium, or ForwardSolveError with every solver path's verdict."""
     outcome = solve_game(shape, params)
     if outcome.equilibrium is None:
         raise ForwardSolveError(f"forward solve failed: {outcome.note}")
-    return outcome.equilibrium, equilibrium_sensitivity(outcome.equilibrium, columns)
+    return outcome.equilibrium

@@ -46,13 +46,19 @@ def as_scenario(scenario: Scenario | dict[str, Any]) -> Scenario:
     return scenario if isinstance(scenario, Scenario) else Scenario.model_validate(scenario)
 
 
-def unpack(shape: GameShape, params: GameParameters, solution: QPSolution) -> Equilibrium:
-    n, steps = shape.n_robots, shape.steps
-    states = np.empty((n, steps + 1, shape.state_dim))
+def states_from_z(shape: GameShape, params: GameParameters, z: np.ndarray) -> np.ndarray:
+    """(N, K+1, 2*dims) unshifted states: x_0 from the parameters, x_k = d_k + [goal; 0] from z."""
+    states = np.empty((shape.n_robots, shape.steps + 1, shape.state_dim))
     goal_states = np.concatenate([params.goals, np.zeros_like(params.goals)], axis=1)
     states[:, 0] = params.initial_states
+    states[:, 1:] = z[indices_for(shape).states] + goal_states[:, None, :]
+    return states
+
+
+def unpack(shape: GameShape, params: GameParameters, solution: QPSolution) -> Equilibrium:
+    n, steps = shape.n_robots, shape.steps
+    states = states_from_z(shape, params, solution.z)
     index = indices_for(shape)
-    states[:, 1:] = solution.z[index.states] + goal_states[:, None, :]
     controls = solution.z[index.controls]
     thrust_multipliers = solution.lam_x[index.controls]
     n_dyn = steps * n * shape.state_dim

@@ -211,7 +211,7 @@ def test_bad_input_names_the_field():
 def test_forward_solves_counts_every_forward_solve(monkeypatch):
     """diagnostics.forward_solves is the number of games actually solved, and `auto` stays cheap."""
     calls = []
-    for name in ("solve_with_sensitivity", "solve_game"):
+    for name in ("solve_with_sensitivity", "solved_equilibrium"):
         real = getattr(core.inverse_problem, name)
         monkeypatch.setattr(core.inverse_problem, name,
                             lambda *a, _real=real, **k: calls.append(1) or _real(*a, **k))
