@@ -176,12 +176,19 @@ class QPTemplate:
         return ca.jacobian(self.constraints, self.z)
 
     @cached_property
+    def at_zero(self) -> tuple[ca.SX, ca.SX, ca.SX]:
+        """(gradient g, row values A*0 + c, cost f0) at z = 0: the QP's linear and constant parts in p."""
+        zero = ca.DM.zeros(self.z.shape)
+        return (
+            ca.substitute(ca.gradient(self.cost, self.z), self.z, zero),
+            ca.substitute(self.constraints, self.z, zero),
+            ca.substitute(self.cost, self.z, zero),
+        )
+
+    @cached_property
     def qp_data(self) -> ca.Function:
         """p -> (H, g, A, lba, uba, lbx, ubx, f0): the QP's numbers for one scenario."""
-        zero = ca.DM.zeros(self.z.shape)
-        gradient_at_zero = ca.substitute(ca.gradient(self.cost, self.z), self.z, zero)
-        constraints_at_zero = ca.substitute(self.constraints, self.z, zero)
-        cost_at_zero = ca.substitute(self.cost, self.z, zero)
+        gradient_at_zero, constraints_at_zero, cost_at_zero = self.at_zero
         return ca.Function(
             "qp_data",
             [self.p],

@@ -76,10 +76,7 @@ class PiqpWorkspace:
         n_z, n_rows, n_dyn = t.shape.n_variables, t.constraints.shape[0], t.n_dynamics_rows
         self.n_z, self.n_dyn, self.n_hyp = n_z, n_dyn, n_rows - n_dyn
         columns, rows, cost = ca.SX.sym("S", n_z), ca.SX.sym("R", n_rows), ca.SX.sym("c")
-        zero = ca.DM.zeros(t.z.shape)
-        gradient = ca.substitute(ca.gradient(t.cost, t.z), t.z, zero)
-        row_values = ca.substitute(t.constraints, t.z, zero)
-        f0 = ca.substitute(t.cost, t.z, zero)
+        gradient, row_values, f0 = t.at_zero
         hessian = ca.triu(cost * (ca.diag(columns) @ t.hessian @ ca.diag(columns)))
         jacobian = ca.diag(rows) @ t.constraint_jacobian @ ca.diag(columns)
         lower = rows * (ca.DM(t.lower) - row_values)
