@@ -25,7 +25,7 @@ def likely_causes(scenario: Scenario, params: GameParameters, violations: list[V
     """Plain reasons for the violated couples, when a simple bound already explains them."""
     causes = []
     couples = {(v.ego, v.obstacle) for v in violations}
-    for c, plane in enumerate(scenario.hyperplanes):
+    for plane in scenario.hyperplanes:
         if (plane.ego, plane.obstacle) not in couples:
             continue
         i, j = scenario.robot_index(plane.ego), scenario.robot_index(plane.obstacle)

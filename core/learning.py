@@ -346,7 +346,7 @@ def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, starte
         return intervals[j].tolist()
 
     hyperplanes, seen = [], set()
-    for d, demo in enumerate(problem.demos):
+    for demo in problem.demos:
         params = demo.params_at(theta)
         for c, plane in enumerate(demo.scenario.hyperplanes):
             couple = (plane.ego, plane.obstacle)

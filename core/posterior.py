@@ -102,7 +102,7 @@ class _Slice:
 def valley_posterior(problem: InverseProblem, fit: Evaluation) -> Posterior | None:
     """The posterior mixture around a least-squares fit (module docstring); None when the fit
     has no Jacobian, too few observations (m <= n) or a singular J'J."""
-    jac, res = fit.jacobian, fit.residual
+    jac = fit.jacobian
     if jac is None:
         return None
     m, n = jac.shape

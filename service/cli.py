@@ -20,9 +20,9 @@ def _read_json(path: str) -> Any:
     try:
         return json.loads(Path(path).read_text())
     except FileNotFoundError:
-        raise SystemExit(_fail(EXIT_INVALID, f"{path}: no such file"))
+        raise SystemExit(_fail(EXIT_INVALID, f"{path}: no such file")) from None
     except json.JSONDecodeError as error:
-        raise SystemExit(_fail(EXIT_INVALID, f"{path}: not valid JSON ({error.msg} at line {error.lineno}, column {error.colno})"))
+        raise SystemExit(_fail(EXIT_INVALID, f"{path}: not valid JSON ({error.msg} at line {error.lineno}, column {error.colno})")) from None
 
 
 def _fail(code: int, message: str) -> int:

@@ -6,7 +6,7 @@ from scipy.optimize import linprog
 
 import core
 from core.dynamics import discrete_hcw, mean_motion_rad_s
-from tests.builders import modified, paper_scenario, reference_scenario
+from tests.builders import paper_scenario, reference_scenario
 
 
 def lp_feasible(scenario: dict) -> bool:
