@@ -17,6 +17,7 @@ import numpy as np
 from core.game import GameParameters, GameShape, QPTemplate, build_template
 from core.piqp_workspace import MAX_ITER as PIQP_MAX_ITERATIONS, EPS as PIQP_TOLERANCE, PiqpWorkspace
 from core.qp_solution import QPSolution
+from core.riccati_ipm import solve_riccati
 from core.scaling import Scales, problem_scales
 
 __all__ = ["QPSolution", "PhaseOneResult", "Solvers", "solvers_for"]
@@ -143,6 +144,10 @@ class Solvers:
             n_rows = self.template.constraints.shape[0]
             scales = Scales(np.ones(self.template.shape.n_variables), np.ones(n_rows), 1.0)
         return self._piqp_workspace.solve(p, scales)
+
+    def solve_riccati(self, params: GameParameters) -> QPSolution:
+        """The structured interior point on the same QP (core/riccati_ipm.py)."""
+        return solve_riccati(self.template.shape, params)
 
     def solve_ipopt(self, p: np.ndarray, z_start: np.ndarray | None = None) -> QPSolution:
         t = self.template

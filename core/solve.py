@@ -83,7 +83,8 @@ class Outcome:
 
 
 def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
-    """PIQP, accepted when the independent KKT check agrees; otherwise certify with phase 1, then IPOPT.
+    """The fast paths in turn, each accepted only when the independent KKT check agrees; then phase 1
+    certifies infeasibility, or IPOPT answers.
 
     Phase 1 runs before the fallback so an infeasible game costs one LP, not an IPOPT run that
     cannot succeed.
@@ -91,16 +92,20 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
     solvers = solvers_for(shape)
     p = params.pack(build_template(shape).layout)
     notes, warm_start = [], None
-    for scaled in (True, False):
-        # Raw PIQP is the second try: badly conditioned weights (goal_weight 1e3, control_weight
-        # 1e-8 on the paper) stall the scaled problem but not the raw one, and vice versa for the
-        # velocity sweep.
-        fast = solvers.solve_piqp(p, params, scaled=scaled)
-        label = "piqp" if scaled else "piqp-unscaled"
+    # The Riccati interior point first (fastest; core/riccati_ipm.py), then PIQP scaled, then raw:
+    # badly conditioned weights (goal_weight 1e3, control_weight 1e-8 on the paper) stall the scaled
+    # problem but not the raw one, and vice versa for the velocity sweep.
+    fast_paths = (
+        ("riccati-ipm", lambda: solvers.solve_riccati(params)),
+        ("piqp", lambda: solvers.solve_piqp(p, params, scaled=True)),
+        ("piqp-unscaled", lambda: solvers.solve_piqp(p, params, scaled=False)),
+    )
+    for label, fast_path in fast_paths:
+        fast = fast_path()
         if fast.success:
             equilibrium = unpack(shape, params, fast)
             if equilibrium.kkt.is_optimal(KKT_TOLERANCE):
-                return Outcome(equilibrium, None, label if not notes else f"{label} ({notes[0]})")
+                return Outcome(equilibrium, None, label if not notes else f"{label} ({'; '.join(notes)})")
             notes.append(f"{label} answered with KKT residual {equilibrium.kkt.residual:.2e}")
             warm_start = fast.z
         else:

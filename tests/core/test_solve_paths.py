@@ -29,33 +29,56 @@ def test_one_template_serves_every_scenario_of_a_shape():
     assert result.diagnostics.objective == pytest.approx(objective, rel=OBJECTIVE_RTOL)
 
 
-def test_ipopt_fallback_answers_when_the_fast_path_fails(monkeypatch):
-    reference = core.solve(paper_scenario())
-    original = core.qp.Solvers.solve_piqp
-
-    def failing(self, p, params, *, scaled=True):
-        solution = original(self, p, params, scaled=scaled)
+def _failing(method):
+    def failing(*args, **kwargs):
+        solution = method(*args, **kwargs)
         solution.success, solution.status_text = False, "max iterations reached"
         return solution
+    return failing
 
-    monkeypatch.setattr(core.qp.Solvers, "solve_piqp", failing)
+
+def _sloppy(method):
+    def sloppy(*args, **kwargs):
+        solution = method(*args, **kwargs)
+        solution.z = solution.z * (1 + 1e-3)  # claims success, but the KKT check must notice
+        return solution
+    return sloppy
+
+
+def test_the_riccati_interior_point_answers_first():
+    result = core.solve(paper_scenario())
+    assert result.status == "solved" and result.diagnostics.solver == "riccati-ipm"
+    assert result.diagnostics.kkt_residual <= 1e-6
+
+
+def test_piqp_answers_when_the_riccati_path_fails(monkeypatch):
+    reference = core.solve(paper_scenario())
+    monkeypatch.setattr(core.qp.Solvers, "solve_riccati", _failing(core.qp.Solvers.solve_riccati))
     result = core.solve(paper_scenario())
     assert result.status == "solved"
-    assert result.diagnostics.solver.startswith("ipopt-fallback (piqp stopped with 'max iterations reached'")
+    assert result.diagnostics.solver == "piqp (riccati-ipm stopped with 'max iterations reached')"
+    assert result.diagnostics.kkt_residual <= 1e-6
+    assert result.diagnostics.objective == pytest.approx(reference.diagnostics.objective, rel=OBJECTIVE_RTOL)
+
+
+def test_ipopt_fallback_answers_when_the_fast_paths_fail(monkeypatch):
+    reference = core.solve(paper_scenario())
+    monkeypatch.setattr(core.qp.Solvers, "solve_riccati", _failing(core.qp.Solvers.solve_riccati))
+    monkeypatch.setattr(core.qp.Solvers, "solve_piqp", _failing(core.qp.Solvers.solve_piqp))
+    result = core.solve(paper_scenario())
+    assert result.status == "solved"
+    assert result.diagnostics.solver.startswith(
+        "ipopt-fallback (riccati-ipm stopped with 'max iterations reached'; piqp stopped with 'max iterations reached'")
     assert "piqp-unscaled stopped with" in result.diagnostics.solver  # an iteration limit earns the raw retry
     assert result.diagnostics.kkt_residual <= 1e-6
     assert result.diagnostics.objective == pytest.approx(reference.diagnostics.objective, rel=OBJECTIVE_RTOL)
 
 
 def test_an_inaccurate_fast_answer_is_not_accepted(monkeypatch):
-    original = core.qp.Solvers.solve_piqp
-
-    def sloppy(self, p, params, *, scaled=True):
-        solution = original(self, p, params, scaled=scaled)
-        solution.z = solution.z * (1 + 1e-3)  # claims success, but the KKT check must notice
-        return solution
-
-    monkeypatch.setattr(core.qp.Solvers, "solve_piqp", sloppy)
+    monkeypatch.setattr(core.qp.Solvers, "solve_riccati", _sloppy(core.qp.Solvers.solve_riccati))
+    result = core.solve(paper_scenario())
+    assert result.status == "solved" and result.diagnostics.solver.startswith("piqp (riccati-ipm answered with KKT residual")
+    monkeypatch.setattr(core.qp.Solvers, "solve_piqp", _sloppy(core.qp.Solvers.solve_piqp))
     result = core.solve(paper_scenario())
     assert result.status == "solved" and result.diagnostics.solver.startswith("ipopt-fallback")
     assert "KKT residual" in result.diagnostics.solver
