@@ -1,7 +1,7 @@
-"""Per-robot KKT residual of MODEL.md, computed from a trajectory and multipliers in plain numpy.
+"""Per-robot KKT residual of MODEL.md, computed from a trajectory and multipliers in plain loops.
 
-It deliberately shares no code with the CasADi formulation, so it is an independent check of
-whatever a solver returned. Robot r's Lagrangian, with the shared hyperplane multipliers mu >= 0
+It deliberately shares no code with any solver's formulation (CasADi's template, the Riccati
+interior point), so it is an independent check of whatever a solver returned. Robot r's Lagrangian, with the shared hyperplane multipliers mu >= 0
 and signed thrust-box multipliers nu (positive = upper bound active):
 
     L^r = J^r - sum_{c ∋ r} sum_k mu_{c,k} H_{c,k} + sum_k lam_{k+1}'(x_{k+1} - A x_k - B u_k) + sum_k nu_k' u_k
@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit
 
 from core.game import GameParameters, GameShape
 from core.indices import indices_for
@@ -62,64 +63,115 @@ def kkt_report(
     hyperplane_multipliers: np.ndarray,  # (C, K), >= 0
     thrust_multipliers: np.ndarray,  # (N, K, dims), signed
 ) -> KKTReport:
-    n, d, steps = shape.n_robots, shape.dims, shape.steps
-    a_matrix = params.state_matrix
-    normals = hyperplane_normals(shape, params)
-    running = shape.goal_cost == "running"
-    scale = 1.0 / (steps + 1) if running else 1.0
-
-    # Gradients of each J^r in its own positions (k=1..K) and thrusts, all robots at once.
-    grad_x = np.zeros((n, steps + 1, shape.state_dim))
-    position_error = states[:, :, :d] - params.goals[:, None, :]
-    weights = params.goal_weight[:, None, None]
-    if running:
-        grad_x[:, 1:, :d] = 2 * weights * position_error[:, 1:] * scale
-    else:
-        grad_x[:, steps, :d] = 2 * weights[:, 0] * position_error[:, steps]
-    grad_u = 2 * params.control_weight[:, None, None] * controls * scale
-    # Shared hyperplane terms: dH/dp_ego = n_k, dH/dp_obstacle = -n_k.
-    hyper_force = np.zeros_like(grad_x)
-    if shape.n_couples:
-        ego, obstacle = indices_for(shape).ego, indices_for(shape).obstacle
-        force = hyperplane_multipliers[:, :, None] * normals[:, 1:]
-        np.add.at(hyper_force[:, 1:, :2], ego, force)
-        np.add.at(hyper_force[:, 1:, :2], obstacle, -force)
-    # Costates lam_k for k=1..K, backwards from x-stationarity: lam_K = -r_K, lam_k = lam_{k+1} A - r_k.
-    drive = grad_x - hyper_force
-    costate = np.zeros_like(grad_x)
-    costate[:, steps] = -drive[:, steps]
-    for k in range(steps - 1, 0, -1):
-        costate[:, k] = costate[:, k + 1] @ a_matrix - drive[:, k]
-    pushed = np.einsum("nkx,nxd->nkd", costate[:, 1:], params.input_matrices)  # B' lam_{k+1}
-    residual_u = grad_u - pushed + thrust_multipliers
-    term_size = np.maximum(
-        np.maximum(np.abs(grad_u).max(axis=(1, 2)), np.abs(pushed).max(axis=(1, 2))),
-        np.maximum(np.abs(thrust_multipliers).max(axis=(1, 2)), 1e-12),
-    )[:, None, None]
-    stationarity = float((np.abs(residual_u) / term_size).max())
-    limit = params.max_thrust[:, None, None]
-    box_complementarity = np.maximum(thrust_multipliers, 0) * (limit - controls) + np.maximum(-thrust_multipliers, 0) * (limit + controls)
-    complementarity = float((np.abs(box_complementarity) / term_size).max())
-
-    predicted = states[:, :-1] @ a_matrix.T + np.einsum("nkd,nxd->nkx", controls, params.input_matrices)
-    dynamics_error = max(float(np.abs(states[:, 1:] - predicted).max()),
-                         float(np.abs(states[:, 0] - params.initial_states).max()))
-    box_violation = float(np.max(np.abs(controls) - params.max_thrust[:, None, None], initial=0.0))
-    margins = hyperplane_margins(shape, params, states, normals)
-    hyper_violation = float(np.max(-margins, initial=0.0))
-    # mu is in cost per metre, like the costates' position part: judge its sign and mu*H against
-    # that scale (never below the largest mu itself) and the problem's length scale, so neither
-    # check turns absolute when the weights are small.
-    mu_scale = max(float(np.abs(hyperplane_multipliers).max(initial=0.0)), float(np.abs(costate[:, 1:, :d]).max()), 1e-300)
-    dual = float(np.max(-hyperplane_multipliers, initial=0.0)) / mu_scale
-    if shape.n_couples:
-        travel_m = float(np.abs(params.initial_states[:, :d] - params.goals).max(initial=0.0))
-        length_m = max(travel_m, float(params.koz_radius.max()), 1.0)
-        complementarity = max(complementarity, float(np.abs(hyperplane_multipliers * margins).max()) / (mu_scale * length_m))
-    return KKTReport(
-        stationarity=stationarity,
-        primal_infeasibility_m=max(dynamics_error, max(box_violation, 0.0), hyper_violation),
-        dual_infeasibility=dual,
-        complementarity=complementarity,
-        margins=margins,
+    index = indices_for(shape)
+    stationarity, primal, dual, complementarity, margins = _kkt_terms(
+        np.ascontiguousarray(states), np.ascontiguousarray(controls),
+        np.ascontiguousarray(hyperplane_multipliers, dtype=float).reshape(shape.n_couples, shape.steps),
+        np.ascontiguousarray(thrust_multipliers), params.state_matrix, params.input_matrices,
+        params.initial_states, params.goals, params.goal_weight, params.control_weight, params.max_thrust,
+        index.ego, index.obstacle, hyperplane_normals(shape, params), params.koz_radius,
+        shape.goal_cost == "running",
     )
+    return KKTReport(stationarity, primal, dual, complementarity, margins)
+
+
+@njit(cache=True, error_model="numpy")
+def _kkt_terms(states, controls, mu, nu, a_matrix, b_matrices, initial_states, goals, goal_weight, control_weight,
+               max_thrust, ego, obstacle, normals, koz_radius, running):
+    """The residuals of the module docstring, as loops over robots and steps (compiled: in numpy the
+    backward costate recursion alone is K small products, each a few microseconds of overhead)."""
+    n, steps_1, nx = states.shape
+    steps, d = steps_1 - 1, controls.shape[2]
+    n_c = mu.shape[0]
+    scale = 1.0 / (steps + 1) if running else 1.0
+    # Gradients of J^r in its positions minus the shared hyperplane forces: drive_k for k=1..K.
+    drive = np.zeros((n, steps + 1, nx))
+    for r in range(n):
+        for k in range(1, steps + 1):
+            if running or k == steps:
+                for j in range(d):
+                    drive[r, k, j] = 2 * goal_weight[r] * (states[r, k, j] - goals[r, j]) * scale
+    for c in range(n_c):  # dH/dp_ego = n_k, dH/dp_obstacle = -n_k
+        for k in range(1, steps + 1):
+            for j in range(2):
+                force = mu[c, k - 1] * normals[c, k, j]
+                drive[ego[c], k, j] -= force
+                drive[obstacle[c], k, j] += force
+    # Costates lam_k, k=1..K, backwards from x-stationarity: lam_K = -drive_K, lam_k = lam_{k+1} A - drive_k.
+    costate = np.zeros((n, steps + 1, nx))
+    for r in range(n):
+        for j in range(nx):
+            costate[r, steps, j] = -drive[r, steps, j]
+        for k in range(steps - 1, 0, -1):
+            for j in range(nx):
+                acc = -drive[r, k, j]
+                for i in range(nx):
+                    acc += costate[r, k + 1, i] * a_matrix[i, j]
+                costate[r, k, j] = acc
+    # Stationarity in u: grad_u J^r - B' lam_{k+1} + nu_k = 0, relative to the largest of its terms per robot.
+    stationarity, complementarity = 0.0, 0.0
+    for r in range(n):
+        term_size = 1e-12
+        for k in range(steps):
+            for j in range(d):
+                pushed = 0.0
+                for i in range(nx):
+                    pushed += b_matrices[r, i, j] * costate[r, k + 1, i]
+                term_size = max(term_size, abs(2 * control_weight[r] * controls[r, k, j] * scale), abs(pushed), abs(nu[r, k, j]))
+        for k in range(steps):
+            for j in range(d):
+                pushed = 0.0
+                for i in range(nx):
+                    pushed += b_matrices[r, i, j] * costate[r, k + 1, i]
+                residual = 2 * control_weight[r] * controls[r, k, j] * scale - pushed + nu[r, k, j]
+                stationarity = max(stationarity, abs(residual) / term_size)
+                limit = max_thrust[r]
+                gap = max(nu[r, k, j], 0.0) * (limit - controls[r, k, j]) + max(-nu[r, k, j], 0.0) * (limit + controls[r, k, j])
+                complementarity = max(complementarity, abs(gap) / term_size)
+    # Primal: dynamics (from the given x_0), thrust boxes, hyperplanes.
+    primal = 0.0
+    for r in range(n):
+        for j in range(nx):
+            primal = max(primal, abs(states[r, 0, j] - initial_states[r, j]))
+        for k in range(steps):
+            for j in range(nx):
+                predicted = 0.0
+                for i in range(nx):
+                    predicted += a_matrix[j, i] * states[r, k, i]
+                for i in range(d):
+                    predicted += b_matrices[r, j, i] * controls[r, k, i]
+                primal = max(primal, abs(states[r, k + 1, j] - predicted))
+            for j in range(d):
+                primal = max(primal, abs(controls[r, k, j]) - max_thrust[r])
+    margins = np.empty((n_c, steps))
+    for c in range(n_c):
+        for k in range(1, steps + 1):
+            margins[c, k - 1] = (normals[c, k, 0] * (states[ego[c], k, 0] - states[obstacle[c], k, 0])
+                                 + normals[c, k, 1] * (states[ego[c], k, 1] - states[obstacle[c], k, 1]) - koz_radius[c])
+            primal = max(primal, -margins[c, k - 1])
+    # mu is in cost per metre, like the costates' position part: judge its sign and mu*H against that
+    # scale (never below the largest mu itself) and the problem's length scale, so neither check
+    # turns absolute when the weights are small.
+    mu_scale = 1e-300
+    for c in range(n_c):
+        for k in range(steps):
+            mu_scale = max(mu_scale, abs(mu[c, k]))
+    for r in range(n):
+        for k in range(1, steps + 1):
+            for j in range(d):
+                mu_scale = max(mu_scale, abs(costate[r, k, j]))
+    dual = 0.0
+    for c in range(n_c):
+        for k in range(steps):
+            dual = max(dual, -mu[c, k] / mu_scale)
+    if n_c:
+        length = 1.0
+        for r in range(n):
+            for j in range(d):
+                length = max(length, abs(initial_states[r, j] - goals[r, j]))
+        for c in range(n_c):
+            length = max(length, koz_radius[c])
+        for c in range(n_c):
+            for k in range(steps):
+                complementarity = max(complementarity, abs(mu[c, k] * margins[c, k]) / (mu_scale * length))
+    return stationarity, primal, dual, complementarity, margins

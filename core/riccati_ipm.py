@@ -1,11 +1,12 @@
 """The game's QP in stage-wise form, solved by the Riccati interior point of core/riccati_kernel.py.
 
-The same QP as core/game.py's template (goal-shifted states, the same scaling as core/scaling.py),
-written as per-stage matrices straight from GameParameters: the robots' joint state x_k stacks
-each robot's [position - goal, velocity], A is block diagonal, the Hessian is diagonal, and each
-couple gives one row on x_k per step. The answer is returned in the template's layout and
-CasADi's multiplier signs (core/qp_solution.py), so the KKT check and sensitivities treat it like
-any other path's.
+The same QP as core/game.py's template, with the same scaling (core/scaling.py), written as
+per-stage data straight from GameParameters: the robots' joint state x_k stacks each robot's
+[position - goal, velocity], A is block diagonal, the Hessian is diagonal, and each couple gives
+one row on x_k per step. The answer comes back in the template's layout and CasADi's multiplier
+signs (core/qp_solution.py), so the KKT check and the sensitivities treat it like any other path's.
+Preparing the data and assembling the answer are compiled too: in numpy their few dozen small
+array operations cost as much as the solve.
 """
 
 from __future__ import annotations
@@ -13,12 +14,12 @@ from __future__ import annotations
 import time
 
 import numpy as np
+from numba import njit
 
 from core.game import GameParameters, GameShape
-from core.kkt import hyperplane_normals
 from core.qp_solution import QPSolution
 from core.riccati_kernel import MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
-from core.scaling import problem_scales
+from core.scaling import physical_scales
 
 # Feasibility and complementarity on the scaled problem (numbers of order one), and stationarity
 # relative to its terms. Tight complementarity keeps the active set sharp for the sensitivities
@@ -26,73 +27,119 @@ from core.scaling import problem_scales
 # a rounding floor near 1e-9 on the paper, where the goal and thrust curvatures differ by 4e8.
 TOLERANCE = 1e-12
 DUAL_TOLERANCE = 1e-9
+# The reference set-up takes 30 iterations, the paper 17; infeasible games run to this limit
+# before PIQP and the phase-1 certificate take over.
 MAX_ITER = 50
 _STATUS = {SOLVED: "solved", MAX_ITERATIONS: "max iterations reached", NUMERICAL_FAILURE: "numerical failure"}
+
+_jit = njit(cache=True, nogil=True, error_model="numpy")
 
 
 def solve_riccati(shape: GameShape, params: GameParameters) -> QPSolution:
     """Solve the game's QP by the structured interior point; same contract as the PIQP path."""
     start = time.perf_counter()
-    n, d, steps = shape.n_robots, shape.dims, shape.steps
-    nx_robot = shape.state_dim
-    scales = problem_scales(shape, params)
-    # Per-component scales, read off the template-layout scales (constant over k and per robot).
-    state_scale = scales.columns[shape.state_index(1, 0)[0] : shape.state_index(1, n - 1)[-1] + 1]
-    control_scale = np.repeat(params.max_thrust, d)
-    cost_scale = scales.cost
-    row_scale = scales.rows[-1] if shape.n_couples else 1.0  # 1/travel, the hyperplane rows' scale
-
-    goal_states = np.concatenate([params.goals, np.zeros_like(params.goals)], axis=1)  # (N, 2d)
-    drift = (goal_states @ params.state_matrix.T - goal_states).ravel()
-    x0 = (params.initial_states - goal_states).ravel()
-
-    running = shape.goal_cost == "running"
-    averaging = 1.0 / (steps + 1) if running else 1.0
-    position_curvature = np.zeros((n, nx_robot))
-    position_curvature[:, :d] = 2 * averaging * params.goal_weight[:, None]
-    q_diag = np.zeros((steps + 1, n * nx_robot))
-    if running:
-        q_diag[1:] = position_curvature.ravel()
-    else:
-        q_diag[steps] = position_curvature.ravel()
-    r_diag = np.repeat(2 * averaging * params.control_weight, d)
-
-    # Hyperplane rows n_k.(p_ego - p_obs) >= rho - n_k.(g_ego - g_obs) in shifted coordinates.
-    n_c = shape.n_couples
+    scales = physical_scales(shape, params)
     couples = np.array(shape.couples, dtype=np.int64).reshape(-1, 2)
-    normals = np.zeros((steps + 1, n_c, 2))
-    offsets = np.zeros((steps + 1, n_c))
-    if n_c:
-        normals[:] = np.transpose(hyperplane_normals(shape, params), (1, 0, 2))
-        goal_offset = params.goals[couples[:, 0], :2] - params.goals[couples[:, 1], :2]  # (C, 2)
-        offsets[:] = params.koz_radius[None, :] - np.einsum("kcd,cd->kc", normals, goal_offset)
-
-    # Scaled problem: x = Sx x~, u = Su u~, cost times c, hyperplane rows times 1/travel.
-    robot_scale = state_scale[:nx_robot]
-    a_s = params.state_matrix * robot_scale[None, :] / robot_scale[:, None]
-    b_s = params.input_matrices * params.max_thrust[:, None, None] / robot_scale[None, :, None]
-    x, u, y, lam_h, lam_lo, lam_hi, iterations, status = (solve_planar if d == 2 else solve_spatial)(
-        a_s, np.linalg.inv(a_s), b_s, drift / state_scale, x0 / state_scale,
-        cost_scale * q_diag * state_scale**2, cost_scale * r_diag * control_scale**2,
-        couples, row_scale * robot_scale[0] * normals, row_scale * offsets,
-        np.ones(n * d), TOLERANCE, DUAL_TOLERANCE, MAX_ITER,
+    problem = _stage_problem(
+        params.state_matrix, params.input_matrices, params.initial_states, params.goals, params.goal_weight,
+        params.control_weight, params.max_thrust, couples, params.rotation_rate, params.koz_radius, params.dt_s,
+        shape.steps, shape.goal_cost == "running", scales.travel_m, scales.speed_m_s, scales.cost,
     )
-    states = x * state_scale  # shifted, k = 0..K
-    controls = u * control_scale
-    # Multipliers back to original units: y = R y~ / c with R the dynamics rows' scale (1/Sx),
-    # mu = (1/travel) lam~ / c, box multipliers lam~ / (c Su).
-    dynamics_multipliers = y[1:] / state_scale / cost_scale
-    hyperplane_multipliers = row_scale * lam_h[1:] / cost_scale  # (K, C)
-    box_multipliers = (lam_hi - lam_lo) / (cost_scale * control_scale)
-
-    z = np.concatenate([controls, states[1:]], axis=1).ravel()
-    lam_x = np.concatenate([box_multipliers, np.zeros((steps, n * nx_robot))], axis=1).ravel()
-    lam_a = np.concatenate([dynamics_multipliers.ravel(), -hyperplane_multipliers.T.ravel()])
-    objective = 0.5 * float((q_diag * states**2).sum() + (r_diag * controls**2).sum())
-    if running:  # the k = 0 goal term is a constant of the QP
-        objective += 0.5 * float((position_curvature.ravel() * x0**2).sum())
+    kernel = solve_planar if shape.dims == 2 else solve_spatial
+    *answer, iterations, status = kernel(*problem[:-2], TOLERANCE, DUAL_TOLERANCE, MAX_ITER)
+    z, lam_a, lam_x, objective = _template_layout(*answer, *problem[-2:], problem[5], problem[6], scales.cost)
     return QPSolution(
         z=z, lam_a=lam_a, lam_x=lam_x, objective=objective,
         success=status == SOLVED, solver="riccati-ipm", status_text=_STATUS[status],
         iterations=int(iterations), solve_ms=(time.perf_counter() - start) * 1e3,
     )
+
+
+@_jit
+def _stage_problem(state_matrix, input_matrices, initial_states, goals, goal_weight, control_weight, max_thrust,
+                   couples, rotation_rate, koz_radius, dt_s, steps, running, travel_m, speed_m_s, cost_scale):
+    """The kernel's arguments in scaled units: x = Sx x~ (positions by travel, velocities by speed),
+    u = u_max u~, the cost times c, hyperplane rows divided by travel. Ends with Sx and Su."""
+    n_robots, nxr, d = input_matrices.shape
+    n_x, n_u, n_c = n_robots * nxr, n_robots * d, couples.shape[0]
+    robot_scale = np.empty(nxr)
+    robot_scale[:d] = travel_m
+    robot_scale[d:] = speed_m_s
+    a_scaled = np.empty((nxr, nxr))
+    for i in range(nxr):
+        for j in range(nxr):
+            a_scaled[i, j] = state_matrix[i, j] * robot_scale[j] / robot_scale[i]
+    b_scaled = np.empty((n_robots, nxr, d))
+    state_scale, control_scale = np.empty(n_x), np.empty(n_u)
+    drift, x0 = np.zeros(n_x), np.zeros(n_x)
+    averaging = 1.0 / (steps + 1) if running else 1.0
+    q_diag = np.zeros((steps + 1, n_x))
+    r_diag = np.empty(n_u)
+    for r in range(n_robots):
+        for i in range(nxr):
+            state_scale[r * nxr + i] = robot_scale[i]
+            for j in range(d):
+                b_scaled[r, i, j] = input_matrices[r, i, j] * max_thrust[r] / robot_scale[i]
+            # Goal-shifted coordinates d = x - [goal; 0]: x0 - goal, and the drift A g - g.
+            goal_i = goals[r, i] if i < d else 0.0
+            x0[r * nxr + i] = (initial_states[r, i] - goal_i) / robot_scale[i]
+            acc = -goal_i
+            for j in range(d):
+                acc += state_matrix[i, j] * goals[r, j]
+            drift[r * nxr + i] = acc / robot_scale[i]
+        for j in range(d):
+            control_scale[r * d + j] = max_thrust[r]
+            r_diag[r * d + j] = cost_scale * 2 * averaging * control_weight[r] * max_thrust[r] ** 2
+            curvature = cost_scale * 2 * averaging * goal_weight[r] * travel_m**2
+            if running:  # row 0 is unused by the kernel but gives the objective its constant
+                q_diag[:, r * nxr + j] = curvature
+            else:
+                q_diag[steps, r * nxr + j] = curvature
+    # Row n_k.(p_ego - p_obs) >= rho - n_k.(g_ego - g_obs), n_k at alpha + omega k dt, alpha from the
+    # initial positions (as in core/game.py); divided by travel, its coefficients are n_k itself.
+    normals = np.zeros((steps + 1, n_c, 2))
+    offsets = np.zeros((steps + 1, n_c))
+    for c in range(n_c):
+        ego, obstacle = couples[c, 0], couples[c, 1]
+        alpha = np.arctan2(initial_states[ego, 1] - initial_states[obstacle, 1],
+                           initial_states[ego, 0] - initial_states[obstacle, 0])
+        for k in range(steps + 1):
+            angle = alpha + rotation_rate[c] * k * dt_s
+            nx_k, ny_k = np.cos(angle), np.sin(angle)
+            normals[k, c, 0], normals[k, c, 1] = nx_k, ny_k
+            goal_offset = nx_k * (goals[ego, 0] - goals[obstacle, 0]) + ny_k * (goals[ego, 1] - goals[obstacle, 1])
+            offsets[k, c] = (koz_radius[c] - goal_offset) / travel_m
+    return (a_scaled, np.linalg.inv(a_scaled), b_scaled, drift, x0, q_diag, r_diag, couples, normals, offsets,
+            np.ones(n_u), state_scale, control_scale)
+
+
+@_jit
+def _template_layout(x, u, y, lam_h, lam_lo, lam_hi, state_scale, control_scale, q_diag, r_diag, cost_scale):
+    """The kernel's scaled answer as the template's z = [u_0, d_1, u_1, ...], lam_a, lam_x and objective.
+
+    Multipliers return to original units as y = R y~ / c (R = 1/Sx, the dynamics rows' scale),
+    mu = lam~ / (travel c) and box multipliers lam~ / (c Su); hyperplane rows have lam_a = -mu.
+    """
+    steps, n_x = u.shape[0], x.shape[1]
+    n_u, n_c = u.shape[1], lam_h.shape[1]
+    stage = n_u + n_x
+    travel_m = state_scale[0]
+    z = np.empty(steps * stage)
+    lam_x = np.zeros(steps * stage)
+    lam_a = np.empty(steps * n_x + n_c * steps)
+    objective = 0.0
+    for k in range(steps):
+        for i in range(n_u):
+            z[k * stage + i] = u[k, i] * control_scale[i]
+            lam_x[k * stage + i] = (lam_hi[k, i] - lam_lo[k, i]) / (cost_scale * control_scale[i])
+            objective += 0.5 * r_diag[i] * u[k, i] ** 2
+        for i in range(n_x):
+            z[k * stage + n_u + i] = x[k + 1, i] * state_scale[i]
+            lam_a[k * n_x + i] = y[k + 1, i] / (state_scale[i] * cost_scale)
+    for k in range(steps + 1):  # the k = 0 goal term of running costs is the QP's constant
+        for i in range(n_x):
+            objective += 0.5 * q_diag[k, i] * x[k, i] ** 2
+    for c in range(n_c):
+        for k in range(steps):
+            lam_a[steps * n_x + c * steps + k] = -lam_h[k + 1, c] / (travel_m * cost_scale)
+    return z, lam_a, lam_x, objective / cost_scale

@@ -31,12 +31,35 @@ class Scales:
     cost: float  # c
 
 
-def problem_scales(shape: GameShape, params: GameParameters) -> Scales:
-    """Physical scales: thrust by u_max, positions by the travel distance, velocities by travel/horizon."""
+@dataclass
+class PhysicalScales:
+    """The few numbers every scaling is made of."""
+
+    travel_m: float  # positions
+    speed_m_s: float  # velocities: travel over the horizon
+    cost: float  # c
+
+
+def physical_scales(shape: GameShape, params: GameParameters) -> PhysicalScales:
+    """Physical scales: positions by the travel distance (or rho), velocities by travel/horizon, the cost by its curvatures."""
     travel_m = max(float(np.abs(params.initial_states[:, : shape.dims] - params.goals).max()), 1.0)
     if shape.n_couples:
         travel_m = max(travel_m, float(np.abs(params.koz_radius).max()))
     speed_m_s = travel_m / (shape.steps * params.dt_s)
+    averaging = 1.0 / (shape.steps + 1) if shape.goal_cost == "running" else 1.0
+    goal_curvature = 2 * averaging * max(float(np.max(params.goal_weight)) * travel_m**2, 1e-300)
+    thrust_curvature = 2 * averaging * float(np.max(params.control_weight * params.max_thrust**2))
+    # Scaling by the goal curvature alone pushes the thrust gradients (xi/w ~ 1e-8 smaller) below the
+    # solver's absolute tolerance; by the thrust curvature alone, the running-cost cases stall. A
+    # weighted geometric mean (exponent measured on the paper and velocity-sweep cases) serves both.
+    cost = 1.0 / (goal_curvature ** (1 - THRUST_SHARE) * max(thrust_curvature, 1e-300) ** THRUST_SHARE)
+    return PhysicalScales(travel_m, speed_m_s, cost)
+
+
+def problem_scales(shape: GameShape, params: GameParameters) -> Scales:
+    """Per-variable and per-row scales of the template's QP: thrust by u_max, states and rows by the physical scales."""
+    physical = physical_scales(shape, params)
+    travel_m, speed_m_s = physical.travel_m, physical.speed_m_s
     index = indices_for(shape)
     columns = np.empty(shape.n_variables)
     columns[index.controls] = params.max_thrust[:, None, None]
@@ -46,11 +69,4 @@ def problem_scales(shape: GameShape, params: GameParameters) -> Scales:
     per_state = np.concatenate([np.full(shape.dims, 1.0 / travel_m), np.full(shape.dims, 1.0 / speed_m_s)])
     dynamics_rows = np.tile(per_state, shape.steps * shape.n_robots)
     rows = np.concatenate([dynamics_rows, np.full(shape.n_hyperplane_rows, 1.0 / travel_m)])
-    averaging = 1.0 / (shape.steps + 1) if shape.goal_cost == "running" else 1.0
-    goal_curvature = 2 * averaging * max(float(np.max(params.goal_weight)) * travel_m**2, 1e-300)
-    thrust_curvature = 2 * averaging * float(np.max(params.control_weight * params.max_thrust**2))
-    # Scaling by the goal curvature alone pushes the thrust gradients (xi/w ~ 1e-8 smaller) below the
-    # solver's absolute tolerance; by the thrust curvature alone, the running-cost cases stall. A
-    # weighted geometric mean (exponent measured on the paper and velocity-sweep cases) serves both.
-    cost = 1.0 / (goal_curvature ** (1 - THRUST_SHARE) * max(thrust_curvature, 1e-300) ** THRUST_SHARE)
-    return Scales(columns=columns, rows=rows, cost=cost)
+    return Scales(columns=columns, rows=rows, cost=physical.cost)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
+from functools import lru_cache
 from typing import Any
 
 import numpy as np
@@ -216,9 +217,14 @@ def min_separation_m(states: np.ndarray) -> float | None:
     n = states.shape[0]
     if n < 2:
         return None
-    first, second = np.triu_indices(n, 1)
+    first, second = _pairs(n)
     offsets = states[first, :, :2] - states[second, :, :2]
-    return float(np.sqrt(np.einsum("pkd,pkd->pk", offsets, offsets).min()))
+    return float(np.sqrt((offsets * offsets).sum(axis=2).min()))
+
+
+@lru_cache(maxsize=64)
+def _pairs(n_robots: int) -> tuple[np.ndarray, np.ndarray]:
+    return np.triu_indices(n_robots, 1)
 
 
 def _solved_result(scenario: Scenario, eq: Equilibrium, solver_note: str, started: float) -> SolveResult:
