@@ -21,11 +21,12 @@ from core.qp_solution import QPSolution
 from core.riccati_kernel import MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
 from core.scaling import physical_scales
 
-# Feasibility and complementarity on the scaled problem (numbers of order one), and stationarity
-# relative to its terms. Tight complementarity keeps the active set sharp for the sensitivities
-# (a 3-couple learn stopped short of its exact fit with 1e-9); stationarity in the thrusts sits on
-# a rounding floor near 1e-9 on the paper, where the goal and thrust curvatures differ by 4e8.
-TOLERANCE = 1e-12
+# Feasibility and complementarity on the scaled problem (numbers of order one, complementarity
+# relative to the multipliers' scale), and stationarity relative to its terms. Complementarity
+# tighter than stationarity keeps the active set sharp for the sensitivities (a 3-couple learn
+# stopped short of its exact fit with 1e-9 everywhere); stationarity in the thrusts has a rounding
+# floor near 1e-9 on the paper, where the goal and thrust curvatures differ by 4e8.
+TOLERANCE = 1e-10
 DUAL_TOLERANCE = 1e-9
 # The reference set-up takes 30 iterations, the paper 17; infeasible games run to this limit
 # before PIQP and the phase-1 certificate take over.

@@ -35,8 +35,10 @@ from numba import literally, njit
 # fast final convergence, but never 1, which would put a slack or multiplier exactly on zero.
 STEP_TO_BOUNDARY, LAST_STEP_TO_BOUNDARY = 0.995, 1.0 - 1e-8
 SOLVED, MAX_ITERATIONS, NUMERICAL_FAILURE = 0, 1, 2
-# Stationarity that stops improving within this factor of its tolerance counts as converged.
-STALL_FACTOR = 100.0
+# Stationarity within this factor of its tolerance counts as converged once it is within
+# ROUNDING_FLOOR of the magnitudes it is summed from (K steps of double-precision sums); so does
+# an iterate within this factor of every tolerance whose next Newton step is no longer finite.
+STALL_FACTOR, ROUNDING_FLOOR = 100.0, 1e-12
 
 _jit = njit(cache=True, nogil=True, error_model="numpy")
 
@@ -334,6 +336,7 @@ def _solve(a_robot, a_inverse, b_robots, drift, x0, q_diag, r_diag, couples, nor
     w = np.zeros((steps + 1, n_x))
     u = np.zeros((steps, n_u))
     y = np.zeros((steps + 2, n_x))  # y[K+1] = 0 closes the backward recursion
+    y_size = np.zeros((steps + 2, n_x))
     s_h = np.ones((steps + 1, n_c))
     lam_h = np.ones((steps + 1, n_c))
     s_lo = np.empty((steps, n_u))
@@ -380,19 +383,23 @@ def _solve(a_robot, a_inverse, b_robots, drift, x0, q_diag, r_diag, couples, nor
     c_hi = np.zeros((steps, n_u))
 
     status, iterations = MAX_ITERATIONS, max_iterations
-    previous_dual = np.inf
     for iteration in range(max_iterations + 1):
-        # Costates from stationarity in w_k: y_k = y_{k+1} - Q_k w_k + D_k' lam_k.
+        # Costates from stationarity in w_k: y_k = y_{k+1} - Q_k w_k + D_k' lam_k, and beside them the
+        # sums of the magnitudes they are made of: stationarity in u is judged against those, the
+        # size of its rounding error, rather than against the (much smaller) net thrust gradient.
         primal, gap, scale_w = 0.0, 0.0, 0.0
         complementarity_h = 0.0
         for k in range(steps, 0, -1):
             for r in range(n_robots):
                 o = r * nxr
                 for i in range(nxr):
-                    term = 0.0
+                    term, size = 0.0, 0.0
                     for j in range(nxr):
-                        term += q_hat[k, r, i, j] * w[k, o + j]
+                        product = q_hat[k, r, i, j] * w[k, o + j]
+                        term += product
+                        size += abs(product)
                     y[k, o + i] = y[k + 1, o + i] - term
+                    y_size[k, o + i] = y_size[k + 1, o + i] + size
                     scale_w = max(scale_w, abs(term))
             for c in range(n_c):
                 ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
@@ -400,23 +407,27 @@ def _solve(a_robot, a_inverse, b_robots, drift, x0, q_diag, r_diag, couples, nor
                     force = rows[k, c, j] * lam_h[k, c]
                     y[k, ego + j] += force
                     y[k, obstacle + j] -= force
+                    y_size[k, ego + j] += abs(force)
+                    y_size[k, obstacle + j] += abs(force)
                     scale_w = max(scale_w, abs(force))
                 r_h[k, c] = _row_value(rows, couples, k, c, w, nxr) - offsets[k, c] - s_h[k, c]
                 primal = max(primal, abs(r_h[k, c]))
                 product = s_h[k, c] * lam_h[k, c]
                 gap += product
                 complementarity_h = max(complementarity_h, product)
-        dual_u, scale_u, complementarity_u = 0.0, 0.0, 0.0
+        dual_u, scale_u, size_u, complementarity_u = 0.0, 0.0, 0.0, 0.0
         for k in range(steps):
             for r in range(n_robots):
                 for i in range(d):
-                    pushed = 0.0
+                    pushed, pushed_size = 0.0, 0.0
                     for m in range(nxr):
                         pushed -= b_hat[k, r, m, i] * y[k + 1, r * nxr + m]
+                        pushed_size += abs(b_hat[k, r, m, i]) * y_size[k + 1, r * nxr + m]
                     j = r * d + i
                     term = r_diag[j] * u[k, j]
                     r_u[k, j] = term + pushed - lam_lo[k, j] + lam_hi[k, j]
                     scale_u = max(scale_u, abs(term), abs(pushed))
+                    size_u = max(size_u, pushed_size)
                     dual_u = max(dual_u, abs(r_u[k, j]))
             for i in range(n_u):
                 r_lo[k, i] = u[k, i] + u_max[i] - s_lo[k, i]
@@ -429,16 +440,17 @@ def _solve(a_robot, a_inverse, b_robots, drift, x0, q_diag, r_diag, couples, nor
         if not (np.isfinite(dual_u) and np.isfinite(primal) and np.isfinite(mu)):
             status, iterations = NUMERICAL_FAILURE, iteration
             break
-        feasible_and_complementary = max(primal / tolerance, complementarity_h / (tolerance * scale_w),
-                                         complementarity_u / (tolerance * scale_u)) <= 1.0
+        worst = max(primal / tolerance, complementarity_h / (tolerance * scale_w),
+                    complementarity_u / (tolerance * scale_u))
         relative_dual = dual_u / scale_u
-        # Converged; or stalled on the rounding floor of stationarity (no longer halving) within
-        # STALL_FACTOR of its tolerance, where further iterations only grow the barrier terms.
-        if feasible_and_complementary and (relative_dual <= dual_tolerance or (
-                relative_dual <= STALL_FACTOR * dual_tolerance and relative_dual > 0.5 * previous_dual)):
+        # Converged; or, within STALL_FACTOR of the tolerances, at the rounding floor of stationarity
+        # (measured against the magnitudes the costates are summed from), where further iterations
+        # only grow the barrier terms until the factorization overflows.
+        if worst <= 1.0 and (relative_dual <= dual_tolerance or (
+                relative_dual <= STALL_FACTOR * dual_tolerance and dual_u <= ROUNDING_FLOOR * size_u)):
             status, iterations = SOLVED, iteration
             break
-        previous_dual = relative_dual
+        nearly_converged = max(worst, relative_dual / dual_tolerance) <= STALL_FACTOR
         if iteration == max_iterations:
             break
 
@@ -500,12 +512,19 @@ def _solve(a_robot, a_inverse, b_robots, drift, x0, q_diag, r_diag, couples, nor
                     ds_hi[k, i] = -du[k, i] + r_hi[k, i]
                     dl_lo[k, i] = -(c_lo[k, i] + lam_lo[k, i] * ds_lo[k, i]) / s_lo[k, i]
                     dl_hi[k, i] = -(c_hi[k, i] + lam_hi[k, i] * ds_hi[k, i]) / s_hi[k, i]
+            if not np.isfinite(du.sum()):
+                break
             alpha = _max_step(s_h, ds_h, alpha)
             alpha = _max_step(lam_h, dl_h, alpha)
             alpha = _max_step(s_lo, ds_lo, alpha)
             alpha = _max_step(lam_lo, dl_lo, alpha)
             alpha = _max_step(s_hi, ds_hi, alpha)
             alpha = _max_step(lam_hi, dl_hi, alpha)
+        if not np.isfinite(du.sum()):
+            # The barrier terms (~1/mu) outgrew double precision: keep the last finite iterate, which
+            # counts as solved if it was within STALL_FACTOR of every tolerance.
+            status, iterations = (SOLVED if nearly_converged else NUMERICAL_FAILURE), iteration
+            break
         alpha *= min(max(STEP_TO_BOUNDARY, 1.0 - mu), LAST_STEP_TO_BOUNDARY)
         for k in range(1, steps + 1):
             for c in range(n_c):
