@@ -41,9 +41,13 @@ def solve_riccati(shape: GameShape, params: GameParameters) -> QPSolution:
     start = time.perf_counter()
     scales = physical_scales(shape, params)
     couples = np.array(shape.couples, dtype=np.int64).reshape(-1, 2)
-    problem = _stage_problem(
+    # Contiguous float arrays always, so one compiled signature serves every call.
+    arrays = [np.ascontiguousarray(a, dtype=float) for a in (
         params.state_matrix, params.input_matrices, params.initial_states, params.goals, params.goal_weight,
-        params.control_weight, params.max_thrust, couples, params.rotation_rate, params.koz_radius, params.dt_s,
+        params.control_weight, params.max_thrust)]
+    problem = _stage_problem(
+        *arrays, couples, np.ascontiguousarray(params.rotation_rate, dtype=float),
+        np.ascontiguousarray(params.koz_radius, dtype=float), float(params.dt_s),
         shape.steps, shape.goal_cost == "running", scales.travel_m, scales.speed_m_s, scales.cost,
     )
     kernel = solve_planar if shape.dims == 2 else solve_spatial
@@ -144,3 +148,22 @@ def _template_layout(x, u, y, lam_h, lam_lo, lam_hi, state_scale, control_scale,
         for k in range(steps):
             lam_a[steps * n_x + c * steps + k] = -lam_h[k + 1, c] / (travel_m * cost_scale)
     return z, lam_a, lam_x, objective / cost_scale
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's on-disk cache) both kernels, so no job pays for it.
+
+    A fresh install compiles for ~20 s per kernel (planar, spatial) once; later processes load the
+    cached machine code in well under a second.
+    """
+    for dims in (2, 3):
+        nxr = 2 * dims
+        shape = GameShape(n_robots=2, couples=((0, 1),), steps=2, dims=dims, goal_cost="terminal")
+        initial = np.zeros((2, nxr))
+        initial[0, 0], initial[1, 0] = -50.0, 50.0
+        params = GameParameters(
+            initial_states=initial, goals=-initial[:, :dims].copy(), goal_weight=np.ones(2), control_weight=np.full(2, 1e-4),
+            max_thrust=np.ones(2), state_matrix=np.eye(nxr), input_matrices=np.tile(np.eye(nxr, dims), (2, 1, 1)),
+            rotation_rate=np.array([0.01]), koz_radius=np.array([10.0]), dt_s=1.0,
+        )
+        solve_riccati(shape, params)

@@ -91,18 +91,17 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
     cannot succeed.
     """
     solvers = solvers_for(shape)
-    p = params.pack(build_template(shape).layout)
+    p = None  # the template's parameter vector, packed only if a path beyond the Riccati one runs
     notes, warm_start = [], None
     # The Riccati interior point first (fastest; core/riccati_ipm.py), then PIQP scaled, then raw:
     # badly conditioned weights (goal_weight 1e3, control_weight 1e-8 on the paper) stall the scaled
     # problem but not the raw one, and vice versa for the velocity sweep.
-    fast_paths = (
-        ("riccati-ipm", lambda: solvers.solve_riccati(params)),
-        ("piqp", lambda: solvers.solve_piqp(p, params, scaled=True)),
-        ("piqp-unscaled", lambda: solvers.solve_piqp(p, params, scaled=False)),
-    )
-    for label, fast_path in fast_paths:
-        fast = fast_path()
+    for label in ("riccati-ipm", "piqp", "piqp-unscaled"):
+        if label == "riccati-ipm":
+            fast = solvers.solve_riccati(params)
+        else:
+            p = params.pack(build_template(shape).layout) if p is None else p
+            fast = solvers.solve_piqp(p, params, scaled=label == "piqp")
         if fast.success:
             equilibrium = unpack(shape, params, fast)
             if equilibrium.kkt.is_optimal(KKT_TOLERANCE):
@@ -114,6 +113,7 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
             if fast.status_text in INFEASIBILITY_VERDICTS:
                 break  # the certificate decides; a second PIQP run would only repeat the verdict
     note = "; ".join(notes)
+    p = params.pack(build_template(shape).layout) if p is None else p
     certificate = solvers.phase_one(p)
     outcome = Outcome(None, certificate, note)
     if not certificate.success:
@@ -240,8 +240,10 @@ def _solved_result(scenario: Scenario, eq: Equilibrium, solver_note: str, starte
             rotation_rate_rad_s=plane.rotation_rate_rad_s, koz_radius_m=plane.koz_radius_m,
             alpha_rad=float(alphas[c]), min_margin_m=float(minimum[c]), active_steps=active,
         ))
+    # Built without re-validation: the rows come straight from float arrays of the right shapes, and
+    # validating ~6(K+1) floats per robot would cost as much as a third of the paper's solve.
     robots = [
-        RobotTrajectory(
+        RobotTrajectory.model_construct(
             id=robot.id,
             positions_m=eq.states[i, :, :d].tolist(),
             velocities_m_s=eq.states[i, :, d:].tolist(),

@@ -35,7 +35,7 @@ class Diagnostics(BaseModel):
     objective: float | None = None
     kkt_residual: float | None = Field(None, description="Per-robot KKT residual, computed independently of the solver.")
     min_separation_m: float | None = Field(None, description="Smallest planar distance between any two robots over k=0..K (coupled or not).")
-    solver: str = Field(description="Which path answered, e.g. 'piqp', 'ipopt-fallback', 'highs-phase1'.")
+    solver: str = Field(description="Which path answered, e.g. 'riccati-ipm', 'piqp', 'ipopt-fallback', 'highs-phase1'.")
     iterations: int | None = None
     solve_ms: float
 

@@ -306,7 +306,9 @@ def worker_main(name: str, config: WorkerConfig, conn: Connection, wake: Any, pa
     # Ctrl-C reaches the whole process group; the API decides when workers stop.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=config.log_level.upper(), format=f"%(asctime)s worker {name} %(levelname)s %(message)s")
-    import core  # noqa: F401  (imported once, before the first job, so no job pays for it)
+    import core  # imported once, and its compiled kernels loaded, before the first job: no job pays for it
+
+    core.warm_up()
 
     store = JobStore(config.database_path, synchronous="NORMAL")
     conn.send(("ready",))
