@@ -1,9 +1,12 @@
 """Forward-solve benchmark: core.solve against the naive formulation, in the same process.
 
-    python -m benchmarks.forward_benchmark [--repeats 50]
+    python -m benchmarks.forward_benchmark [--repeats 300]
 
 Baseline ("naive"): the same model written directly in CasADi Opti and solved by IPOPT with its
 defaults, built and solved per call (core/reference.py). Ratios are baseline median / ours.
+A second table times the QP solve alone on both fast paths, the Riccati interior point
+(core/riccati_ipm.py) and PIQP on the CasADi template (core/piqp_workspace.py), interleaved call
+by call so both see the same machine.
 """
 
 from __future__ import annotations
@@ -12,10 +15,15 @@ import argparse
 import statistics
 import time
 
+import numpy as np
+
 import core
-from core.reference import solve_with_opti
-from core.solve import as_scenario
 from core.experiments.scenarios import paper_scenario, reference_scenario
+from core.game import build_template
+from core.qp import solvers_for
+from core.reference import solve_with_opti
+from core.scenario_model import game_parameters, game_shape
+from core.solve import as_scenario
 
 SCENARIOS = {
     "paper 2-robot (K=44)": paper_scenario,
@@ -23,34 +31,53 @@ SCENARIOS = {
 }
 
 
-def median_ms(function, repeats: int) -> float:
-    function()  # warm-up: builds and caches the symbolic template
+def samples_ms(function, repeats: int) -> list[float]:
+    function()  # warm-up: builds and caches the symbolic template, loads the compiled kernels
     samples = []
     for _ in range(repeats):
         start = time.perf_counter()
         function()
         samples.append((time.perf_counter() - start) * 1e3)
-    return statistics.median(samples)
+    return samples
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=50)
+    parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--baseline-repeats", type=int, default=10)
     args = parser.parse_args()
-    rows = []
+    rows, qp_rows = [], []
     for name, build in SCENARIOS.items():
-        data = build()
-        scenario = as_scenario(data)
+        scenario = as_scenario(build())
         result = core.solve(scenario)
-        ours = median_ms(lambda: core.solve(scenario), args.repeats)
-        naive = median_ms(lambda: solve_with_opti(scenario), args.baseline_repeats)
-        rows.append((name, result.status, result.diagnostics.solver, ours, naive, naive / ours))
-    header = f"| {'scenario':38s} | status | path | keepout median (ms) | naive Opti+IPOPT median (ms) | speed-up |"
+        ours = samples_ms(lambda: core.solve(scenario), args.repeats)
+        naive = statistics.median(samples_ms(lambda: solve_with_opti(scenario), args.baseline_repeats))
+        median, p10, p90 = statistics.median(ours), *np.percentile(ours, [10, 90])
+        rows.append((name, result.status, result.diagnostics.solver, median, p10, p90, naive, naive / median))
+
+        shape, params = game_shape(scenario), game_parameters(scenario)
+        solvers = solvers_for(shape)
+        p = params.pack(build_template(shape).layout)
+        riccati, piqp = [], []
+        for _ in range(args.repeats):  # interleaved
+            riccati += samples_ms(lambda: solvers.solve_riccati(params), 1)
+            piqp += samples_ms(lambda: solvers.solve_piqp(p, params), 1)
+        r_med, p_med = statistics.median(riccati), statistics.median(piqp)
+        qp_rows.append((name, solvers.solve_riccati(params).iterations, r_med, solvers.solve_piqp(p, params).iterations,
+                        p_med, p_med / r_med))
+
+    header = (f"| {'scenario':38s} | status | path | keepout median (ms) | p10-p90 (ms) | "
+              "naive Opti+IPOPT median (ms) | speed-up |")
     print(header)
-    print("|" + "|".join("-" * (len(part)) for part in header.split("|")[1:-1]) + "|")
-    for name, status, path, ours, naive, ratio in rows:
-        print(f"| {name:38s} | {status} | {path} | {ours:19.2f} | {naive:28.1f} | {ratio:7.1f}x |")
+    print("|" + "|".join("-" * len(part) for part in header.split("|")[1:-1]) + "|")
+    for name, status, path, median, p10, p90, naive, ratio in rows:
+        print(f"| {name:38s} | {status} | {path} | {median:19.2f} | {p10:5.2f}-{p90:5.2f} | {naive:28.1f} | {ratio:7.1f}x |")
+    print()
+    header = f"| {'QP solve alone':38s} | riccati-ipm iterations | median (ms) | piqp iterations | median (ms) | speed-up |"
+    print(header)
+    print("|" + "|".join("-" * len(part) for part in header.split("|")[1:-1]) + "|")
+    for name, r_iter, r_med, p_iter, p_med, ratio in qp_rows:
+        print(f"| {name:38s} | {r_iter:22d} | {r_med:11.2f} | {p_iter:15d} | {p_med:11.2f} | {ratio:7.1f}x |")
 
 
 if __name__ == "__main__":
