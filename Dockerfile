@@ -1,4 +1,5 @@
-# Keepout HTTP service. The install steps are those of .ci/run (a venv, then pip install -e '.[test]').
+# Keepout HTTP service. The install steps are those of .ci/run (a venv, then pip install -e '.[test]'),
+# then the numba kernels are compiled once into the image's on-disk cache (core.warm_up).
 FROM python:3.11-slim
 
 RUN useradd --create-home --uid 10001 keepout
@@ -7,6 +8,7 @@ COPY . /app
 RUN python3 -m venv /opt/venv \
     && /opt/venv/bin/python -m pip install --quiet --upgrade pip \
     && /opt/venv/bin/python -m pip install --quiet -e '.[test]' \
+    && /opt/venv/bin/python -c "import core; core.warm_up()" \
     && mkdir -p /data && chown keepout:keepout /data
 
 ENV PATH="/opt/venv/bin:$PATH" \
