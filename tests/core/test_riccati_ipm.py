@@ -79,3 +79,48 @@ def test_a_wrong_answer_fails_the_kkt_check_it_is_held_to():
     report = kkt_report(shape, params, equilibrium.states, equilibrium.controls,
                         equilibrium.hyperplane_multipliers, pushed)
     assert not report.is_optimal(1e-6)
+
+
+def _random_scenario(rng: np.random.Generator) -> dict:
+    n, dims, steps = int(rng.integers(1, 5)), int(rng.choice([2, 3])), int(rng.integers(1, 31))
+    robots = []
+    for i in range(n):
+        angle = 2 * np.pi * i / n
+        position = [100 * np.cos(angle), 100 * np.sin(angle)] + ([float(rng.normal(0, 10))] if dims == 3 else [])
+        robots.append({
+            "id": f"r{i}", "position_m": position, "velocity_m_s": rng.normal(0, 0.2, dims).tolist(),
+            "goal_m": [-x for x in position], "mass_kg": float(rng.uniform(50, 200)),
+            "max_thrust_n": float(rng.uniform(0.5, 3)), "control_weight": float(10 ** rng.uniform(-5, -2)),
+        })
+    pairs = [(i, j) for i in range(n) for j in range(n) if i != j]
+    chosen = [pairs[k] for k in rng.permutation(len(pairs))[: int(rng.integers(0, len(pairs) + 1))]]
+    return {
+        "dims": dims, "dt_s": float(rng.uniform(2, 10)), "steps": steps,
+        "cost": {"goal_cost": str(rng.choice(["terminal", "running"])), "goal_weight": float(10 ** rng.uniform(-2, 1))},
+        "robots": robots,
+        "hyperplanes": [{"ego": f"r{i}", "obstacle": f"r{j}", "rotation_rate_rad_s": float(rng.uniform(-0.02, 0.02)),
+                         "koz_radius_m": float(rng.uniform(5, 40))} for i, j in chosen],
+    }
+
+
+def test_random_shapes_are_solved_exactly_or_certified_by_the_pipeline():
+    """Robots 1-4, planar or 3D, 1-30 steps, any couples, both cost forms, mixed masses and weights:
+    whichever path answers, a solved game passes the KKT check and matches PIQP's objective, and the
+    Riccati path answers most of them (the rest fall back to PIQP behind the same KKT check)."""
+    import core
+
+    rng = np.random.default_rng(7)
+    answered_by_riccati, solved = 0, 0
+    for _ in range(16):
+        data = _random_scenario(rng)
+        result = core.solve(data)
+        assert result.status in ("solved", "infeasible"), result.message
+        if result.status != "solved":
+            continue
+        solved += 1
+        answered_by_riccati += result.diagnostics.solver == "riccati-ipm"
+        assert result.diagnostics.kkt_residual <= 1e-6
+        shape, params, _, piqp = _both(lambda: data)
+        if piqp.success:
+            assert result.diagnostics.objective == pytest.approx(piqp.objective, rel=1e-6, abs=1e-9)
+    assert solved >= 10 and answered_by_riccati >= 0.75 * solved  # 13 of 16 when written
