@@ -241,7 +241,7 @@ def _solved_result(scenario: Scenario, eq: Equilibrium, solver_note: str, starte
             alpha_rad=float(alphas[c]), min_margin_m=float(minimum[c]), active_steps=active,
         ))
     # Built without re-validation: the rows come straight from float arrays of the right shapes, and
-    # validating ~6(K+1) floats per robot would cost as much as a third of the paper's solve.
+    # validating ~6(K+1) floats per robot costs ~17 us each (4% of the paper's solve for two robots).
     robots = [
         RobotTrajectory.model_construct(
             id=robot.id,
