@@ -50,9 +50,11 @@ def solve_riccati(shape: GameShape, params: GameParameters) -> QPSolution:
         np.ascontiguousarray(params.koz_radius, dtype=float), float(params.dt_s),
         shape.steps, shape.goal_cost == "running", scales.travel_m, scales.speed_m_s, scales.cost,
     )
+    *kernel_arguments, state_scale, control_scale = problem
+    q_diag, r_diag = kernel_arguments[5], kernel_arguments[6]
     kernel = solve_planar if shape.dims == 2 else solve_spatial
-    *answer, iterations, status = kernel(*problem[:-2], TOLERANCE, DUAL_TOLERANCE, MAX_ITER)
-    z, lam_a, lam_x, objective = _template_layout(*answer, *problem[-2:], problem[5], problem[6], scales.cost)
+    *answer, iterations, status = kernel(*kernel_arguments, TOLERANCE, DUAL_TOLERANCE, MAX_ITER)
+    z, lam_a, lam_x, objective = _template_layout(*answer, state_scale, control_scale, q_diag, r_diag, scales.cost)
     return QPSolution(
         z=z, lam_a=lam_a, lam_x=lam_x, objective=objective,
         success=status == SOLVED, solver="riccati-ipm", status_text=_STATUS[status],
