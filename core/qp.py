@@ -66,14 +66,21 @@ def _iterations(stats: dict) -> int | None:
 
 
 class Solvers:
-    """The numeric solvers of one template, created once and reused for every scenario of its shape."""
+    """The numeric solvers of one shape, created once and reused for every scenario of that shape."""
 
-    def __init__(self, template: QPTemplate) -> None:
-        self.template = template
+    def __init__(self, shape: GameShape) -> None:
+        self.shape = shape
+
+    @cached_property
+    def template(self) -> QPTemplate:
+        """The CasADi template, built on first use: the Riccati path needs none, and building it
+        costs ~0.3 s for the paper, which a one-off solve (the CLI, a service's first job of a
+        shape) would otherwise pay."""
+        return build_template(self.shape)
 
     @cached_property
     def _piqp_workspace(self) -> PiqpWorkspace:
-        """The fast path: a persistent PIQP workspace on the scaled QP (core/piqp_workspace.py)."""
+        """PIQP through a persistent workspace on the scaled QP (core/piqp_workspace.py)."""
         return PiqpWorkspace(self.template)
 
     @cached_property
@@ -147,7 +154,7 @@ class Solvers:
 
     def solve_riccati(self, params: GameParameters) -> QPSolution:
         """The structured interior point on the same QP (core/riccati_ipm.py)."""
-        return solve_riccati(self.template.shape, params)
+        return solve_riccati(self.shape, params)
 
     def solve_ipopt(self, p: np.ndarray, z_start: np.ndarray | None = None) -> QPSolution:
         t = self.template
@@ -226,5 +233,5 @@ class Solvers:
 
 @lru_cache(maxsize=64)
 def solvers_for(shape: GameShape) -> Solvers:
-    """One Solvers per game shape, over the shape's cached template."""
-    return Solvers(build_template(shape))
+    """One Solvers per game shape (its CasADi template is built only when a path needs it)."""
+    return Solvers(shape)
