@@ -41,10 +41,11 @@ def solve_riccati(shape: GameShape, params: GameParameters) -> QPSolution:
     start = time.perf_counter()
     scales = physical_scales(shape, params)
     couples = np.array(shape.couples, dtype=np.int64).reshape(-1, 2)
-    # Contiguous float arrays always, so one compiled signature serves every call.
+    # Contiguous float arrays always, so one compiled signature serves every call. A^-1 is taken here:
+    # numba's own linear algebra costs ~0.25 s to set up on a process's first call.
     arrays = [np.ascontiguousarray(a, dtype=float) for a in (
-        params.state_matrix, params.input_matrices, params.initial_states, params.goals, params.goal_weight,
-        params.control_weight, params.max_thrust)]
+        params.state_matrix, np.linalg.inv(params.state_matrix), params.input_matrices, params.initial_states,
+        params.goals, params.goal_weight, params.control_weight, params.max_thrust)]
     problem = _stage_problem(
         *arrays, couples, np.ascontiguousarray(params.rotation_rate, dtype=float),
         np.ascontiguousarray(params.koz_radius, dtype=float), float(params.dt_s),
@@ -63,8 +64,9 @@ def solve_riccati(shape: GameShape, params: GameParameters) -> QPSolution:
 
 
 @_jit
-def _stage_problem(state_matrix, input_matrices, initial_states, goals, goal_weight, control_weight, max_thrust,
-                   couples, rotation_rate, koz_radius, dt_s, steps, running, travel_m, speed_m_s, cost_scale):
+def _stage_problem(state_matrix, state_matrix_inverse, input_matrices, initial_states, goals, goal_weight,
+                   control_weight, max_thrust, couples, rotation_rate, koz_radius, dt_s, steps, running, travel_m,
+                   speed_m_s, cost_scale):
     """The kernel's arguments in scaled units: x = Sx x~ (positions by travel, velocities by speed),
     u = u_max u~, the cost times c, hyperplane rows divided by travel. Ends with Sx and Su."""
     n_robots, nxr, d = input_matrices.shape
@@ -72,10 +74,11 @@ def _stage_problem(state_matrix, input_matrices, initial_states, goals, goal_wei
     robot_scale = np.empty(nxr)
     robot_scale[:d] = travel_m
     robot_scale[d:] = speed_m_s
-    a_scaled = np.empty((nxr, nxr))
+    a_scaled, a_scaled_inverse = np.empty((nxr, nxr)), np.empty((nxr, nxr))
     for i in range(nxr):
-        for j in range(nxr):
+        for j in range(nxr):  # S^-1 A S, and its inverse S^-1 A^-1 S
             a_scaled[i, j] = state_matrix[i, j] * robot_scale[j] / robot_scale[i]
+            a_scaled_inverse[i, j] = state_matrix_inverse[i, j] * robot_scale[j] / robot_scale[i]
     b_scaled = np.empty((n_robots, nxr, d))
     state_scale, control_scale = np.empty(n_x), np.empty(n_u)
     drift, x0 = np.zeros(n_x), np.zeros(n_x)
@@ -116,7 +119,7 @@ def _stage_problem(state_matrix, input_matrices, initial_states, goals, goal_wei
             normals[k, c, 0], normals[k, c, 1] = nx_k, ny_k
             goal_offset = nx_k * (goals[ego, 0] - goals[obstacle, 0]) + ny_k * (goals[ego, 1] - goals[obstacle, 1])
             offsets[k, c] = (koz_radius[c] - goal_offset) / travel_m
-    return (a_scaled, np.linalg.inv(a_scaled), b_scaled, drift, x0, q_diag, r_diag, couples, normals, offsets,
+    return (a_scaled, a_scaled_inverse, b_scaled, drift, x0, q_diag, r_diag, couples, normals, offsets,
             np.ones(n_u), state_scale, control_scale)
 
 
