@@ -1,8 +1,9 @@
 """Per-robot KKT residual of MODEL.md, computed from a trajectory and multipliers in plain loops.
 
 It deliberately shares no code with any solver's formulation (CasADi's template, the Riccati
-interior point), so it is an independent check of whatever a solver returned. Robot r's Lagrangian, with the shared hyperplane multipliers mu >= 0
-and signed thrust-box multipliers nu (positive = upper bound active):
+interior point), so it is an independent check of whatever a solver returned. Robot r's
+Lagrangian, with the shared hyperplane multipliers mu >= 0 and signed thrust-box multipliers nu
+(positive = upper bound active):
 
     L^r = J^r - sum_{c ∋ r} sum_k mu_{c,k} H_{c,k} + sum_k lam_{k+1}'(x_{k+1} - A x_k - B u_k) + sum_k nu_k' u_k
 
@@ -64,12 +65,14 @@ def kkt_report(
     thrust_multipliers: np.ndarray,  # (N, K, dims), signed
 ) -> KKTReport:
     index = indices_for(shape)
-    stationarity, primal, dual, complementarity, margins = _kkt_terms(
+    normals = hyperplane_normals(shape, params)
+    margins = hyperplane_margins(shape, params, states, normals)
+    stationarity, primal, dual, complementarity = _kkt_terms(
         np.ascontiguousarray(states), np.ascontiguousarray(controls),
         np.ascontiguousarray(hyperplane_multipliers, dtype=float).reshape(shape.n_couples, shape.steps),
         np.ascontiguousarray(thrust_multipliers), params.state_matrix, params.input_matrices,
         params.initial_states, params.goals, params.goal_weight, params.control_weight, params.max_thrust,
-        index.ego, index.obstacle, hyperplane_normals(shape, params), params.koz_radius,
+        index.ego, index.obstacle, normals, np.ascontiguousarray(margins), params.koz_radius,
         shape.goal_cost == "running",
     )
     return KKTReport(stationarity, primal, dual, complementarity, margins)
@@ -77,9 +80,10 @@ def kkt_report(
 
 @njit(cache=True, error_model="numpy")
 def _kkt_terms(states, controls, mu, nu, a_matrix, b_matrices, initial_states, goals, goal_weight, control_weight,
-               max_thrust, ego, obstacle, normals, koz_radius, running):
+               max_thrust, ego, obstacle, normals, margins, koz_radius, running):
     """The residuals of the module docstring, as loops over robots and steps (compiled: in numpy the
-    backward costate recursion alone is K small products, each a few microseconds of overhead)."""
+    backward costate recursion alone is K small products, each a few microseconds of overhead).
+    ``margins`` are the hyperplane values H_{c,k} (hyperplane_margins)."""
     n, steps_1, nx = states.shape
     steps, d = steps_1 - 1, controls.shape[2]
     n_c = mu.shape[0]
@@ -110,20 +114,19 @@ def _kkt_terms(states, controls, mu, nu, a_matrix, b_matrices, initial_states, g
                 costate[r, k, j] = acc
     # Stationarity in u: grad_u J^r - B' lam_{k+1} + nu_k = 0, relative to the largest of its terms per robot.
     stationarity, complementarity = 0.0, 0.0
+    pushed = np.zeros((steps, d))  # B' lam_{k+1} of the robot at hand
     for r in range(n):
         term_size = 1e-12
         for k in range(steps):
             for j in range(d):
-                pushed = 0.0
+                acc = 0.0
                 for i in range(nx):
-                    pushed += b_matrices[r, i, j] * costate[r, k + 1, i]
-                term_size = max(term_size, abs(2 * control_weight[r] * controls[r, k, j] * scale), abs(pushed), abs(nu[r, k, j]))
+                    acc += b_matrices[r, i, j] * costate[r, k + 1, i]
+                pushed[k, j] = acc
+                term_size = max(term_size, abs(2 * control_weight[r] * controls[r, k, j] * scale), abs(acc), abs(nu[r, k, j]))
         for k in range(steps):
             for j in range(d):
-                pushed = 0.0
-                for i in range(nx):
-                    pushed += b_matrices[r, i, j] * costate[r, k + 1, i]
-                residual = 2 * control_weight[r] * controls[r, k, j] * scale - pushed + nu[r, k, j]
+                residual = 2 * control_weight[r] * controls[r, k, j] * scale - pushed[k, j] + nu[r, k, j]
                 stationarity = max(stationarity, abs(residual) / term_size)
                 limit = max_thrust[r]
                 gap = max(nu[r, k, j], 0.0) * (limit - controls[r, k, j]) + max(-nu[r, k, j], 0.0) * (limit + controls[r, k, j])
@@ -143,12 +146,9 @@ def _kkt_terms(states, controls, mu, nu, a_matrix, b_matrices, initial_states, g
                 primal = max(primal, abs(states[r, k + 1, j] - predicted))
             for j in range(d):
                 primal = max(primal, abs(controls[r, k, j]) - max_thrust[r])
-    margins = np.empty((n_c, steps))
     for c in range(n_c):
-        for k in range(1, steps + 1):
-            margins[c, k - 1] = (normals[c, k, 0] * (states[ego[c], k, 0] - states[obstacle[c], k, 0])
-                                 + normals[c, k, 1] * (states[ego[c], k, 1] - states[obstacle[c], k, 1]) - koz_radius[c])
-            primal = max(primal, -margins[c, k - 1])
+        for k in range(steps):
+            primal = max(primal, -margins[c, k])
     # mu is in cost per metre, like the costates' position part: judge its sign and mu*H against that
     # scale (never below the largest mu itself) and the problem's length scale, so neither check
     # turns absolute when the weights are small.
@@ -174,4 +174,4 @@ def _kkt_terms(states, controls, mu, nu, a_matrix, b_matrices, initial_states, g
         for c in range(n_c):
             for k in range(steps):
                 complementarity = max(complementarity, abs(mu[c, k] * margins[c, k]) / (mu_scale * length))
-    return stationarity, primal, dual, complementarity, margins
+    return stationarity, primal, dual, complementarity
