@@ -31,14 +31,15 @@ SCENARIOS = {
 }
 
 
+def once_ms(function) -> float:
+    start = time.perf_counter()
+    function()
+    return (time.perf_counter() - start) * 1e3
+
+
 def samples_ms(function, repeats: int) -> list[float]:
     function()  # warm-up: builds and caches the symbolic template, loads the compiled kernels
-    samples = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        function()
-        samples.append((time.perf_counter() - start) * 1e3)
-    return samples
+    return [once_ms(function) for _ in range(repeats)]
 
 
 def main() -> None:
@@ -58,10 +59,12 @@ def main() -> None:
         shape, params = game_shape(scenario), game_parameters(scenario)
         solvers = solvers_for(shape)
         p = params.pack(build_template(shape).layout)
+        solve_riccati, solve_piqp = lambda: solvers.solve_riccati(params), lambda: solvers.solve_piqp(p, params)
+        solve_riccati(), solve_piqp()  # warm-up
         riccati, piqp = [], []
         for _ in range(args.repeats):  # interleaved
-            riccati += samples_ms(lambda: solvers.solve_riccati(params), 1)
-            piqp += samples_ms(lambda: solvers.solve_piqp(p, params), 1)
+            riccati.append(once_ms(solve_riccati))
+            piqp.append(once_ms(solve_piqp))
         r_med, p_med = statistics.median(riccati), statistics.median(piqp)
         qp_rows.append((name, solvers.solve_riccati(params).iterations, r_med, solvers.solve_piqp(p, params).iterations,
                         p_med, p_med / r_med))

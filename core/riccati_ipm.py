@@ -51,10 +51,10 @@ def solve_riccati(shape: GameShape, params: GameParameters) -> QPSolution:
         np.ascontiguousarray(params.koz_radius, dtype=float), float(params.dt_s),
         shape.steps, shape.goal_cost == "running", scales.travel_m, scales.speed_m_s, scales.cost,
     )
-    *kernel_arguments, state_scale, control_scale = problem
-    q_diag, r_diag = kernel_arguments[5], kernel_arguments[6]
+    a_scaled, a_scaled_inverse, b_scaled, drift, x0, q_diag, r_diag, normals, offsets, u_max, state_scale, control_scale = problem
     kernel = solve_planar if shape.dims == 2 else solve_spatial
-    *answer, iterations, status = kernel(*kernel_arguments, TOLERANCE, DUAL_TOLERANCE, MAX_ITER)
+    *answer, iterations, status = kernel(a_scaled, a_scaled_inverse, b_scaled, drift, x0, q_diag, r_diag, couples,
+                                         normals, offsets, u_max, TOLERANCE, DUAL_TOLERANCE, MAX_ITER)
     z, lam_a, lam_x, objective = _template_layout(*answer, state_scale, control_scale, q_diag, r_diag, scales.cost)
     return QPSolution(
         z=z, lam_a=lam_a, lam_x=lam_x, objective=objective,
@@ -67,8 +67,8 @@ def solve_riccati(shape: GameShape, params: GameParameters) -> QPSolution:
 def _stage_problem(state_matrix, state_matrix_inverse, input_matrices, initial_states, goals, goal_weight,
                    control_weight, max_thrust, couples, rotation_rate, koz_radius, dt_s, steps, running, travel_m,
                    speed_m_s, cost_scale):
-    """The kernel's arguments in scaled units: x = Sx x~ (positions by travel, velocities by speed),
-    u = u_max u~, the cost times c, hyperplane rows divided by travel. Ends with Sx and Su."""
+    """The kernel's data in scaled units: x = Sx x~ (positions by travel, velocities by speed),
+    u = u_max u~, the cost times c, hyperplane rows divided by travel; then Sx and Su."""
     n_robots, nxr, d = input_matrices.shape
     n_x, n_u, n_c = n_robots * nxr, n_robots * d, couples.shape[0]
     robot_scale = np.empty(nxr)
@@ -119,8 +119,8 @@ def _stage_problem(state_matrix, state_matrix_inverse, input_matrices, initial_s
             normals[k, c, 0], normals[k, c, 1] = nx_k, ny_k
             goal_offset = nx_k * (goals[ego, 0] - goals[obstacle, 0]) + ny_k * (goals[ego, 1] - goals[obstacle, 1])
             offsets[k, c] = (koz_radius[c] - goal_offset) / travel_m
-    return (a_scaled, a_scaled_inverse, b_scaled, drift, x0, q_diag, r_diag, couples, normals, offsets,
-            np.ones(n_u), state_scale, control_scale)
+    return (a_scaled, a_scaled_inverse, b_scaled, drift, x0, q_diag, r_diag, normals, offsets, np.ones(n_u),
+            state_scale, control_scale)
 
 
 @_jit

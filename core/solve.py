@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache, lru_cache
 from typing import Any
 
 import numpy as np
@@ -91,7 +91,8 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
     cannot succeed.
     """
     solvers = solvers_for(shape)
-    p = None  # the template's parameter vector, packed only if a path beyond the Riccati one runs
+    # The template's parameter vector, packed only if a path beyond the Riccati one runs.
+    packed = cache(lambda: params.pack(build_template(shape).layout))
     notes, warm_start = [], None
     # The Riccati interior point first (fastest; core/riccati_ipm.py), then PIQP scaled, then raw:
     # badly conditioned weights (goal_weight 1e3, control_weight 1e-8 on the paper) stall the scaled
@@ -100,8 +101,7 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
         if label == "riccati-ipm":
             fast = solvers.solve_riccati(params)
         else:
-            p = params.pack(build_template(shape).layout) if p is None else p
-            fast = solvers.solve_piqp(p, params, scaled=label == "piqp")
+            fast = solvers.solve_piqp(packed(), params, scaled=label == "piqp")
         if fast.success:
             equilibrium = unpack(shape, params, fast)
             if equilibrium.kkt.is_optimal(KKT_TOLERANCE):
@@ -113,7 +113,7 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
             if fast.status_text in INFEASIBILITY_VERDICTS:
                 break  # the certificate decides; a second PIQP run would only repeat the verdict
     note = "; ".join(notes)
-    p = params.pack(build_template(shape).layout) if p is None else p
+    p = packed()
     certificate = solvers.phase_one(p)
     outcome = Outcome(None, certificate, note)
     if not certificate.success:
