@@ -18,12 +18,12 @@ import time
 import numpy as np
 
 import core
-from core.experiments.scenarios import paper_scenario, reference_scenario
-from core.game import build_template
-from core.qp import solvers_for
-from core.reference import solve_with_opti
-from core.scenario_model import game_parameters, game_shape
-from core.solve import as_scenario
+from core.experiments.setups import paper_scenario, reference_scenario
+from core.forward.template import build_template
+from core.forward.solvers.shape_solvers import solvers_for
+from benchmarks.naive_opti import solve_with_opti
+from core.model.scenario import game_parameters, game_shape
+from core.model.scenario import as_scenario
 
 SCENARIOS = {
     "paper 2-robot (K=44)": paper_scenario,

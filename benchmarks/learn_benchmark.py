@@ -13,7 +13,7 @@ import statistics
 import time
 
 import core
-from core.experiments.scenarios import observation_of, paper_scenario, with_hyperplanes
+from core.experiments.setups import observation_of, paper_scenario, with_hyperplanes
 
 TARGET_MS = 150.0
 

@@ -1,17 +1,24 @@
-"""Builders shared by the tests: the experiments' set-ups (core/experiments/scenarios.py) and small edits of them."""
+"""Builders shared by the tests: the example files, the experiments' set-ups, and small edits of them."""
 
 from __future__ import annotations
 
 import copy
+import json
+from pathlib import Path
 
-from core.experiments.scenarios import (  # noqa: F401  (re-exported for the tests)
-    EXAMPLES,
-    example,
+from core.experiments.setups import (  # noqa: F401  (re-exported for the tests)
     observation_of,
     paper_scenario,
     reference_scenario,
     with_hyperplanes,
 )
+
+EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
+
+
+def example(name: str) -> dict:
+    """An example file of the repository (examples/NAME.json)."""
+    return json.loads((EXAMPLES / f"{name}.json").read_text())
 
 
 def modified(scenario: dict, **changes) -> dict:

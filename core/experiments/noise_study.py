@@ -16,7 +16,7 @@ import argparse
 import numpy as np
 
 import core
-from core.experiments.scenarios import observation_of, paper_scenario, with_hyperplanes
+from core.experiments.setups import observation_of, paper_scenario, with_hyperplanes
 
 GUESS = (0.008, 10.0)
 

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from core.dynamics import discrete_hcw, mean_motion_rad_s
+from core.model.dynamics import discrete_hcw, mean_motion_rad_s
 
 TOLERANCE = 1e-9
 

@@ -5,7 +5,7 @@ import pytest
 from scipy.optimize import linprog
 
 import core
-from core.dynamics import discrete_hcw, mean_motion_rad_s
+from core.model.dynamics import discrete_hcw, mean_motion_rad_s
 from tests.builders import paper_scenario, reference_scenario
 
 

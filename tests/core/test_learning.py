@@ -8,11 +8,11 @@ import pytest
 from pydantic import ValidationError
 
 import core
-import core.inverse_problem
-import core.learning
+import core.inverse.problem
+import core.inverse.learn
 from core.errors import ForwardSolveError
-from core.inverse_problem import Evaluation, InverseProblem
-from core.optimizers import levenberg_marquardt
+from core.inverse.problem import Evaluation, InverseProblem
+from core.inverse.optimizers import levenberg_marquardt
 from schemas import LearnRequest
 from tests.builders import observation_of, paper_scenario, reference_scenario, with_hyperplanes
 
@@ -212,8 +212,8 @@ def test_forward_solves_counts_every_forward_solve(monkeypatch):
     """diagnostics.forward_solves is the number of games actually solved, and `auto` stays cheap."""
     calls = []
     for name in ("solve_with_sensitivity", "solved_equilibrium"):
-        real = getattr(core.inverse_problem, name)
-        monkeypatch.setattr(core.inverse_problem, name,
+        real = getattr(core.inverse.problem, name)
+        monkeypatch.setattr(core.inverse.problem, name,
                             lambda *a, _real=real, **k: calls.append(1) or _real(*a, **k))
     result = core.learn(paper_request())
     assert result.diagnostics.forward_solves == len(calls)
@@ -248,7 +248,7 @@ def test_auto_recovers_a_distinct_rate_per_couple():
 
 def test_an_inexact_fit_of_noiseless_data_is_not_reported_converged(monkeypatch):
     """Without the global phase, LM from the guess stalls in a local minimum of noiseless data."""
-    monkeypatch.setattr(core.learning, "scan_start", lambda problem, theta, loss: [(loss, theta)])
+    monkeypatch.setattr(core.inverse.learn, "scan_start", lambda problem, theta, loss: [(loss, theta)])
     truth = _distinct_rates_truth()
     result = core.learn({"scenario": with_hyperplanes(truth, *PAPER_GUESS), "observation": observation_of(truth)})
     assert result.fit_rms_m > 0.1  # the stall this test is about
@@ -274,13 +274,13 @@ def test_a_radius_the_data_cannot_determine_gets_no_interval():
 
 
 def test_an_unsettled_active_set_is_a_failed_forward_solve(monkeypatch):
-    real = core.inverse_problem.solve_with_sensitivity
+    real = core.inverse.problem.solve_with_sensitivity
 
     def unsettled(*args, **kwargs):
         equilibrium, sens = real(*args, **kwargs)
         return equilibrium, dataclasses.replace(sens, confirmed=False)
 
-    monkeypatch.setattr(core.inverse_problem, "solve_with_sensitivity", unsettled)
+    monkeypatch.setattr(core.inverse.problem, "solve_with_sensitivity", unsettled)
     request = LearnRequest.model_validate(paper_request())
     problem = InverseProblem(request.all_demonstrations(), request.learn)
     with pytest.raises(ForwardSolveError, match="did not settle"):

@@ -3,11 +3,12 @@
 import numpy as np
 import pytest
 
-from core.game import build_template
-from core.kkt import kkt_report
-from core.qp import solvers_for
-from core.scenario_model import game_parameters, game_shape
-from core.solve import as_scenario, unpack
+from core.forward.template import build_template
+from core.forward.acceptance import kkt_report
+from core.forward.solvers.shape_solvers import solvers_for
+from core.model.scenario import game_parameters, game_shape
+from core.forward.pipeline import unpack
+from core.model.scenario import as_scenario
 from tests.builders import example, modified, paper_scenario, reference_scenario
 
 

@@ -7,11 +7,12 @@ import numpy as np
 import pytest
 
 from core.errors import ForwardSolveError
-from core.game import build_template
-from core.kkt import hyperplane_margins
-from core.scenario_model import game_parameters, game_shape
-from core.sensitivity import equilibrium_sensitivity, solve_with_sensitivity
-from core.solve import as_scenario, solve_game
+from core.forward.template import build_template
+from core.forward.acceptance import hyperplane_margins
+from core.model.scenario import game_parameters, game_shape
+from core.inverse.sensitivity import equilibrium_sensitivity, solve_with_sensitivity
+from core.forward.pipeline import solve_game
+from core.model.scenario import as_scenario
 from tests.builders import modified, paper_scenario, reference_scenario
 
 # Central differences of the active-set solution (no solver noise) on an unchanged active set.

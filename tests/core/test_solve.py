@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 import core
-from core.reference import solve_with_opti
+from benchmarks.naive_opti import solve_with_opti
 from schemas import Scenario
 from tests.builders import example, modified, paper_scenario, reference_scenario
 

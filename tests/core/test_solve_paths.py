@@ -3,10 +3,10 @@
 import pytest
 
 import core
-import core.qp
-from core.game import build_template
-from core.reference import solve_with_opti
-from core.scenario_model import game_shape
+from core.forward.solvers import shape_solvers
+from core.forward.template import build_template
+from benchmarks.naive_opti import solve_with_opti
+from core.model.scenario import game_shape
 from schemas import Scenario
 from tests.builders import modified, paper_scenario
 
@@ -53,7 +53,7 @@ def test_the_riccati_interior_point_answers_first():
 
 def test_piqp_answers_when_the_riccati_path_fails(monkeypatch):
     reference = core.solve(paper_scenario())
-    monkeypatch.setattr(core.qp.Solvers, "solve_riccati", _failing(core.qp.Solvers.solve_riccati))
+    monkeypatch.setattr(shape_solvers.Solvers, "solve_riccati", _failing(shape_solvers.Solvers.solve_riccati))
     result = core.solve(paper_scenario())
     assert result.status == "solved"
     assert result.diagnostics.solver == "piqp (riccati-ipm stopped with 'max iterations reached')"
@@ -63,8 +63,8 @@ def test_piqp_answers_when_the_riccati_path_fails(monkeypatch):
 
 def test_ipopt_fallback_answers_when_the_fast_paths_fail(monkeypatch):
     reference = core.solve(paper_scenario())
-    monkeypatch.setattr(core.qp.Solvers, "solve_riccati", _failing(core.qp.Solvers.solve_riccati))
-    monkeypatch.setattr(core.qp.Solvers, "solve_piqp", _failing(core.qp.Solvers.solve_piqp))
+    monkeypatch.setattr(shape_solvers.Solvers, "solve_riccati", _failing(shape_solvers.Solvers.solve_riccati))
+    monkeypatch.setattr(shape_solvers.Solvers, "solve_piqp", _failing(shape_solvers.Solvers.solve_piqp))
     result = core.solve(paper_scenario())
     assert result.status == "solved"
     assert result.diagnostics.solver.startswith(
@@ -75,10 +75,10 @@ def test_ipopt_fallback_answers_when_the_fast_paths_fail(monkeypatch):
 
 
 def test_an_inaccurate_fast_answer_is_not_accepted(monkeypatch):
-    monkeypatch.setattr(core.qp.Solvers, "solve_riccati", _sloppy(core.qp.Solvers.solve_riccati))
+    monkeypatch.setattr(shape_solvers.Solvers, "solve_riccati", _sloppy(shape_solvers.Solvers.solve_riccati))
     result = core.solve(paper_scenario())
     assert result.status == "solved" and result.diagnostics.solver.startswith("piqp (riccati-ipm answered with KKT residual")
-    monkeypatch.setattr(core.qp.Solvers, "solve_piqp", _sloppy(core.qp.Solvers.solve_piqp))
+    monkeypatch.setattr(shape_solvers.Solvers, "solve_piqp", _sloppy(shape_solvers.Solvers.solve_piqp))
     result = core.solve(paper_scenario())
     assert result.status == "solved" and result.diagnostics.solver.startswith("ipopt-fallback")
     assert "KKT residual" in result.diagnostics.solver
@@ -112,9 +112,10 @@ def test_weights_beyond_double_precision_fail_with_the_cause_named():
 
 
 def test_kkt_check_catches_a_multiplier_on_a_row_far_from_its_bound():
-    from core.scenario_model import game_parameters
-    from core.solve import as_scenario, solve_game
-    from core.kkt import kkt_report
+    from core.model.scenario import game_parameters
+    from core.forward.pipeline import solve_game
+    from core.model.scenario import as_scenario
+    from core.forward.acceptance import kkt_report
 
     scenario = as_scenario(paper_scenario())
     shape, params = game_shape(scenario), game_parameters(scenario)

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.inverse_problem import MIN_KOZ_RADIUS_M, InverseProblem
+from core.inverse.problem import MIN_KOZ_RADIUS_M, InverseProblem
 
 # Fine grid on which rho_max is evaluated (numpy only), and how many of its feasible points are solved.
 CURVE_POINTS = 801

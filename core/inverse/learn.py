@@ -24,12 +24,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from core.contact_scan import scan_start
+from core.inverse.global_phase import scan_start
 from core.errors import ForwardSolveError
-from core.inverse_problem import Evaluation, InverseProblem
-from core.optimizers import ADAM_GRADIENT_TOLERANCE, ADAM_LEARNING_RATES, Trace, adam, levenberg_marquardt
-from core.posterior import valley_posterior
-from core.solve import solve
+from core.inverse.problem import Evaluation, InverseProblem
+from core.inverse.optimizers import ADAM_GRADIENT_TOLERANCE, ADAM_LEARNING_RATES, Trace, adam, levenberg_marquardt
+from core.inverse.posterior import valley_posterior
+from core.forward.solve import solve
 from schemas import LearnDiagnostics, LearnedHyperplane, LearnRequest, LearnResult
 
 NORMAL_QUANTILE_95 = 1.959963984540054

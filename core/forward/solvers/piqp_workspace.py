@@ -23,9 +23,9 @@ import numpy as np
 import piqp
 import scipy.sparse as sp
 
-from core.game import QPTemplate
-from core.qp_solution import QPSolution
-from core.scaling import Scales
+from core.forward.template import QPTemplate
+from core.forward.solution import QPSolution
+from core.forward.scaling import Scales
 
 # Tight tolerances: on the scaled QP they cost no extra time and keep the independent KKT residual
 # near 1e-8 on the paper and velocity-sweep cases; at 1e-10 the paper's already rises to ~3e-7, too

@@ -1,27 +1,30 @@
-"""The experiments' set-ups: the paper's scenario, the reference code's, and observations of their equilibria.
-
-Shared by the noise study, the benchmarks and the tests, so every one of them speaks of the same set-ups.
+"""The experiments' set-ups, built in code: the paper's scenario (Table I), the reference code's, and
+observations of their equilibria. The experiments, the benchmarks and the tests all use these.
 """
 
 from __future__ import annotations
 
 import copy
-import json
 import math
-from pathlib import Path
 
 import numpy as np
 
-EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+PAPER_TRUTH = (0.015, 30.0)  # (omega rad/s, rho m) of Table I
+PAPER_GUESS = (0.008, 10.0)  # the paper's initial guess
 
 
 def paper_scenario() -> dict:
-    """MODEL.md Table I: two planar robots crossing, one couple (r1 ego, r2 obstacle), omega 0.015, rho 30."""
-    return json.loads((EXAMPLES / "paper_2robot.json").read_text())
-
-
-def example(name: str) -> dict:
-    return json.loads((EXAMPLES / f"{name}.json").read_text())
+    """Table I (docs/model.md): two planar robots crossing, one couple (r1 ego, r2 obstacle), omega 0.015, rho 30."""
+    robot = {"mass_kg": 100.0, "max_thrust_n": 1.0, "velocity_m_s": [0.0, 0.0], "control_weight": 1e-4}
+    return {
+        "name": "paper-2robot", "dims": 2, "orbit": {"altitude_km": 400.0}, "dt_s": 5.0, "steps": 44,
+        "cost": {"goal_cost": "terminal", "goal_weight": 1.0},
+        "robots": [
+            {"id": "r1", **robot, "position_m": [0.0, 100.0], "goal_m": [0.0, -100.0]},
+            {"id": "r2", **robot, "position_m": [-100.0, 0.0], "goal_m": [100.0, 0.0]},
+        ],
+        "hyperplanes": [{"ego": "r1", "obstacle": "r2", "rotation_rate_rad_s": PAPER_TRUTH[0], "koz_radius_m": PAPER_TRUTH[1]}],
+    }
 
 
 def reference_scenario(n_robots: int, *, rotation_rate: float = 0.015, koz_radius: float = 20.0) -> dict:

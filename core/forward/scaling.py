@@ -17,8 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.game import GameParameters, GameShape
-from core.indices import indices_for
+from core.model.game import GameParameters, GameShape
+from core.model.indices import indices_for
 
 
 THRUST_SHARE = 0.25

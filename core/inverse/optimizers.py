@@ -12,7 +12,7 @@ from typing import Callable
 import numpy as np
 
 from core.errors import ForwardSolveError
-from core.inverse_problem import Evaluation, InverseProblem
+from core.inverse.problem import Evaluation, InverseProblem
 
 # Reference code (InverseHyperplanes.jl, Optimisers.jl): Adam(eta, (0.8, 0.999), 1e-8) per parameter.
 ADAM_LEARNING_RATES = {"rotation_rate": 5e-4, "koz_radius": 1.0, "initial_state": 0.1}  # initial_state: ours

@@ -34,7 +34,7 @@ from scipy.optimize import brentq
 from scipy.special import ndtr
 
 from core.errors import ForwardSolveError
-from core.inverse_problem import Evaluation, InverseProblem
+from core.inverse.problem import Evaluation, InverseProblem
 
 # Spacing of the slices along the principal axis, in its local standard deviations, and how far
 # the march may go. The alias minima sit ~2.5 local sd from the truth on the paper scenario.

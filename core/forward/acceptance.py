@@ -1,4 +1,4 @@
-"""Per-robot KKT residual of MODEL.md, computed from a trajectory and multipliers in plain loops.
+"""Where an answer is accepted: the per-robot KKT residual of docs/model.md, computed from a trajectory and multipliers in plain loops.
 
 It deliberately shares no code with any solver's formulation (CasADi's template, the Riccati
 interior point), so it is an independent check of whatever a solver returned. Robot r's
@@ -18,8 +18,13 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from core.game import GameParameters, GameShape
-from core.indices import indices_for
+from core.model.game import GameParameters, GameShape
+from core.model.indices import indices_for
+
+# The one acceptance tolerance. An answer is accepted when its KKT residual is at most this; a row
+# whose margin is within this many metres of zero binds; a phase-1 total violation (metres) at
+# most this is feasible, and smaller violations are not reported.
+ACCEPTANCE_TOLERANCE = 1e-6
 
 
 @dataclass
@@ -34,7 +39,7 @@ class KKTReport:
     def residual(self) -> float:
         return max(self.stationarity, self.primal_infeasibility_m, self.dual_infeasibility, self.complementarity)
 
-    def is_optimal(self, tolerance: float) -> bool:
+    def is_optimal(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> bool:
         return self.residual <= tolerance
 
 

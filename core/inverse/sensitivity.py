@@ -28,10 +28,12 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from core.errors import ForwardSolveError
-from core.game import GameParameters, GameShape, QPTemplate, build_template
-from core.indices import indices_for
-from core.qp import QPSolution
-from core.solve import KKT_TOLERANCE, Equilibrium, solve_game, states_from_z
+from core.model.game import GameParameters, GameShape
+from core.forward.template import QPTemplate, build_template
+from core.model.indices import indices_for
+from core.forward.solution import QPSolution
+from core.forward.acceptance import ACCEPTANCE_TOLERANCE
+from core.forward.pipeline import Equilibrium, solve_game, states_from_z
 
 # Complementarity is judged on normalized quantities: a gap over the problem's length (or thrust)
 # scale, a multiplier over the largest multiplier / cost-gradient entry. A row binds when its
@@ -318,10 +320,10 @@ def equilibrium_sensitivity(equilibrium: Equilibrium, columns: np.ndarray | slic
     ``rule="fixed"`` reproduces ParametricMCPs' fixed 1e-3 multiplier threshold, for comparison only.
     """
     shape, sol = equilibrium.shape, equilibrium.solution
-    if not sol.success or not equilibrium.kkt.is_optimal(KKT_TOLERANCE):
+    if not sol.success or not equilibrium.kkt.is_optimal(ACCEPTANCE_TOLERANCE):
         raise ForwardSolveError(
             f"no gradient at an unsolved equilibrium ({sol.solver}: '{sol.status_text}', "
-            f"KKT residual {equilibrium.kkt.residual:.2e} > {KKT_TOLERANCE:.0e})"
+            f"KKT residual {equilibrium.kkt.residual:.2e} > {ACCEPTANCE_TOLERANCE:.0e})"
         )
     template = build_template(shape)
     columns = np.arange(template.layout.size)[columns] if isinstance(columns, slice) else np.asarray(columns, dtype=int)

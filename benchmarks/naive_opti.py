@@ -10,7 +10,7 @@ from __future__ import annotations
 import casadi as ca
 import numpy as np
 
-from core.dynamics import discrete_hcw, mean_motion_rad_s
+from core.model.dynamics import discrete_hcw, mean_motion_rad_s
 from schemas import Scenario
 
 

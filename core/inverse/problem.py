@@ -17,9 +17,10 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.errors import ForwardSolveError
-from core.game import GameParameters, GameShape, build_template
-from core.scenario_model import game_parameters, game_shape
-from core.sensitivity import solve_with_sensitivity, solved_equilibrium
+from core.model.game import GameParameters, GameShape
+from core.forward.template import build_template
+from core.model.scenario import game_parameters, game_shape
+from core.inverse.sensitivity import solve_with_sensitivity, solved_equilibrium
 from schemas import Demonstration, LearnSettings, Scenario
 
 # rho is kept positive: the schema requires it, and rho <= 0 makes the hyperplane meaningless.

@@ -16,10 +16,10 @@ import time
 import numpy as np
 from numba import njit
 
-from core.game import GameParameters, GameShape
-from core.qp_solution import QPSolution
-from core.riccati_kernel import MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
-from core.scaling import physical_scales
+from core.model.game import GameParameters, GameShape
+from core.forward.solution import QPSolution
+from core.forward.solvers.riccati_kernel import MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
+from core.forward.scaling import physical_scales
 
 # Feasibility and complementarity on the scaled problem (numbers of order one, complementarity
 # relative to the multipliers' scale), and stationarity relative to its terms. Complementarity

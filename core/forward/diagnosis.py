@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.game import GameParameters, GameShape
+from core.forward.acceptance import ACCEPTANCE_TOLERANCE
+from core.model.game import GameParameters, GameShape
 from schemas import Scenario, Violation
 
 # Slacks below this (metres) are solver noise, not violations.
-VIOLATION_REPORT_M = 1e-6
+
 
 
 def violations_from_slacks(scenario: Scenario, shape: GameShape, slacks_m: np.ndarray) -> list[Violation]:
@@ -16,7 +17,7 @@ def violations_from_slacks(scenario: Scenario, shape: GameShape, slacks_m: np.nd
     for c, plane in enumerate(scenario.hyperplanes):
         for k in range(1, shape.steps + 1):
             amount = float(slacks_m[shape.hyperplane_row(c, k)])
-            if amount > VIOLATION_REPORT_M:
+            if amount > ACCEPTANCE_TOLERANCE:
                 found.append(Violation(ego=plane.ego, obstacle=plane.obstacle, step=k, violation_m=amount))
     return found
 

@@ -14,13 +14,12 @@ from functools import cached_property, lru_cache
 import casadi as ca
 import numpy as np
 
-from core.game import GameParameters, GameShape, QPTemplate, build_template
-from core.piqp_workspace import MAX_ITER as PIQP_MAX_ITERATIONS, EPS as PIQP_TOLERANCE, PiqpWorkspace
-from core.qp_solution import QPSolution
-from core.riccati_ipm import solve_riccati
-from core.scaling import Scales, problem_scales
-
-__all__ = ["QPSolution", "PhaseOneResult", "Solvers", "solvers_for"]
+from core.model.game import GameParameters, GameShape
+from core.forward.template import QPTemplate, build_template
+from core.forward.solvers.piqp_workspace import MAX_ITER as PIQP_MAX_ITERATIONS, EPS as PIQP_TOLERANCE, PiqpWorkspace
+from core.forward.solution import QPSolution
+from core.forward.solvers.riccati_ipm import solve_riccati
+from core.forward.scaling import Scales, problem_scales
 
 # PIQP: measured fastest of the CasADi conic plugins on these problems (benchmarks/). The game's
 # fast path calls it directly through a persistent workspace (core/piqp_workspace.py, where its
@@ -39,8 +38,6 @@ IPOPT_OPTIONS = {
 }
 # Penalties per metre of violation tried in turn by the soft mode (see Solvers.solve_soft).
 SOFT_PENALTIES = (1e3, 1e5, 1e7)
-# A phase-1 optimum below this total violation (metres, summed over rows) counts as feasible.
-FEASIBILITY_TOLERANCE_M = 1e-6
 
 
 @dataclass

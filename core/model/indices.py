@@ -11,7 +11,7 @@ from functools import lru_cache
 
 import numpy as np
 
-from core.game import GameShape
+from core.model.game import GameShape
 
 
 @dataclass(frozen=True)

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
-from core.dynamics import discrete_hcw, mean_motion_rad_s
-from core.game import GameParameters, GameShape
+from core.model.dynamics import discrete_hcw, mean_motion_rad_s
+from core.model.game import GameParameters, GameShape
 from schemas import Scenario
 
 
@@ -38,3 +40,8 @@ def game_parameters(scenario: Scenario) -> GameParameters:
         koz_radius=np.array([h.koz_radius_m for h in scenario.hyperplanes]),
         dt_s=scenario.dt_s,
     )
+
+
+def as_scenario(scenario: Scenario | dict[str, Any]) -> Scenario:
+    """Validate a dict (raises pydantic.ValidationError naming the field) or pass a Scenario through."""
+    return scenario if isinstance(scenario, Scenario) else Scenario.model_validate(scenario)
