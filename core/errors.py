@@ -1,4 +1,9 @@
-"""Keepout's own exceptions. The service maps each to one HTTP problem type, in one place."""
+"""Keepout's own exceptions, each raised by core where its cause is found. The service maps each
+to one HTTP problem type, in one place (service/problems.py)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
 
 
 class KeepoutError(Exception):
@@ -6,11 +11,22 @@ class KeepoutError(Exception):
 
 
 class InvalidModelError(KeepoutError, ValueError):
-    """The scenario or request is well-formed JSON but describes something we cannot solve."""
+    """The request is well-formed but describes something that cannot be solved: the request's fault.
+
+    Raised by core.learn when the game at the request's own initial guess has no solved equilibrium.
+    """
 
 
 class SolverFaultError(KeepoutError, RuntimeError):
-    """Every solver path failed on a problem that is not certified infeasible: a defect, not an answer."""
+    """Every solver path failed on a game that is not certified infeasible: a defect, not an answer.
+
+    Raised by the forward pipeline (core/forward/pipeline.py); core.solve turns it into a 'failed'
+    result. ``notes`` says what each path answered, in order.
+    """
+
+    def __init__(self, message: str, notes: Sequence[str] = ()) -> None:
+        super().__init__(message)
+        self.notes = list(notes)
 
 
 class ForwardSolveError(KeepoutError, RuntimeError):

@@ -31,11 +31,18 @@ class Violation(BaseModel):
     violation_m: float = Field(description="How far the ego is inside the rotating half-plane, in metres.")
 
 
+# The paths a forward solve can be answered by, in the order they are tried: the Riccati interior
+# point, PIQP on the scaled QP, PIQP on the raw QP, the phase-1 LP certificate (infeasible), the
+# IPOPT fallback; a soft solve's least-violating plan comes from PIQP or IPOPT on the slack QP.
+SolverPath = Literal["riccati-ipm", "piqp", "piqp-unscaled", "highs-phase1", "ipopt-fallback", "piqp-soft", "ipopt-soft"]
+
+
 class Diagnostics(BaseModel):
     objective: float | None = None
     kkt_residual: float | None = Field(None, description="Per-robot KKT residual, computed independently of the solver.")
     min_separation_m: float | None = Field(None, description="Smallest planar distance between any two robots over k=0..K (coupled or not).")
-    solver: str = Field(description="Which path answered, e.g. 'riccati-ipm', 'piqp', 'ipopt-fallback', 'highs-phase1'.")
+    solver: SolverPath | None = Field(description="The path that answered; null when none did (status 'failed').")
+    notes: list[str] = Field(default_factory=list, description="What each earlier path answered, in the order tried.")
     iterations: int | None = None
     solve_ms: float
 

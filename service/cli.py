@@ -13,6 +13,8 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from core.errors import InvalidModelError
+
 EXIT_OK, EXIT_FAULT, EXIT_INVALID, EXIT_INFEASIBLE = 0, 1, 2, 3
 
 
@@ -90,6 +92,8 @@ def cmd_learn(args: argparse.Namespace) -> int:
         result = core.learn(data, progress=_progress_bar if not args.quiet else None)
     except ValidationError as error:
         return _fail(EXIT_INVALID, format_validation_error(error))
+    except InvalidModelError as error:
+        return _fail(EXIT_INVALID, str(error))
     if not args.quiet:
         _progress_bar(1.0, result.status)
         print(file=sys.stderr)
@@ -116,7 +120,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from service.version import package_version
+
     parser = argparse.ArgumentParser(prog="keepout", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"keepout {package_version()}")
     commands = parser.add_subparsers(dest="command", required=True)
     solve = commands.add_parser("solve", help="solve a scenario's game")
     solve.add_argument("scenario", help="scenario JSON file")

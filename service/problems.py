@@ -74,16 +74,6 @@ class NotReady(ServiceError):
 # --- the causes a job fails with, stored with the job (``failure``) and served by ``JobFailed`` -------
 
 
-class SolverFault(ServiceError):
-    status, slug, title = 500, "solver-fault", "Solver fault"
-
-
-class LearnFailed(ServiceError):
-    """Learning fails only when the request's own initial game has no solution: the request's fault."""
-
-    status, slug, title = 422, "learn-failed", "Learning could not start"
-
-
 class JobTimedOut(ServiceError):
     status, slug, title = 504, "job-timeout", "Job timed out"
 
@@ -102,9 +92,12 @@ class JobFailed(ServiceError):
         super().__init__(self.stored.detail or self.stored.title)
 
 
-def failure(exc: BaseException) -> dict[str, Any]:
-    """The problem document a failed job is stored with."""
-    return problem_for(exc).model_dump(exclude_none=True)
+def failure(exc: BaseException, *, job_id: str | None = None) -> dict[str, Any]:
+    """The problem document a failed job is stored with; an unexpected exception's text stays in the log."""
+    problem = problem_for(exc)
+    if job_id is not None and problem.type == problem_type("internal-error"):
+        problem.detail = f"unexpected error while running job {job_id}; see the server log"
+    return problem.model_dump(exclude_none=True)
 
 
 def failure_message(problem: dict[str, Any]) -> str:
@@ -175,17 +168,19 @@ def problem_for(exc: BaseException, *, instance: str | None = None) -> Problem:
         return Problem(type=problem_type(slug), title=str(exc.detail) if exc.status_code != 404 else "Not found",
                        status=exc.status_code, detail=str(exc.detail), instance=instance)
     if isinstance(exc, InvalidModelError):
-        return Problem(type=problem_type("invalid-model"), title="The model cannot be solved", status=422,
+        return Problem(type=problem_type("invalid-model"), title="The request cannot be solved", status=422,
                        detail=str(exc), instance=instance)
     if isinstance(exc, ForwardSolveError):
         return Problem(type=problem_type("forward-solve-failed"), title="A forward solve inside learning failed",
                        status=500, detail=str(exc), instance=instance)
     if isinstance(exc, SolverFaultError):
-        return problem_for(SolverFault(str(exc)), instance=instance)
+        return Problem(type=problem_type("solver-fault"), title="Solver fault", status=500, detail=str(exc),
+                       instance=instance)
     if isinstance(exc, KeepoutError):
         return Problem(type=problem_type("keepout-error"), title=type(exc).__name__, status=500, detail=str(exc), instance=instance)
+    # Anything else is a defect: its text may hold paths or reprs, so it goes to the log, not to the client.
     return Problem(type=problem_type("internal-error"), title="Internal error", status=500,
-                   detail=f"{type(exc).__name__}: {exc}", instance=instance)
+                   detail="unexpected error; see the server log", instance=instance)
 
 
 def problem_response(problem: Problem, headers: dict[str, str] | None = None) -> JSONResponse:

@@ -45,7 +45,7 @@ def write_learn_recording(path: Path, job_id: str, request: LearnRequest, result
     scenario = demonstrations[0].scenario
     with _recording(path, job_id, _blueprint(scenario.dims, learn=True)) as rec:
         trajectory = result.trajectory or SolveResult(status="failed", message=result.message,
-                                                      diagnostics=Diagnostics(solver="none", solve_ms=0.0))
+                                                      diagnostics=Diagnostics(solver=None, solve_ms=0.0))
         _log_scene(rec, scenario, trajectory, summary=result.message)
         _log_observations(rec, demonstrations, trajectory)
         if result.loss_history:

@@ -29,9 +29,10 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from core.errors import ForwardSolveError, SolverFaultError
 from schemas import LearnRequest, Scenario, ScenarioLimits
 from service.metrics import Metrics
-from service.problems import JobTimedOut, LearnFailed, SolverFault, WorkerCrashed, failure, failure_message
+from service.problems import JobTimedOut, WorkerCrashed, failure, failure_message
 from service.settings import Settings
 from service.store import ClaimedJob, JobStore
 
@@ -355,7 +356,8 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig) -> Outcome:
         message = result.message
         if result.status == "failed":
             status = "failed"
-            problem = failure(SolverFault(result.message) if job.kind == "solve" else LearnFailed(result.message))
+            # A failed result is an answer from core: stored with core's own error class for its cause.
+            problem = failure(SolverFaultError(result.message) if job.kind == "solve" else ForwardSolveError(result.message))
         else:
             status = "succeeded"
             if config.recordings:
@@ -363,7 +365,7 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig) -> Outcome:
                 message += note
     except Exception as exc:  # a job's failure is data for the client, not a crash of the worker
         _log.warning("job %s failed", job.id, exc_info=True)
-        problem = failure(exc)
+        problem = failure(exc, job_id=job.id)
         status, message = "failed", failure_message(problem)
     stored = store.finish(job.claim, status, message, result=result_json, problem=problem, recording=recording)
     if not stored and recording is not None:
@@ -383,7 +385,7 @@ def _record(job: ClaimedJob, model: Scenario | LearnRequest, result: Any, direct
             write_learn_recording(directory / name, job.id, model, result)
     except Exception as exc:
         _log.exception("recording of job %s failed", job.id)
-        return None, f" (no recording: {type(exc).__name__}: {exc})"
+        return None, " (no recording: writing it failed; the server log has the cause)"
     return name, ""
 
 

@@ -7,20 +7,20 @@ the phase-1 certificate decides between 'infeasible' and the IPOPT fallback.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from functools import cache
 
 import numpy as np
 
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE, KKTReport, kkt_report
-from core.forward.solution import QPSolution
+from core.errors import SolverFaultError
+from core.forward.solution import INFEASIBILITY_VERDICTS, QPSolution
 from core.forward.solvers.shape_solvers import PhaseOneResult, solvers_for
 from core.forward.template import build_template
 from core.model.game import GameParameters, GameShape
 from core.model.indices import indices_for
+from schemas import SolverPath
 
-# PIQP verdicts after which only the phase-1 certificate is worth running.
-INFEASIBILITY_VERDICTS = ("primal infeasible", "dual infeasible")
 
 
 @dataclass
@@ -60,22 +60,17 @@ def unpack(shape: GameShape, params: GameParameters, solution: QPSolution) -> Eq
 
 @dataclass
 class Outcome:
-    """What the solve pipeline found: an equilibrium, or the phase-1 certificate of why there is none."""
+    """What the solve pipeline found: an equilibrium, or the phase-1 certificate that there is none."""
 
-    equilibrium: Equilibrium | None
+    equilibrium: Equilibrium | None  # None: ``certificate`` proves the game infeasible
     certificate: PhaseOneResult | None
-    note: str  # which path answered, and why the earlier ones did not
-
-    @property
-    def infeasible(self) -> bool:
-        return self.certificate is not None and self.certificate.success and (
-            self.certificate.total_violation_m > ACCEPTANCE_TOLERANCE
-        )
+    path: SolverPath  # the path that answered ('highs-phase1' when the certificate did)
+    notes: list[str] = field(default_factory=list)  # what each earlier path said, in order
 
 
 def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
     """The fast paths in turn, each accepted only when the independent KKT check agrees; then phase 1
-    certifies infeasibility, or IPOPT answers.
+    certifies infeasibility, or IPOPT answers. Raises SolverFaultError when no path gives an answer.
 
     Phase 1 runs before the fallback so an infeasible game costs one LP, not an IPOPT run that
     cannot succeed.
@@ -83,34 +78,34 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
     solvers = solvers_for(shape)
     # The template's parameter vector, packed only if a path beyond the Riccati one runs.
     packed = cache(lambda: params.pack(build_template(shape).layout))
-    notes, warm_start = [], None
-    # The Riccati interior point first (fastest; core/riccati_ipm.py), then PIQP scaled, then raw:
-    # badly conditioned weights (goal_weight 1e3, control_weight 1e-8 on the paper) stall the scaled
-    # problem but not the raw one, and vice versa for the velocity sweep.
-    for label in ("riccati-ipm", "piqp", "piqp-unscaled"):
-        if label == "riccati-ipm":
+    notes: list[str] = []
+    warm_start = None
+    # The Riccati interior point first (fastest), then PIQP scaled, then raw: badly conditioned
+    # weights (goal_weight 1e3, control_weight 1e-8 on the paper) stall the scaled problem but not
+    # the raw one, and vice versa for the velocity sweep.
+    fast_paths: tuple[SolverPath, ...] = ("riccati-ipm", "piqp", "piqp-unscaled")
+    for path in fast_paths:
+        if path == "riccati-ipm":
             fast = solvers.solve_riccati(params)
         else:
-            fast = solvers.solve_piqp(packed(), params, scaled=label == "piqp")
+            fast = solvers.solve_piqp(packed(), params, scaled=path == "piqp")
         if fast.success:
             equilibrium = unpack(shape, params, fast)
             if equilibrium.kkt.is_optimal():
-                return Outcome(equilibrium, None, label if not notes else f"{label} ({'; '.join(notes)})")
-            notes.append(f"{label} answered with KKT residual {equilibrium.kkt.residual:.2e}")
+                return Outcome(equilibrium, None, path, notes)
+            notes.append(f"{path} answered with KKT residual {equilibrium.kkt.residual:.2e}")
             warm_start = fast.z
         else:
-            notes.append(f"{label} stopped with '{fast.status_text}'")
-            if fast.status_text in INFEASIBILITY_VERDICTS:
+            notes.append(f"{path} stopped with '{fast.verdict}'")
+            if fast.status in INFEASIBILITY_VERDICTS:
                 break  # the certificate decides; a second PIQP run would only repeat the verdict
-    note = "; ".join(notes)
     p = packed()
     certificate = solvers.phase_one(p)
-    outcome = Outcome(None, certificate, note)
     if not certificate.success:
-        outcome.note = f"{note}; the phase-1 feasibility LP stopped with '{certificate.status_text}'"
-        return outcome
-    if outcome.infeasible:
-        return outcome
+        notes.append(f"the phase-1 feasibility LP stopped with '{certificate.detail}'")
+        raise SolverFaultError("no solver path answered and the feasibility certificate did not decide", notes)
+    if certificate.total_violation_m > ACCEPTANCE_TOLERANCE:
+        return Outcome(None, certificate, "highs-phase1", notes)
     # Not from the phase-1 point: a vertex of the LP sits on many bounds at once and IPOPT stopped
     # short of the KKT tolerance from there (paper, goal_weight 1e3); from zero it does not.
     starts = [warm_start, None] if warm_start is not None else [None]
@@ -121,9 +116,10 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
         if fallback.success:
             equilibrium = unpack(shape, params, fallback)
             if equilibrium.kkt.is_optimal():
-                return Outcome(equilibrium, certificate, f"ipopt-fallback ({note})")
-            note += f"; ipopt ({start_label}) answered with KKT residual {equilibrium.kkt.residual:.2e}"
+                return Outcome(equilibrium, certificate, "ipopt-fallback", notes)
+            notes.append(f"ipopt ({start_label}) answered with KKT residual {equilibrium.kkt.residual:.2e}")
         else:
-            note += f"; ipopt ({start_label}) stopped with '{fallback.status_text}'"
-    outcome.note = note
-    return outcome
+            notes.append(f"ipopt ({start_label}) stopped with '{fallback.verdict}'")
+    raise SolverFaultError(
+        f"no solver path answered although phase 1 finds the game feasible (least violation "
+        f"{certificate.total_violation_m:.1e} m)", notes)

@@ -8,13 +8,14 @@ from typing import Any
 
 import numpy as np
 
+from core.errors import SolverFaultError
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE, hyperplane_margins
 from core.forward.diagnosis import describe_violations, likely_causes, violations_from_slacks
 from core.forward.pipeline import Equilibrium, solve_game, unpack
 from core.forward.solvers.shape_solvers import solvers_for
 from core.forward.template import build_template
 from core.model.scenario import as_scenario, game_parameters, game_shape
-from schemas import Diagnostics, HyperplaneReport, RobotTrajectory, Scenario, SolveResult
+from schemas import Diagnostics, HyperplaneReport, RobotTrajectory, Scenario, SolverPath, SolveResult
 
 # Above this ratio of goal to thrust curvature, double precision cannot resolve the thrust
 # gradients next to the goal gradients (the paper's ratio is 4e8; 4e11 still solved, 4e12 did not).
@@ -31,19 +32,19 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
     scenario = as_scenario(scenario)
     started = time.perf_counter()
     shape, params = game_shape(scenario), game_parameters(scenario)
-    outcome = solve_game(shape, params)
-    if outcome.equilibrium is not None:
-        return _solved_result(scenario, outcome.equilibrium, outcome.note, started)
-    elapsed = (time.perf_counter() - started) * 1e3
-    if not outcome.infeasible:
-        violation = "" if outcome.certificate is None or not outcome.certificate.success else (
-            f" although phase 1 finds it feasible (violation {outcome.certificate.total_violation_m:.1e} m)")
+    try:
+        outcome = solve_game(shape, params)
+    except SolverFaultError as fault:
         return SolveResult(
             status="failed",
-            message=f"Solver fault{violation}: {outcome.note}.{_conditioning_hint(scenario)}",
-            diagnostics=Diagnostics(solver="highs-phase1", solve_ms=elapsed),
+            message=f"Solver fault: {fault}: {'; '.join(fault.notes)}.{_conditioning_hint(scenario)}",
+            diagnostics=Diagnostics(solver=None, notes=fault.notes, solve_ms=(time.perf_counter() - started) * 1e3),
         )
+    if outcome.equilibrium is not None:
+        return _solved_result(scenario, outcome.equilibrium, outcome.path, outcome.notes, started)
+    elapsed = (time.perf_counter() - started) * 1e3
     certificate = outcome.certificate
+    assert certificate is not None  # an Outcome without an equilibrium carries its certificate
     violations = violations_from_slacks(scenario, shape, certificate.slacks_m)
     causes = likely_causes(scenario, params, violations)
     message = "No collision-free plan exists: " + describe_violations(violations) + "."
@@ -54,7 +55,7 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
             status="infeasible",
             message=message,
             times_s=_times(scenario),
-            diagnostics=Diagnostics(solver="highs-phase1", solve_ms=elapsed),
+            diagnostics=Diagnostics(solver="highs-phase1", notes=outcome.notes, solve_ms=elapsed),
             violations=violations,
         )
     plan = solvers_for(shape).solve_soft(params.pack(build_template(shape).layout), certificate.total_violation_m)
@@ -63,13 +64,14 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
             status="infeasible",
             message=message + " The least-violating plan could not be computed.",
             times_s=_times(scenario),
-            diagnostics=Diagnostics(solver="highs-phase1", solve_ms=elapsed),
+            diagnostics=Diagnostics(solver="highs-phase1", notes=outcome.notes, solve_ms=elapsed),
             violations=violations,
         )
     softened = unpack(shape, params, plan)
     margins = hyperplane_margins(shape, params, softened.states)
     slacks = np.maximum(-margins, 0.0).ravel()
-    result = _solved_result(scenario, softened, plan.solver, started)
+    path: SolverPath = "piqp-soft" if plan.solver == "piqp-soft" else "ipopt-soft"
+    result = _solved_result(scenario, softened, path, outcome.notes, started)
     result.status = "infeasible"
     result.message = message + f" Returning the least-violating plan (total violation {slacks.sum():.4g} m, phase-1 minimum {certificate.total_violation_m:.4g} m)."
     result.violations = violations_from_slacks(scenario, shape, slacks)
@@ -109,7 +111,7 @@ def _pairs(n_robots: int) -> tuple[np.ndarray, np.ndarray]:
     return np.triu_indices(n_robots, 1)
 
 
-def _solved_result(scenario: Scenario, eq: Equilibrium, solver_note: str, started: float) -> SolveResult:
+def _solved_result(scenario: Scenario, eq: Equilibrium, path: SolverPath, notes: list[str], started: float) -> SolveResult:
     d = scenario.dims
     margins = eq.kkt.margins if eq.kkt.margins is not None else hyperplane_margins(eq.shape, eq.params, eq.states)
     alphas = eq.params.initial_angles(eq.shape)
@@ -136,7 +138,7 @@ def _solved_result(scenario: Scenario, eq: Equilibrium, solver_note: str, starte
     n_active = sum(len(p.active_steps) for p in planes)
     return SolveResult(
         status="solved",
-        message=f"Equilibrium found by {solver_note}; {n_active} hyperplane row(s) active.",
+        message=f"Equilibrium found by {path}; {n_active} hyperplane row(s) active.",
         times_s=_times(scenario),
         robots=robots,
         hyperplanes=planes,
@@ -144,7 +146,8 @@ def _solved_result(scenario: Scenario, eq: Equilibrium, solver_note: str, starte
             objective=eq.solution.objective,
             kkt_residual=eq.kkt.residual,
             min_separation_m=min_separation_m(eq.states),
-            solver=solver_note,
+            solver=path,
+            notes=notes,
             iterations=eq.solution.iterations,
             solve_ms=(time.perf_counter() - started) * 1e3,
         ),

@@ -25,7 +25,7 @@ from typing import Any, Callable
 import numpy as np
 
 from core.inverse.global_phase import scan_start
-from core.errors import ForwardSolveError
+from core.errors import ForwardSolveError, InvalidModelError
 from core.inverse.problem import Evaluation, InverseProblem
 from core.inverse.optimizers import ADAM_GRADIENT_TOLERANCE, ADAM_LEARNING_RATES, Trace, adam, levenberg_marquardt
 from core.inverse.posterior import valley_posterior
@@ -63,8 +63,8 @@ def learn(
 ) -> LearnResult:
     """Learn (omega, rho) per couple, and optionally initial states, from observed trajectories.
 
-    Raises pydantic.ValidationError for bad input (naming the field). A forward problem that
-    cannot be solved at the scenario's own guess gives a 'failed' result rather than a gradient.
+    Raises pydantic.ValidationError for bad input (naming the field), and InvalidModelError when
+    the game at the request's own initial guess has no solved equilibrium (no gradient exists there).
     """
     request = _as_request(request)
     started = time.perf_counter()
@@ -73,11 +73,7 @@ def learn(
     try:
         start = problem.evaluate(problem.theta0)
     except ForwardSolveError as error:
-        return LearnResult(
-            status="failed",
-            message=f"The game at the initial guess cannot be solved, so there is no gradient: {error}",
-            diagnostics=LearnDiagnostics(learn_ms=_ms(started), forward_solves=problem.forward_solves, degenerate_rows=0),
-        )
+        raise InvalidModelError(f"the game at the initial guess cannot be solved, so there is no gradient: {error}") from error
 
     if settings.method == "adam":
         rates = {**ADAM_LEARNING_RATES, **(settings.learning_rates or {})}

@@ -27,7 +27,7 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
-from core.errors import ForwardSolveError
+from core.errors import ForwardSolveError, SolverFaultError
 from core.model.game import GameParameters, GameShape
 from core.forward.template import QPTemplate, build_template
 from core.model.indices import indices_for
@@ -322,7 +322,7 @@ def equilibrium_sensitivity(equilibrium: Equilibrium, columns: np.ndarray | slic
     shape, sol = equilibrium.shape, equilibrium.solution
     if not sol.success or not equilibrium.kkt.is_optimal(ACCEPTANCE_TOLERANCE):
         raise ForwardSolveError(
-            f"no gradient at an unsolved equilibrium ({sol.solver}: '{sol.status_text}', "
+            f"no gradient at an unsolved equilibrium ({sol.solver}: '{sol.verdict}', "
             f"KKT residual {equilibrium.kkt.residual:.2e} > {ACCEPTANCE_TOLERANCE:.0e})"
         )
     template = build_template(shape)
@@ -382,7 +382,11 @@ def solve_with_sensitivity(
 
 def solved_equilibrium(shape: GameShape, params: GameParameters) -> Equilibrium:
     """The forward solve's equilibrium, or ForwardSolveError with every solver path's verdict."""
-    outcome = solve_game(shape, params)
+    try:
+        outcome = solve_game(shape, params)
+    except SolverFaultError as fault:
+        raise ForwardSolveError(f"forward solve failed: {fault}: {'; '.join(fault.notes)}") from fault
     if outcome.equilibrium is None:
-        raise ForwardSolveError(f"forward solve failed: {outcome.note}")
+        raise ForwardSolveError("forward solve failed: the game is certified infeasible by phase 1"
+                                + (f" ({'; '.join(outcome.notes)})" if outcome.notes else ""))
     return outcome.equilibrium

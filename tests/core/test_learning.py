@@ -10,7 +10,7 @@ from pydantic import ValidationError
 import core
 import core.inverse.problem
 import core.inverse.learn
-from core.errors import ForwardSolveError
+from core.errors import ForwardSolveError, InvalidModelError
 from core.inverse.problem import Evaluation, InverseProblem
 from core.inverse.optimizers import levenberg_marquardt
 from schemas import LearnRequest
@@ -176,8 +176,8 @@ def test_progress_is_reported_and_cancel_stops():
 def test_an_unsolvable_initial_guess_fails_without_a_gradient():
     request = paper_request()
     request["scenario"]["hyperplanes"][0]["koz_radius_m"] = 500.0
-    result = core.learn(request)
-    assert result.status == "failed" and "no gradient" in result.message
+    with pytest.raises(InvalidModelError, match="initial guess cannot be solved, so there is no gradient"):
+        core.learn(request)
 
 
 def _error_locations(request: dict) -> list[tuple]:
@@ -285,7 +285,8 @@ def test_an_unsettled_active_set_is_a_failed_forward_solve(monkeypatch):
     problem = InverseProblem(request.all_demonstrations(), request.learn)
     with pytest.raises(ForwardSolveError, match="did not settle"):
         problem.evaluate(problem.theta0)
-    assert core.learn(paper_request()).status == "failed"
+    with pytest.raises(InvalidModelError, match="did not settle"):
+        core.learn(paper_request())
 
 
 class _LinearProblem:

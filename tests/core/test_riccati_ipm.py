@@ -8,6 +8,7 @@ from core.forward.acceptance import kkt_report
 from core.forward.solvers.shape_solvers import solvers_for
 from core.model.scenario import game_parameters, game_shape
 from core.forward.pipeline import unpack
+from core.forward.solution import QPStatus
 from core.model.scenario import as_scenario
 from tests.builders import example, modified, paper_scenario, reference_scenario
 
@@ -41,8 +42,8 @@ def _both(build):
 @pytest.mark.parametrize("name", CASES)
 def test_agrees_with_piqp_and_passes_the_independent_kkt_check(name):
     shape, params, riccati, piqp = _both(CASES[name])
-    assert riccati.success, riccati.status_text
-    assert piqp.success, piqp.status_text
+    assert riccati.success, riccati.verdict
+    assert piqp.success, piqp.verdict
     assert unpack(shape, params, riccati).kkt.residual <= 1e-6
     assert riccati.objective == pytest.approx(piqp.objective, rel=1e-7)
     # The same trajectory (z holds thrusts in N and shifted states in m, m/s) ...
@@ -69,7 +70,7 @@ def test_an_infeasible_game_is_not_claimed_solved():
     scenario["hyperplanes"][0]["koz_radius_m"] = 250.0  # larger than the initial separation
     shape, params, riccati, piqp = _both(lambda: scenario)
     assert not riccati.success
-    assert riccati.status_text in ("max iterations reached", "numerical failure")
+    assert riccati.status in (QPStatus.MAX_ITERATIONS, QPStatus.NUMERICAL_FAILURE)
     assert not piqp.success  # and the pipeline goes on to PIQP's verdict and the phase-1 certificate
 
 

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from core.errors import ForwardSolveError
+from core.forward.solution import QPStatus
 from core.forward.template import build_template
 from core.forward.acceptance import hyperplane_margins
 from core.model.scenario import game_parameters, game_shape
@@ -164,9 +165,9 @@ def test_weakly_active_row_is_reported_degenerate():
 def test_no_gradient_from_an_unsolved_forward_problem():
     shape, params = game(paper_scenario())
     equilibrium = solve_game(shape, params).equilibrium
-    unsolved = replace(equilibrium, solution=replace(equilibrium.solution, success=False, status_text="max iter"))
+    unsolved = replace(equilibrium, solution=replace(equilibrium.solution, status=QPStatus.MAX_ITERATIONS))
     with pytest.raises(ForwardSolveError, match="unsolved"):
         equilibrium_sensitivity(unsolved, [0])
     infeasible_shape, infeasible = game(modified(paper_scenario()), koz_radius=500.0)
-    with pytest.raises(ForwardSolveError, match="forward solve failed"):
+    with pytest.raises(ForwardSolveError, match="forward solve failed: the game is certified infeasible"):
         solve_with_sensitivity(infeasible_shape, infeasible, [0])

@@ -3,6 +3,8 @@
 import pytest
 
 import core
+from core.forward.acceptance import ACCEPTANCE_TOLERANCE
+from core.forward.solution import QPStatus
 from core.forward.solvers import shape_solvers
 from core.forward.template import build_template
 from benchmarks.naive_opti import solve_with_opti
@@ -32,7 +34,7 @@ def test_one_template_serves_every_scenario_of_a_shape():
 def _failing(method):
     def failing(*args, **kwargs):
         solution = method(*args, **kwargs)
-        solution.success, solution.status_text = False, "max iterations reached"
+        solution.status, solution.detail = QPStatus.MAX_ITERATIONS, ""
         return solution
     return failing
 
@@ -48,7 +50,7 @@ def _sloppy(method):
 def test_the_riccati_interior_point_answers_first():
     result = core.solve(paper_scenario())
     assert result.status == "solved" and result.diagnostics.solver == "riccati-ipm"
-    assert result.diagnostics.kkt_residual <= 1e-6
+    assert result.diagnostics.kkt_residual <= ACCEPTANCE_TOLERANCE
 
 
 def test_piqp_answers_when_the_riccati_path_fails(monkeypatch):
@@ -56,8 +58,9 @@ def test_piqp_answers_when_the_riccati_path_fails(monkeypatch):
     monkeypatch.setattr(shape_solvers.Solvers, "solve_riccati", _failing(shape_solvers.Solvers.solve_riccati))
     result = core.solve(paper_scenario())
     assert result.status == "solved"
-    assert result.diagnostics.solver == "piqp (riccati-ipm stopped with 'max iterations reached')"
-    assert result.diagnostics.kkt_residual <= 1e-6
+    assert result.diagnostics.solver == "piqp"
+    assert result.diagnostics.notes == ["riccati-ipm stopped with 'max iterations reached'"]
+    assert result.diagnostics.kkt_residual <= ACCEPTANCE_TOLERANCE
     assert result.diagnostics.objective == pytest.approx(reference.diagnostics.objective, rel=OBJECTIVE_RTOL)
 
 
@@ -67,21 +70,25 @@ def test_ipopt_fallback_answers_when_the_fast_paths_fail(monkeypatch):
     monkeypatch.setattr(shape_solvers.Solvers, "solve_piqp", _failing(shape_solvers.Solvers.solve_piqp))
     result = core.solve(paper_scenario())
     assert result.status == "solved"
-    assert result.diagnostics.solver.startswith(
-        "ipopt-fallback (riccati-ipm stopped with 'max iterations reached'; piqp stopped with 'max iterations reached'")
-    assert "piqp-unscaled stopped with" in result.diagnostics.solver  # an iteration limit earns the raw retry
-    assert result.diagnostics.kkt_residual <= 1e-6
+    assert result.diagnostics.solver == "ipopt-fallback"
+    # An iteration limit earns the raw retry, so all three fast paths speak before IPOPT answers.
+    assert result.diagnostics.notes == [f"{path} stopped with 'max iterations reached'"
+                                        for path in ("riccati-ipm", "piqp", "piqp-unscaled")]
+    assert result.diagnostics.kkt_residual <= ACCEPTANCE_TOLERANCE
     assert result.diagnostics.objective == pytest.approx(reference.diagnostics.objective, rel=OBJECTIVE_RTOL)
 
 
 def test_an_inaccurate_fast_answer_is_not_accepted(monkeypatch):
     monkeypatch.setattr(shape_solvers.Solvers, "solve_riccati", _sloppy(shape_solvers.Solvers.solve_riccati))
     result = core.solve(paper_scenario())
-    assert result.status == "solved" and result.diagnostics.solver.startswith("piqp (riccati-ipm answered with KKT residual")
+    assert result.status == "solved" and result.diagnostics.solver == "piqp"
+    [note] = result.diagnostics.notes
+    assert note.startswith("riccati-ipm answered with KKT residual")
+    assert float(note.rsplit(" ", 1)[1]) > ACCEPTANCE_TOLERANCE
     monkeypatch.setattr(shape_solvers.Solvers, "solve_piqp", _sloppy(shape_solvers.Solvers.solve_piqp))
     result = core.solve(paper_scenario())
-    assert result.status == "solved" and result.diagnostics.solver.startswith("ipopt-fallback")
-    assert "KKT residual" in result.diagnostics.solver
+    assert result.status == "solved" and result.diagnostics.solver == "ipopt-fallback"
+    assert [note.split(" answered")[0] for note in result.diagnostics.notes] == ["riccati-ipm", "piqp", "piqp-unscaled"]
 
 
 def test_single_robot_without_couples():
@@ -97,18 +104,34 @@ def test_a_range_of_goal_weights_is_solved_to_the_kkt_tolerance(goal_weight):
     scenario["cost"]["goal_weight"] = goal_weight
     result = core.solve(scenario)
     assert result.status == "solved", result.message
-    assert result.diagnostics.kkt_residual <= 1e-6
+    assert result.diagnostics.kkt_residual <= ACCEPTANCE_TOLERANCE
+
+
+def badly_conditioned_scenario() -> dict:
+    scenario = paper_scenario()
+    for robot in scenario["robots"]:
+        robot["control_weight"] = 1e-8  # goal/thrust curvature ratio 4e12, beyond double precision
+    return scenario
 
 
 def test_weights_beyond_double_precision_fail_with_the_cause_named():
-    scenario = paper_scenario()
-    for robot in scenario["robots"]:
-        robot["control_weight"] = 1e-8  # goal/thrust curvature ratio 4e12
-    result = core.solve(scenario)
-    if result.status == "solved":  # a better solver path would be welcome; then it must be exact
-        assert result.diagnostics.kkt_residual <= 1e-6
-    else:
-        assert result.status == "failed" and "badly conditioned" in result.message and "4.0e+12" in result.message
+    result = core.solve(badly_conditioned_scenario())
+    assert result.status == "failed" and result.diagnostics.solver is None
+    assert "badly conditioned" in result.message and "4.0e+12" in result.message
+    # Every path was tried and each one's verdict is kept, in order.
+    assert [note.split(" ")[0] for note in result.diagnostics.notes] == ["riccati-ipm", "piqp", "piqp-unscaled", "ipopt"]
+    assert all(note in result.message for note in result.diagnostics.notes)
+
+
+def test_the_pipeline_raises_a_solver_fault_when_no_path_answers():
+    from core.errors import SolverFaultError
+    from core.forward.pipeline import solve_game
+    from core.model.scenario import as_scenario, game_parameters
+
+    scenario = as_scenario(badly_conditioned_scenario())
+    with pytest.raises(SolverFaultError, match="phase 1 finds the game feasible") as fault:
+        solve_game(game_shape(scenario), game_parameters(scenario))
+    assert len(fault.value.notes) == 4
 
 
 def test_kkt_check_catches_a_multiplier_on_a_row_far_from_its_bound():
@@ -120,11 +143,11 @@ def test_kkt_check_catches_a_multiplier_on_a_row_far_from_its_bound():
     scenario = as_scenario(paper_scenario())
     shape, params = game_shape(scenario), game_parameters(scenario)
     equilibrium = solve_game(shape, params).equilibrium
-    assert equilibrium.kkt.is_optimal(1e-6)
+    assert equilibrium.kkt.is_optimal()
     margins = equilibrium.kkt.margins
     far = int(margins[0].argmax())  # tens of metres from binding
     assert margins[0, far] > 10.0
     multipliers = equilibrium.hyperplane_multipliers.copy()
     multipliers[0, far] = multipliers.max()
     report = kkt_report(shape, params, equilibrium.states, equilibrium.controls, multipliers, equilibrium.thrust_multipliers)
-    assert report.complementarity > 1e-3 and not report.is_optimal(1e-6)
+    assert report.complementarity > 1e-3 and not report.is_optimal()

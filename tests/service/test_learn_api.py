@@ -42,6 +42,7 @@ def test_learn_whose_initial_game_cannot_be_solved_is_a_failed_job_with_its_caus
     response = client.get(done["links"]["result"])
     assert response.headers["content-type"] == "application/problem+json"
     body = response.json()
-    assert body["type"].endswith("learn-failed") and body["status"] == response.status_code == 422
+    assert body["type"].endswith("invalid-model") and body["status"] == response.status_code == 422
+    assert "initial guess cannot be solved" in body["detail"]
     assert body["detail"] and body["detail"] == done["message"]
     assert client.get(done["links"]["recording"]).status_code == 404

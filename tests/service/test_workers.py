@@ -7,11 +7,11 @@ import json
 import pytest
 
 import core
-from core.errors import InvalidModelError, SolverFaultError
 from schemas import ScenarioLimits
 from service.store import JobStore
 from service.workers import WorkerConfig, run_job
 from tests.builders import paper_scenario
+from tests.service.scenarios import paper_learn_request
 
 
 @pytest.fixture
@@ -22,26 +22,48 @@ def setup(tmp_path):
     return store, config
 
 
-@pytest.mark.parametrize("error,slug,status", [
-    (SolverFaultError("every solver path failed at k=3"), "solver-fault", 500),
-    (InvalidModelError("mass must be finite"), "invalid-model", 422),
-    (RuntimeError("segfault-adjacent"), "internal-error", 500),
-])
-def test_a_raising_solve_fails_the_job_with_its_cause(setup, monkeypatch, error, slug, status):
+def _stored_problem(store, job_id):
+    stored = store.outcome(job_id)
+    assert stored.status == "failed"
+    return json.loads(stored.problem)
+
+
+def test_a_solve_no_path_can_answer_fails_the_job_as_a_solver_fault(setup):
+    store, config = setup
+    scenario = paper_scenario()
+    for robot in scenario["robots"]:
+        robot["control_weight"] = 1e-8  # beyond double precision: core answers 'failed'
+    job, _ = store.submit("solve", json.dumps(scenario), {"soft": False})
+    assert run_job(store.claim("w"), store, config).status == "failed"
+    problem = _stored_problem(store, job.id)
+    assert problem["type"].endswith("solver-fault") and problem["status"] == 500
+    assert "badly conditioned" in problem["detail"] and store.get(job.id).message == problem["detail"]
+
+
+def test_a_learn_whose_initial_game_is_infeasible_fails_the_job_as_invalid(setup):
+    store, config = setup
+    request = paper_learn_request()
+    request["scenario"]["hyperplanes"][0]["koz_radius_m"] = 500.0  # wider than the robots' whole trip
+    job, _ = store.submit("learn", json.dumps(request), {})
+    assert run_job(store.claim("w"), store, config).status == "failed"
+    problem = _stored_problem(store, job.id)
+    assert problem["type"].endswith("invalid-model") and problem["status"] == 422
+    assert "initial guess cannot be solved" in problem["detail"]
+
+
+def test_an_unexpected_exception_fails_the_job_without_leaking_its_text(setup, monkeypatch):
     store, config = setup
     job, _ = store.submit("solve", json.dumps(paper_scenario()), {"soft": False})
 
     def explode(*args, **kwargs):
-        raise error
+        raise RuntimeError("/srv/secret/path.py exploded")
 
     monkeypatch.setattr(core, "solve", explode)
-    outcome = run_job(store.claim("w"), store, config)
-    assert outcome.status == "failed"
-    stored = store.outcome(job.id)
-    problem = json.loads(stored.problem)
-    assert stored.status == "failed" and problem["type"].endswith(slug) and problem["status"] == status
-    assert str(error) in problem["detail"]
-    assert store.get(job.id).message == problem["detail"]
+    assert run_job(store.claim("w"), store, config).status == "failed"
+    problem = _stored_problem(store, job.id)
+    assert problem["type"].endswith("internal-error") and problem["status"] == 500
+    assert "secret" not in problem["detail"] and "RuntimeError" not in problem["detail"]
+    assert job.id in problem["detail"] and store.get(job.id).message == problem["detail"]
 
 
 def test_a_solved_job_stores_its_result_and_recording(setup):

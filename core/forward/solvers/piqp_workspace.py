@@ -24,7 +24,7 @@ import piqp
 import scipy.sparse as sp
 
 from core.forward.template import QPTemplate
-from core.forward.solution import QPSolution
+from core.forward.solution import QPSolution, QPStatus
 from core.forward.scaling import Scales
 
 # Tight tolerances: on the scaled QP they cost no extra time and keep the independent KKT residual
@@ -41,6 +41,13 @@ MAX_ITER = 250
 #   iterations: paper 2.1 ms (23) against 1.6 ms (16), 3D 5.9 ms (37) against 3.2 ms (16), and
 #   the paper at K=120 hit the iteration limit (sparse_ldlt: 4.7 ms, 16).
 KKT_SOLVERS = {"running": piqp.KKTSolver.sparse_multistage, "terminal": piqp.KKTSolver.sparse_ldlt}
+_STATUS = {
+    piqp.PIQP_SOLVED: QPStatus.SOLVED,
+    piqp.PIQP_MAX_ITER_REACHED: QPStatus.MAX_ITERATIONS,
+    piqp.PIQP_NUMERICS: QPStatus.NUMERICAL_FAILURE,
+    piqp.PIQP_PRIMAL_INFEASIBLE: QPStatus.PRIMAL_INFEASIBLE,
+    piqp.PIQP_DUAL_INFEASIBLE: QPStatus.DUAL_INFEASIBLE,
+}
 
 
 @dataclass
@@ -153,9 +160,9 @@ class PiqpWorkspace:
             lam_a=lam_rows * scales.rows / scales.cost,
             lam_x=(np.asarray(result.z_bu) - np.asarray(result.z_bl)) / (scales.cost * scales.columns),
             objective=float(objective),
-            success=status == piqp.PIQP_SOLVED,
+            status=_STATUS.get(status, QPStatus.OTHER),
             solver="piqp",
-            status_text=str(status).removeprefix("Status.PIQP_").lower().replace("_", " "),
+            detail="" if status in _STATUS else status.name.lower(),
             iterations=int(result.info.iter),
             solve_ms=elapsed,
         )

@@ -17,7 +17,7 @@ import numpy as np
 from numba import njit
 
 from core.model.game import GameParameters, GameShape
-from core.forward.solution import QPSolution
+from core.forward.solution import QPSolution, QPStatus
 from core.forward.solvers.riccati_kernel import MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
 from core.forward.scaling import physical_scales
 
@@ -31,7 +31,7 @@ DUAL_TOLERANCE = 1e-9
 # The reference set-up takes 30 iterations, the paper 17; infeasible games run to this limit
 # before PIQP and the phase-1 certificate take over.
 MAX_ITER = 50
-_STATUS = {SOLVED: "solved", MAX_ITERATIONS: "max iterations reached", NUMERICAL_FAILURE: "numerical failure"}
+_STATUS = {SOLVED: QPStatus.SOLVED, MAX_ITERATIONS: QPStatus.MAX_ITERATIONS, NUMERICAL_FAILURE: QPStatus.NUMERICAL_FAILURE}
 
 _jit = njit(cache=True, nogil=True, error_model="numpy")
 
@@ -58,7 +58,7 @@ def solve_riccati(shape: GameShape, params: GameParameters) -> QPSolution:
     z, lam_a, lam_x, objective = _template_layout(*answer, state_scale, control_scale, q_diag, r_diag, scales.cost)
     return QPSolution(
         z=z, lam_a=lam_a, lam_x=lam_x, objective=objective,
-        success=status == SOLVED, solver="riccati-ipm", status_text=_STATUS[status],
+        status=_STATUS[status], solver="riccati-ipm",
         iterations=int(iterations), solve_ms=(time.perf_counter() - start) * 1e3,
     )
 

@@ -17,7 +17,7 @@ import numpy as np
 from core.model.game import GameParameters, GameShape
 from core.forward.template import QPTemplate, build_template
 from core.forward.solvers.piqp_workspace import MAX_ITER as PIQP_MAX_ITERATIONS, EPS as PIQP_TOLERANCE, PiqpWorkspace
-from core.forward.solution import QPSolution
+from core.forward.solution import QPSolution, QPStatus
 from core.forward.solvers.riccati_ipm import solve_riccati
 from core.forward.scaling import Scales, problem_scales
 
@@ -48,7 +48,7 @@ class PhaseOneResult:
     slacks_m: np.ndarray  # one per hyperplane row
     z: np.ndarray
     success: bool
-    status_text: str
+    detail: str  # HiGHS's own status text
 
 
 def _iterations(stats: dict) -> int | None:
@@ -60,6 +60,18 @@ def _iterations(stats: dict) -> int | None:
                 return None
             return count if count >= 0 else None  # some plugins report -1 for "not counted"
     return None
+
+
+def _casadi_status(stats: dict) -> QPStatus:
+    """A CasADi plugin's stop in QPStatus terms; its own text stays in the solution's ``detail``."""
+    if stats.get("success", False):
+        return QPStatus.SOLVED
+    text = str(stats.get("return_status", "")).lower()
+    if "iteration" in text:
+        return QPStatus.MAX_ITERATIONS
+    if "infeasible" in text:
+        return QPStatus.PRIMAL_INFEASIBLE
+    return QPStatus.OTHER
 
 
 class Solvers:
@@ -168,9 +180,9 @@ class Solvers:
             lam_a=np.asarray(result["lam_g"]).ravel(),
             lam_x=np.asarray(result["lam_x"]).ravel(),
             objective=float(result["f"]),
-            success=bool(stats.get("success", False)),
+            status=_casadi_status(stats),
             solver="ipopt",
-            status_text=str(stats.get("return_status", "")),
+            detail=str(stats.get("return_status", "")),
             iterations=_iterations(stats),
             solve_ms=elapsed,
         )
@@ -188,7 +200,7 @@ class Solvers:
             slacks_m=slacks,
             z=x[:n_z],
             success=bool(stats.get("success", False)),
-            status_text=str(stats.get("return_status", "")),
+            detail=str(stats.get("return_status", "")),
         )
 
     def solve_soft(self, p: np.ndarray, least_violation_m: float) -> QPSolution | None:
@@ -222,7 +234,7 @@ class Solvers:
                     lam_a=np.asarray(result["lam_a"]).ravel()[:n_rows],
                     lam_x=np.asarray(result["lam_x"]).ravel()[:n_z],
                     objective=float(result["cost"]) + float(f0) - slack_cost,
-                    success=True, solver=solver, status_text=str(stats.get("return_status", "")),
+                    status=QPStatus.SOLVED, solver=solver, detail=str(stats.get("return_status", "")),
                     iterations=_iterations(stats), solve_ms=elapsed,
                 )
         return None
