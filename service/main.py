@@ -15,6 +15,7 @@ from service.metrics import Metrics
 from service.problems import EVERY_OPERATION, documented, install as install_problem_handler
 from service.settings import Settings, get_settings
 from service.store import JobStore
+from service.version import package_version
 from service.workers import WorkerPool
 
 # Components the routes refer to by $ref although FastAPI does not see them as parameters:
@@ -39,7 +40,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(
         title="Keepout",
-        version="1.0.0",
+        version=package_version(),
         summary="Collision-free game-theoretic spacecraft trajectories, and learning their safety parameters.",
         lifespan=lifespan,
         # Issue 4: every operation documents the same problem responses, whether or not it can answer
