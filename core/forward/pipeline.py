@@ -8,14 +8,14 @@ the phase-1 certificate decides between 'infeasible' and the IPOPT fallback.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from functools import cache
 
 import numpy as np
 
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE, KKTReport, kkt_report
 from core.errors import SolverFaultError
-from core.forward.solution import INFEASIBILITY_VERDICTS, QPSolution
-from core.forward.solvers.shape_solvers import PhaseOneResult, solvers_for
+from core.forward.certificate import PhaseOneResult, phase_one
+from core.forward.solution import QPSolution
+from core.forward.solvers.shape_solvers import solvers_for
 from core.forward.template import build_template
 from core.model.game import GameParameters, GameShape
 from core.model.indices import indices_for
@@ -69,57 +69,57 @@ class Outcome:
 
 
 def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
-    """The fast paths in turn, each accepted only when the independent KKT check agrees; then phase 1
-    certifies infeasibility, or IPOPT answers. Raises SolverFaultError when no path gives an answer.
+    """The Riccati interior point; if it does not give an accepted answer, the phase-1 certificate
+    decides whether the game is infeasible; if it is feasible, PIQP (scaled, then raw) and IPOPT
+    answer in turn. Every answer is accepted only when the independent KKT check agrees. Raises
+    SolverFaultError when no path gives an answer.
 
-    Phase 1 runs before the fallback so an infeasible game costs one LP, not an IPOPT run that
-    cannot succeed.
+    The certificate runs before the fallbacks because it is one sparse LP, while they need the
+    symbolic template, whose building grows with the horizon and the number of couples.
     """
     solvers = solvers_for(shape)
-    # The template's parameter vector, packed only if a path beyond the Riccati one runs.
-    packed = cache(lambda: params.pack(build_template(shape).layout))
     notes: list[str] = []
     warm_start = None
-    # The Riccati interior point first (fastest), then PIQP scaled, then raw: badly conditioned
-    # weights (goal_weight 1e3, control_weight 1e-8 on the paper) stall the scaled problem but not
-    # the raw one, and vice versa for the velocity sweep.
-    fast_paths: tuple[SolverPath, ...] = ("riccati-ipm", "piqp", "piqp-unscaled")
-    for path in fast_paths:
-        if path == "riccati-ipm":
-            fast = solvers.solve_riccati(params)
-        else:
-            fast = solvers.solve_piqp(packed(), params, scaled=path == "piqp")
-        if fast.success:
-            equilibrium = unpack(shape, params, fast)
-            if equilibrium.kkt.is_optimal():
-                return Outcome(equilibrium, None, path, notes)
-            notes.append(f"{path} answered with KKT residual {equilibrium.kkt.residual:.2e}")
-            warm_start = fast.z
-        else:
-            notes.append(f"{path} stopped with '{fast.verdict}'")
-            if fast.status in INFEASIBILITY_VERDICTS:
-                break  # the certificate decides; a second PIQP run would only repeat the verdict
-    p = packed()
-    certificate = solvers.phase_one(p)
+
+    def accepted(solution: QPSolution, path: SolverPath) -> Equilibrium | None:
+        nonlocal warm_start
+        if not solution.success:
+            notes.append(f"{path} stopped with '{solution.verdict}'")
+            return None
+        equilibrium = unpack(shape, params, solution)
+        if equilibrium.kkt.is_optimal():
+            return equilibrium
+        notes.append(f"{path} answered with KKT residual {equilibrium.kkt.residual:.2e}")
+        warm_start = solution.z
+        return None
+
+    equilibrium = accepted(solvers.solve_riccati(params), "riccati-ipm")
+    if equilibrium is not None:
+        return Outcome(equilibrium, None, "riccati-ipm", notes)
+    certificate = phase_one(shape, params)
     if not certificate.success:
-        notes.append(f"the phase-1 feasibility LP stopped with '{certificate.detail}'")
+        notes.append(f"the phase-1 feasibility LP stopped: {certificate.detail}")
         raise SolverFaultError("no solver path answered and the feasibility certificate did not decide", notes)
     if certificate.total_violation_m > ACCEPTANCE_TOLERANCE:
         return Outcome(None, certificate, "highs-phase1", notes)
+    p = params.pack(build_template(shape).layout)
+    # PIQP scaled, then raw: badly conditioned weights (goal_weight 1e3, control_weight 1e-8 on the
+    # paper) stall the scaled problem but not the raw one, and vice versa for the velocity sweep.
+    fallbacks: tuple[SolverPath, ...] = ("piqp", "piqp-unscaled")
+    for path in fallbacks:
+        equilibrium = accepted(solvers.solve_piqp(p, params, scaled=path == "piqp"), path)
+        if equilibrium is not None:
+            return Outcome(equilibrium, certificate, path, notes)
     # Not from the phase-1 point: a vertex of the LP sits on many bounds at once and IPOPT stopped
     # short of the KKT tolerance from there (paper, goal_weight 1e3); from zero it does not.
     starts = [warm_start, None] if warm_start is not None else [None]
     for z_start in starts:
         fallback = solvers.solve_ipopt(p, z_start)
         fallback.solver = "ipopt-fallback"
-        start_label = "warm" if z_start is not None else "cold"
-        if fallback.success:
-            equilibrium = unpack(shape, params, fallback)
-            if equilibrium.kkt.is_optimal():
-                return Outcome(equilibrium, certificate, "ipopt-fallback", notes)
-            notes.append(f"ipopt ({start_label}) answered with KKT residual {equilibrium.kkt.residual:.2e}")
-        else:
-            notes.append(f"ipopt ({start_label}) stopped with '{fallback.verdict}'")
+        equilibrium = accepted(fallback, "ipopt-fallback")
+        if equilibrium is not None:
+            return Outcome(equilibrium, certificate, "ipopt-fallback", notes)
+        notes[-1] = notes[-1].replace("ipopt-fallback", f"ipopt ({'warm' if z_start is not None else 'cold'})", 1)
     raise SolverFaultError(
         f"no solver path answered although phase 1 finds the game feasible (least violation "
         f"{certificate.total_violation_m:.1e} m)", notes)

@@ -26,10 +26,6 @@ class QPStatus(Enum):
     OTHER = "stopped"
 
 
-# Verdicts after which only the phase-1 certificate is worth running.
-INFEASIBILITY_VERDICTS = frozenset({QPStatus.PRIMAL_INFEASIBLE, QPStatus.DUAL_INFEASIBLE})
-
-
 @dataclass
 class QPSolution:
     z: np.ndarray

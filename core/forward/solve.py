@@ -10,7 +10,7 @@ import numpy as np
 
 from core.errors import SolverFaultError
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE, hyperplane_margins
-from core.forward.diagnosis import describe_violations, likely_causes, violations_from_slacks
+from core.forward.diagnosis import infeasibility_message, likely_causes, violations_from_slacks
 from core.forward.pipeline import Equilibrium, solve_game, unpack
 from core.forward.solvers.shape_solvers import solvers_for
 from core.forward.template import build_template
@@ -47,9 +47,7 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
     assert certificate is not None  # an Outcome without an equilibrium carries its certificate
     violations = violations_from_slacks(scenario, shape, certificate.slacks_m)
     causes = likely_causes(scenario, params, violations)
-    message = "No collision-free plan exists: " + describe_violations(violations) + "."
-    if causes:
-        message += " Likely cause: " + "; ".join(causes) + "."
+    message = infeasibility_message(violations, causes)
     if not soft:
         return SolveResult(
             status="infeasible",

@@ -138,3 +138,8 @@ class GameParameters:
         couples = np.array(shape.couples, dtype=int).reshape(-1, 2)
         offset = self.initial_states[couples[:, 0], :2] - self.initial_states[couples[:, 1], :2]
         return np.arctan2(offset[:, 1], offset[:, 0])
+
+    def initial_angles_of(self, ego: int, obstacle: int) -> float:
+        """alpha of one couple (robot indices), as in ``initial_angles``."""
+        offset = self.initial_states[ego, :2] - self.initial_states[obstacle, :2]
+        return float(np.arctan2(offset[1], offset[0]))

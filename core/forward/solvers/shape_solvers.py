@@ -1,4 +1,6 @@
-"""Solving the game's QP: the fast path, the fallback, and the infeasibility certificate.
+"""The solver paths of one game shape, set up once and reused: the Riccati interior point, PIQP
+(scaled and raw), IPOPT, and the soft mode's slack QP. The infeasibility certificate is
+core/forward/certificate.py.
 
 Multiplier signs follow CasADi: the Lagrangian is ``f + lam_x'z + lam_a'(Az)``; a positive entry
 means the upper bound is active, a negative one the lower bound. A hyperplane row (lower bound 0)
@@ -8,7 +10,6 @@ therefore has multiplier ``mu = -lam_a >= 0``.
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
 from functools import cached_property, lru_cache
 
 import casadi as ca
@@ -38,17 +39,6 @@ IPOPT_OPTIONS = {
 }
 # Penalties per metre of violation tried in turn by the soft mode (see Solvers.solve_soft).
 SOFT_PENALTIES = (1e3, 1e5, 1e7)
-
-
-@dataclass
-class PhaseOneResult:
-    """Least total violation: min sum(s) s.t. dynamics, thrust boxes, hyperplane + s >= 0, s >= 0."""
-
-    total_violation_m: float
-    slacks_m: np.ndarray  # one per hyperplane row
-    z: np.ndarray
-    success: bool
-    detail: str  # HiGHS's own status text
 
 
 def _iterations(stats: dict) -> int | None:
@@ -105,11 +95,10 @@ class Solvers:
         return ca.nlpsol("ipopt_game", "ipopt", nlp, {"ipopt": IPOPT_OPTIONS, "print_time": False, "error_on_fail": False})
 
     @cached_property
-    def _slack_problem(self) -> tuple[ca.Function, ca.Function, ca.Function, ca.Function]:
+    def _slack_problem(self) -> tuple[ca.Function, ca.Function, ca.Function]:
         """Slacks s >= 0 on the hyperplane rows (rows become H + s >= 0).
 
-        Returns the phase-1 LP data (min sum s), the soft QP data (min J + penalty * sum s), and
-        PIQP and IPOPT solvers for the soft QP.
+        Returns the soft QP's data (min J + penalty * sum s) and PIQP and IPOPT solvers for it.
         """
         t = self.template
         n_hyp = t.shape.n_hyperplane_rows
@@ -124,7 +113,6 @@ class Solvers:
         lbx = ca.vertcat(t.lower_bounds, ca.DM.zeros(n_hyp))
         ubx = ca.vertcat(t.upper_bounds, ca.inf * ca.DM.ones(n_hyp))
         common = [a_ext, ca.DM(t.lower) - c0, ca.DM(t.upper) - c0, lbx, ubx]
-        phase_one = ca.Function("phase_one_data", [t.p], [ca.vertcat(ca.DM.zeros(t.z.shape[0]), ca.DM.ones(n_hyp)), *common])
         cost_ext = t.cost + penalty * ca.sum1(slacks)
         h_ext = ca.hessian(cost_ext, z_ext)[0]
         g_ext = ca.substitute(ca.gradient(cost_ext, z_ext), z_ext, zero)
@@ -138,19 +126,7 @@ class Solvers:
             "ipopt_soft", "ipopt", {"x": z_ext, "p": ca.vertcat(t.p, penalty), "f": cost_ext, "g": constraints},
             {"ipopt": IPOPT_OPTIONS, "print_time": False, "error_on_fail": False},
         )
-        return phase_one, soft, soft_piqp, soft_ipopt
-
-    @cached_property
-    def _highs(self) -> ca.Function:
-        phase_one = self._slack_problem[0]
-        a_sparsity = phase_one.sparsity_out(1)
-        n = a_sparsity.size2()
-        return ca.conic(
-            "highs_phase_one", "highs", {"a": a_sparsity, "h": ca.Sparsity(n, n)},
-            # HiGHS's default path for this interface took minutes on 6 robots x 300 steps where its
-            # interior-point method (with crossover) takes half a second.
-            {"error_on_fail": False, "print_time": False, "highs": {"output_flag": False, "solver": "ipm"}},
-        )
+        return soft, soft_piqp, soft_ipopt
 
     def solve_piqp(self, p: np.ndarray, params: GameParameters, *, scaled: bool = True) -> QPSolution:
         """PIQP on the scaled (or raw) QP; the answer is returned in the original units and sign convention."""
@@ -187,29 +163,13 @@ class Solvers:
             solve_ms=elapsed,
         )
 
-    def phase_one(self, p: np.ndarray) -> PhaseOneResult:
-        phase_one = self._slack_problem[0]
-        g, a, lba, uba, lbx, ubx = phase_one(p)
-        result = self._highs(g=g, a=a, lba=lba, uba=uba, lbx=lbx, ubx=ubx)
-        stats = self._highs.stats()
-        x = np.asarray(result["x"]).ravel()
-        n_z = self.template.shape.n_variables
-        slacks = np.maximum(x[n_z:], 0.0)
-        return PhaseOneResult(
-            total_violation_m=float(slacks.sum()),
-            slacks_m=slacks,
-            z=x[:n_z],
-            success=bool(stats.get("success", False)),
-            detail=str(stats.get("return_status", "")),
-        )
-
     def solve_soft(self, p: np.ndarray, least_violation_m: float) -> QPSolution | None:
         """The least-violating plan: min J + penalty*sum(s), the penalty raised until sum(s) reaches phase 1's minimum.
 
         An L1 penalty is exact once it exceeds the largest hyperplane multiplier, so a finite
         penalty gives the least total violation and, among those plans, the least cost.
         """
-        _, soft, soft_piqp, soft_ipopt = self._slack_problem
+        soft, soft_piqp, soft_ipopt = self._slack_problem
         n_z = self.template.shape.n_variables
         n_rows = self.template.constraints.shape[0]
         allowance = 1e-6 * max(1.0, least_violation_m)

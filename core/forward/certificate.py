@@ -1,0 +1,111 @@
+"""The phase-1 certificate: the least total hyperplane violation of any plan the dynamics and thrust allow.
+
+    min  sum_{c,k} s_{c,k}
+    s.t. x^i_{k+1} = A x^i_k + B_i u^i_k                    k = 0..K-1, x^i_0 given
+         n_{c,k}.(p^ego_k - p^obs_k) + s_{c,k} >= rho_c      k = 1..K, every couple c
+         -u_max^i <= u^i_k <= u_max^i,   s >= 0
+
+Any thrust sequence with large enough slacks is feasible, so this LP always has an optimum; it is
+zero exactly when the game is feasible, and otherwise its slacks name the rows that conflict and by
+how many metres. It is built straight from GameParameters as a sparse LP (no symbolic template,
+so a 2,000-step horizon costs milliseconds to set up) and solved by scipy's HiGHS under a time limit.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.optimize import linprog
+
+from core.model.game import GameParameters, GameShape
+
+# A bound on HiGHS's time: the LPs the schema admits decide in about a second on two cores, so
+# hitting this means the solver is stuck, and the answer is a 'failed' that names the limit.
+TIME_LIMIT_S = 30.0
+
+
+@dataclass
+class PhaseOneResult:
+    total_violation_m: float
+    slacks_m: np.ndarray  # one per hyperplane row, ordered by couple then step k = 1..K
+    success: bool
+    detail: str  # HiGHS's own status message
+    solve_ms: float
+
+
+def phase_one(shape: GameShape, params: GameParameters, *, time_limit_s: float = TIME_LIMIT_S) -> PhaseOneResult:
+    """Solve the phase-1 LP above; ``success`` is False when HiGHS stops without an optimum (e.g. its time limit)."""
+    started = time.perf_counter()
+    cost, equalities, rhs_eq, rows, rhs_ub, bounds = _lp(shape, params)
+    n_rows = shape.n_hyperplane_rows
+    if n_rows == 0:
+        return PhaseOneResult(0.0, np.zeros(0), True, "no hyperplane rows", (time.perf_counter() - started) * 1e3)
+    result = linprog(cost, A_ub=rows, b_ub=rhs_ub, A_eq=equalities, b_eq=rhs_eq, bounds=bounds, method="highs",
+                     options={"time_limit": time_limit_s, "presolve": True})
+    elapsed = (time.perf_counter() - started) * 1e3
+    if result.status != 0 or result.x is None:
+        detail = str(result.message)
+        if result.status == 1 and "time" in detail.lower():
+            detail = f"time limit of {time_limit_s:g} s reached ({detail})"
+        return PhaseOneResult(float("nan"), np.full(n_rows, np.nan), False, detail, elapsed)
+    slacks = np.maximum(result.x[-n_rows:], 0.0)
+    return PhaseOneResult(float(slacks.sum()), slacks, True, str(result.message), elapsed)
+
+
+def _lp(shape: GameShape, params: GameParameters):
+    """(c, A_eq, b_eq, A_ub, b_ub, bounds) over the variables [u (N,K,d), x (N,K,2d) for k=1..K, s (C,K)]."""
+    n, steps, d, nx, n_c = shape.n_robots, shape.steps, shape.dims, shape.state_dim, shape.n_couples
+    n_u, n_x = n * steps * d, n * steps * nx
+
+    def u_col(robot, k, j):
+        return (robot * steps + k) * d + j
+
+    def x_col(robot, k, a):  # k = 1..K
+        return n_u + (robot * steps + k - 1) * nx + a
+
+    robot, k, a = (g.ravel() for g in np.meshgrid(np.arange(n), np.arange(steps), np.arange(nx), indexing="ij"))
+    eq_row = (robot * steps + k) * nx + a
+    entries = [(eq_row, x_col(robot, k + 1, a), np.ones(eq_row.size))]  # + x_{k+1}
+    a_matrix = params.state_matrix
+    for b in range(nx):  # - A x_k, for k >= 1 (x_0 goes to the right-hand side)
+        later = k >= 1
+        entries.append((eq_row[later], x_col(robot[later], k[later], b), -a_matrix[a[later], b]))
+    for j in range(d):  # - B_i u_k
+        entries.append((eq_row, u_col(robot, k, j), -params.input_matrices[robot, a, j]))
+    equalities = _coo(entries, n * steps * nx, n_u + n_x + n_c * steps)
+    rhs_eq = np.zeros(n * steps * nx)
+    first = (np.arange(n)[:, None] * steps) * nx + np.arange(nx)[None, :]
+    rhs_eq[first.ravel()] = (params.initial_states @ a_matrix.T).ravel()
+
+    # n_k.(p_ego - p_obs) + s >= rho, written as -n.(p_ego - p_obs) - s <= -rho.
+    alphas = params.initial_angles(shape)
+    couple, step = (g.ravel() for g in np.meshgrid(np.arange(n_c), np.arange(1, steps + 1), indexing="ij"))
+    row = couple * steps + step - 1
+    angle = alphas[couple] + params.rotation_rate[couple] * step * params.dt_s
+    normal = (np.cos(angle), np.sin(angle))
+    ego = np.array([c[0] for c in shape.couples], dtype=int)[couple] if n_c else np.zeros(0, int)
+    obstacle = np.array([c[1] for c in shape.couples], dtype=int)[couple] if n_c else np.zeros(0, int)
+    entries = [(row, n_u + n_x + row, -np.ones(row.size))]
+    for axis in range(2):
+        entries.append((row, x_col(ego, step, axis), -normal[axis]))
+        entries.append((row, x_col(obstacle, step, axis), normal[axis]))
+    rows = _coo(entries, n_c * steps, n_u + n_x + n_c * steps)
+    rhs_ub = -params.koz_radius[couple]
+
+    thrust = np.repeat(params.max_thrust, steps * d)
+    bounds = np.empty((n_u + n_x + n_c * steps, 2))
+    bounds[:n_u, 0], bounds[:n_u, 1] = -thrust, thrust
+    bounds[n_u:n_u + n_x] = (-np.inf, np.inf)
+    bounds[n_u + n_x:] = (0.0, np.inf)
+    cost = np.concatenate([np.zeros(n_u + n_x), np.ones(n_c * steps)])
+    return cost, equalities, rhs_eq, rows, rhs_ub, bounds
+
+
+def _coo(entries, n_rows: int, n_cols: int) -> sp.csr_matrix:
+    rows = np.concatenate([e[0] for e in entries])
+    cols = np.concatenate([e[1] for e in entries])
+    values = np.concatenate([np.broadcast_to(e[2], e[0].shape) for e in entries])
+    return sp.csr_matrix((values, (rows, cols)), shape=(n_rows, n_cols))
