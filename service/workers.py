@@ -42,6 +42,7 @@ _SUPERVISE_TICK_S = 0.2
 _HOUSEKEEPING_INTERVAL_S = 60.0
 # service.recording writes <id>.rrd as <id>.rrd.partial, renamed once whole: a kill mid-write leaves one.
 PARTIAL_SUFFIX = ".partial"
+KERNELS_LOCK = "kernels.lock"
 _log = logging.getLogger("keepout.workers")
 
 
@@ -307,9 +308,11 @@ def worker_main(name: str, config: WorkerConfig, conn: Connection, wake: Any, pa
     # Ctrl-C reaches the whole process group; the API decides when workers stop.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     logging.basicConfig(level=config.log_level.upper(), format=f"%(asctime)s worker {name} %(levelname)s %(message)s")
-    import core  # imported once, and its compiled kernels loaded, before the first job: no job pays for it
+    import core  # imported once, before the first job: no job pays for it
 
-    core.warm_up()
+    # The kernels load (or, on a fresh install, compile: one worker compiles, the others wait on the
+    # lock and load its cache) in the background; meanwhile jobs are answered by the other paths.
+    core.warm_up(background=True, lock_path=config.database_path.parent / KERNELS_LOCK)
 
     store = JobStore(config.database_path, synchronous="NORMAL")
     conn.send(("ready",))

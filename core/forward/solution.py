@@ -23,6 +23,7 @@ class QPStatus(Enum):
     NUMERICAL_FAILURE = "numerical failure"
     PRIMAL_INFEASIBLE = "primal infeasible"
     DUAL_INFEASIBLE = "dual infeasible"
+    NOT_READY = "kernels still compiling"
     OTHER = "stopped"
 
 

@@ -11,7 +11,9 @@ array operations cost as much as the solve.
 
 from __future__ import annotations
 
+import threading
 import time
+from pathlib import Path
 
 import numpy as np
 from numba import njit
@@ -20,6 +22,7 @@ from core.model.game import GameParameters, GameShape
 from core.forward.solution import QPSolution, QPStatus
 from core.forward.solvers.riccati_kernel import MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
 from core.forward.scaling import physical_scales
+from core.forward.solvers import kernels
 
 # Feasibility and complementarity on the scaled problem (numbers of order one, complementarity
 # relative to the multipliers' scale), and stationarity relative to its terms. Complementarity
@@ -37,7 +40,18 @@ _jit = njit(cache=True, nogil=True, error_model="numpy")
 
 
 def solve_riccati(shape: GameShape, params: GameParameters) -> QPSolution:
-    """Solve the game's QP by the structured interior point; same contract as the PIQP path."""
+    """Solve the game's QP by the structured interior point; same contract as the PIQP path.
+
+    Declines (status NOT_READY) while a background warm-up is still compiling the kernels.
+    """
+    if not kernels.available():
+        empty = np.zeros(0)
+        return QPSolution(z=empty, lam_a=empty, lam_x=empty, objective=float("nan"), status=QPStatus.NOT_READY,
+                          solver="riccati-ipm", iterations=None, solve_ms=0.0)
+    return _solve_compiled(shape, params)
+
+
+def _solve_compiled(shape: GameShape, params: GameParameters) -> QPSolution:
     start = time.perf_counter()
     scales = physical_scales(shape, params)
     couples = np.array(shape.couples, dtype=np.int64).reshape(-1, 2)
@@ -155,12 +169,17 @@ def _template_layout(x, u, y, lam_h, lam_lo, lam_hi, state_scale, control_scale,
     return z, lam_a, lam_x, objective / cost_scale
 
 
-def warm_up() -> None:
+def warm_up(*, background: bool = False, lock_path: Path | None = None) -> threading.Thread | None:
     """Compile (or load from numba's on-disk cache) both kernels, so no job pays for it.
 
-    A fresh install compiles for ~20 s per kernel (planar, spatial) once; later processes load the
-    cached machine code in well under a second.
+    With ``background`` the work runs in a daemon thread and the Riccati path declines until it is
+    done (core/forward/solvers/kernels.py); ``lock_path`` makes concurrent processes compile once.
     """
+    return kernels.load(_compile_both, background=background, lock_path=lock_path)
+
+
+def _compile_both() -> str:
+    misses = 0
     for dims in (2, 3):
         nxr = 2 * dims
         shape = GameShape(n_robots=2, couples=((0, 1),), steps=2, dims=dims, goal_cost="terminal")
@@ -171,4 +190,7 @@ def warm_up() -> None:
             max_thrust=np.ones(2), state_matrix=np.eye(nxr), input_matrices=np.tile(np.eye(nxr, dims), (2, 1, 1)),
             rotation_rate=np.array([0.01]), koz_radius=np.array([10.0]), dt_s=1.0,
         )
-        solve_riccati(shape, params)
+        _solve_compiled(shape, params)
+    for kernel in (solve_planar, solve_spatial, _stage_problem, _template_layout):
+        misses += sum(kernel.stats.cache_misses.values())
+    return "compiled" if misses else "loaded from cache"
