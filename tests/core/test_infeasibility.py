@@ -111,3 +111,48 @@ def test_soft_mode_on_a_feasible_scenario_is_the_hard_solution():
     soft = core.solve(paper_scenario(), soft=True)
     assert soft.status == "solved" and soft.violations == []
     assert soft.diagnostics.objective == pytest.approx(hard.diagnostics.objective, rel=1e-9)
+
+
+def table_one_layout(n_robots: int, sigma: float, seed: int) -> dict:
+    """The reference layout with Table I's values (dt 5 s, K 44, rho 30, terminal cost) and N(0, sigma^2) initial velocities."""
+    rng = np.random.default_rng(seed)
+    scenario = reference_scenario(n_robots, koz_radius=30.0)
+    scenario.update(dt_s=5.0, steps=44, cost={"goal_cost": "terminal", "goal_weight": 1.0})
+    for robot in scenario["robots"]:
+        robot["velocity_m_s"] = rng.normal(0.0, sigma, 2).tolist()
+    return scenario
+
+
+# Seeds whose phase-1 LP, solved by HiGHS's interior point through CasADi, came back "Infeasible":
+# a slack LP is feasible by construction, so the game was reported 'failed' instead of 'infeasible'.
+@pytest.mark.parametrize("sigma,seed", [(0.8, 0), (0.9, 0), (0.9, 8)])
+def test_table_one_velocity_games_are_certified_infeasible_not_failed(sigma, seed):
+    scenario = table_one_layout(4, sigma, seed)
+    result = core.solve(scenario)
+    assert result.status == "infeasible", result.message
+    assert result.violations and sum(v.violation_m for v in result.violations) > 1.0
+    assert not lp_feasible(scenario)
+
+
+def test_a_large_infeasible_fleet_gets_a_short_message_naming_the_cause():
+    scenario = reference_scenario(20)  # neighbours on the half circle start 15.7 m apart, rho 20
+    result = core.solve(scenario)
+    assert result.status == "infeasible"
+    assert len(result.message) <= 2048
+    assert "r1 starts 15.69 m from r2, inside koz_radius_m 20" in result.message
+    couples = {(v.ego, v.obstacle) for v in result.violations}
+    assert f"of {len(couples)} couple(s)" in result.message and f"{len(result.violations)} hyperplane row(s)" in result.message
+    worst = max(result.violations, key=lambda v: v.violation_m)
+    assert f"{worst.ego} cannot stay outside {worst.obstacle}'s" in result.message
+
+
+def test_the_certificate_is_decided_within_its_time_bound_and_names_the_bound_when_hit():
+    from core.forward.certificate import phase_one
+    from core.model.scenario import as_scenario, game_parameters, game_shape
+
+    scenario = as_scenario(table_one_layout(6, 0.3, 14))  # 6 robots, 15 couples, 44 steps: 660 rows
+    shape, params = game_shape(scenario), game_parameters(scenario)
+    decided = phase_one(shape, params, time_limit_s=20.0)
+    assert decided.success and decided.total_violation_m > 1.0
+    stopped = phase_one(shape, params, time_limit_s=1e-4)
+    assert not stopped.success and "time limit of 0.0001 s reached" in stopped.detail
