@@ -40,6 +40,9 @@ class Settings(BaseSettings):
         "FULL", description="FULL makes an accepted job survive power loss, not only a killed process."
     )
     log_level: Literal["critical", "error", "warning", "info", "debug"] = "info"
+    shape_cache_mb: float = Field(1024.0, ge=16.0, description=(
+        "Memory a worker may keep for per-shape solver set-ups (templates, PIQP, IPOPT), by estimate; "
+        "least recently used shapes are dropped beyond it."))
 
     @field_validator("api_key", mode="before")
     @classmethod

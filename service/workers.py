@@ -55,11 +55,12 @@ class WorkerConfig:
     limits: ScenarioLimits
     recordings: bool
     log_level: str
+    shape_cache_mb: float = 1024.0
 
     @classmethod
     def of(cls, settings: Settings) -> "WorkerConfig":
         return cls(database_path=settings.database_path, recordings_dir=settings.recordings_dir, limits=settings.limits,
-                   recordings=settings.recordings, log_level=settings.log_level)
+                   recordings=settings.recordings, log_level=settings.log_level, shape_cache_mb=settings.shape_cache_mb)
 
 
 @dataclass
@@ -313,6 +314,9 @@ def worker_main(name: str, config: WorkerConfig, conn: Connection, wake: Any, pa
     # The kernels load (or, on a fresh install, compile: one worker compiles, the others wait on the
     # lock and load its cache) in the background; meanwhile jobs are answered by the other paths.
     core.warm_up(background=True, lock_path=config.database_path.parent / KERNELS_LOCK)
+    from core.forward.shape_cache import SHAPE_CACHE
+
+    SHAPE_CACHE.set_budget_mb(config.shape_cache_mb)
 
     store = JobStore(config.database_path, synchronous="NORMAL")
     conn.send(("ready",))

@@ -16,8 +16,8 @@ from core.errors import SolverFaultError
 from core.forward.certificate import PhaseOneResult, phase_one
 from core.forward.solution import QPSolution
 from core.forward.solvers.shape_solvers import solvers_for
-from core.forward.template import build_template
-from core.model.game import GameParameters, GameShape
+
+from core.model.game import GameParameters, GameShape, ParameterLayout
 from core.model.indices import indices_for
 from schemas import SolverPath
 
@@ -102,7 +102,7 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
         raise SolverFaultError("no solver path answered and the feasibility certificate did not decide", notes)
     if certificate.total_violation_m > ACCEPTANCE_TOLERANCE:
         return Outcome(None, certificate, "highs-phase1", notes)
-    p = params.pack(build_template(shape).layout)
+    p = params.pack(ParameterLayout.for_shape(shape))
     # PIQP scaled, then raw: badly conditioned weights (goal_weight 1e3, control_weight 1e-8 on the
     # paper) stall the scaled problem but not the raw one, and vice versa for the velocity sweep.
     fallbacks: tuple[SolverPath, ...] = ("piqp", "piqp-unscaled")

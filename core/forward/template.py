@@ -10,7 +10,7 @@ layout is core/model/game.py's.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
@@ -96,9 +96,15 @@ def _hyperplane_rows(shape: GameShape, p_sym: dict[str, ca.SX], positions) -> li
     return rows
 
 
-@lru_cache(maxsize=64)
 def build_template(shape: GameShape) -> QPTemplate:
-    """Build the symbolic QP once per shape (cached): costs, dynamics, thrust boxes, hyperplanes."""
+    """The shape's symbolic QP, built once and kept with the shape's solvers (core/forward/shape_cache.py)."""
+    from core.forward.solvers.shape_solvers import solvers_for  # the solvers own their template
+
+    return solvers_for(shape).template
+
+
+def new_template(shape: GameShape) -> QPTemplate:
+    """Build the symbolic QP of a shape: costs, dynamics, thrust boxes, hyperplanes."""
     n, d, nx, steps = shape.n_robots, shape.dims, shape.state_dim, shape.steps
     layout = ParameterLayout.for_shape(shape)
     p = ca.SX.sym("p", layout.size)

@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.errors import ForwardSolveError
-from core.model.game import GameParameters, GameShape
-from core.forward.template import build_template
+from core.model.game import GameParameters, GameShape, ParameterLayout
+
 from core.model.scenario import game_parameters, game_shape
 from core.inverse.sensitivity import solve_with_sensitivity, solved_equilibrium
 from schemas import Demonstration, LearnSettings, Scenario
@@ -59,7 +59,7 @@ class DemoModel:
     @property
     def columns(self) -> tuple[np.ndarray, np.ndarray]:
         """(columns of p that theta sets, the theta index of each)."""
-        s = build_template(self.shape).layout.slices
+        s = ParameterLayout.for_shape(self.shape).slices
         pairs = [(s["rotation_rate"].start + c, t) for c, t in self.omega_of.items()]
         pairs += [(s["koz_radius"].start + c, t) for c, t in self.rho_of.items()]
         pairs += [(s["initial_state"].start + f, t) for f, t in self.initial_state_of.items()]

@@ -29,6 +29,7 @@ import scipy.sparse.linalg as spla
 
 from core.errors import ForwardSolveError, SolverFaultError
 from core.model.game import GameParameters, GameShape
+from core.forward.shape_cache import SENSITIVITY_BYTES_PER_ENTRY, SHAPE_CACHE, qp_size
 from core.forward.template import QPTemplate, build_template
 from core.model.indices import indices_for
 from core.forward.solution import QPSolution
@@ -107,9 +108,9 @@ class SensitivityTemplate:
         )
 
 
-@lru_cache(maxsize=64)
 def sensitivity_for(shape: GameShape) -> SensitivityTemplate:
-    return SensitivityTemplate(build_template(shape))
+    return SHAPE_CACHE.get(("sensitivity", shape), lambda: SensitivityTemplate(build_template(shape)),
+                           SENSITIVITY_BYTES_PER_ENTRY * qp_size(shape))
 
 
 def _scipy(matrix: ca.DM) -> sp.csc_matrix:

@@ -10,13 +10,14 @@ therefore has multiplier ``mu = -lam_a >= 0``.
 from __future__ import annotations
 
 import time
-from functools import cached_property, lru_cache
+from functools import cached_property
 
 import casadi as ca
 import numpy as np
 
 from core.model.game import GameParameters, GameShape
-from core.forward.template import QPTemplate, build_template
+from core.forward.shape_cache import SHAPE_CACHE, SOLVER_BYTES_PER_ENTRY, qp_size
+from core.forward.template import QPTemplate, new_template
 from core.forward.solvers.piqp_workspace import MAX_ITER as PIQP_MAX_ITERATIONS, EPS as PIQP_TOLERANCE, PiqpWorkspace
 from core.forward.solution import QPSolution, QPStatus
 from core.forward.solvers.riccati_ipm import solve_riccati
@@ -36,6 +37,8 @@ IPOPT_OPTIONS = {
     "jac_c_constant": "yes",
     "jac_d_constant": "yes",
     "mu_strategy": "adaptive",
+    # A bound on the fallback's time: hitting it is a 'failed' whose notes name IPOPT's own verdict.
+    "max_wall_time": 120.0,
 }
 # Penalties per metre of violation tried in turn by the soft mode (see Solvers.solve_soft).
 SOFT_PENALTIES = (1e3, 1e5, 1e7)
@@ -75,7 +78,7 @@ class Solvers:
         """The CasADi template, built on first use: the Riccati path needs none, and building it
         costs ~0.3 s for the paper, which a one-off solve (the CLI, a service's first job of a
         shape) would otherwise pay."""
-        return build_template(self.shape)
+        return new_template(self.shape)
 
     @cached_property
     def _piqp_workspace(self) -> PiqpWorkspace:
@@ -200,7 +203,7 @@ class Solvers:
         return None
 
 
-@lru_cache(maxsize=64)
 def solvers_for(shape: GameShape) -> Solvers:
-    """One Solvers per game shape (its CasADi template is built only when a path needs it)."""
-    return Solvers(shape)
+    """One Solvers per game shape, kept within the memory budget of core/forward/shape_cache.py (its
+    CasADi template and solver set-ups are built only when a path needs them)."""
+    return SHAPE_CACHE.get(("solvers", shape), lambda: Solvers(shape), SOLVER_BYTES_PER_ENTRY * qp_size(shape))
