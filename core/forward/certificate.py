@@ -8,7 +8,12 @@
 Any thrust sequence with large enough slacks is feasible, so this LP always has an optimum; it is
 zero exactly when the game is feasible, and otherwise its slacks name the rows that conflict and by
 how many metres. It is built straight from GameParameters as a sparse LP (no symbolic template,
-so a 2,000-step horizon costs milliseconds to set up) and solved by scipy's HiGHS under a time limit.
+so a 2,000-step horizon costs milliseconds to set up).
+
+PIQP solves it first: its sparse LDL of the stage-wise KKT system decides a 2,000-step or a
+190-couple LP in about a second, where HiGHS's simplex and interior point (IPX) took over 20 s on
+the long horizons. If PIQP stops without an answer, HiGHS decides under a time limit; the result
+says which one answered.
 """
 
 from __future__ import annotations
@@ -17,13 +22,16 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import piqp
 import scipy.sparse as sp
 from scipy.optimize import linprog
 
 from core.model.game import GameParameters, GameShape
 
-# A bound on HiGHS's time: the LPs the schema admits decide in about a second on two cores, so
-# hitting this means the solver is stuck, and the answer is a 'failed' that names the limit.
+# Bounds: PIQP takes 10-40 iterations on these LPs; HiGHS, the second opinion, gets this long. A bound
+# that is hit makes the answer a 'failed' that names it.
+PIQP_MAX_ITERATIONS = 500
+PIQP_TOLERANCE = 1e-9  # the verdict compares a sum of slacks (metres) with ACCEPTANCE_TOLERANCE = 1e-6
 TIME_LIMIT_S = 30.0
 
 
@@ -32,27 +40,53 @@ class PhaseOneResult:
     total_violation_m: float
     slacks_m: np.ndarray  # one per hyperplane row, ordered by couple then step k = 1..K
     success: bool
-    detail: str  # HiGHS's own status message
+    detail: str  # the deciding solver's own status message
     solve_ms: float
+    solver: str = "piqp"  # which LP solver decided: 'piqp', or 'highs' when PIQP did not
 
 
 def phase_one(shape: GameShape, params: GameParameters, *, time_limit_s: float = TIME_LIMIT_S) -> PhaseOneResult:
-    """Solve the phase-1 LP above; ``success`` is False when HiGHS stops without an optimum (e.g. its time limit)."""
+    """Solve the phase-1 LP above; ``success`` is False when neither PIQP nor HiGHS (within ``time_limit_s``) decides."""
     started = time.perf_counter()
-    cost, equalities, rhs_eq, rows, rhs_ub, bounds = _lp(shape, params)
     n_rows = shape.n_hyperplane_rows
     if n_rows == 0:
-        return PhaseOneResult(0.0, np.zeros(0), True, "no hyperplane rows", (time.perf_counter() - started) * 1e3)
+        return PhaseOneResult(0.0, np.zeros(0), True, "no hyperplane rows", 0.0)
+    lp = _lp(shape, params)
+    slacks, detail = _piqp(*lp)
+    solver = "piqp"
+    if slacks is None:
+        slacks, highs_detail = _highs(*lp, time_limit_s=time_limit_s)
+        detail, solver = f"PIQP stopped with '{detail}'; HiGHS: {highs_detail}", "highs"
+    elapsed = (time.perf_counter() - started) * 1e3
+    if slacks is None:
+        return PhaseOneResult(float("nan"), np.full(n_rows, np.nan), False, detail, elapsed, solver)
+    slacks = np.maximum(slacks[-n_rows:], 0.0)
+    return PhaseOneResult(float(slacks.sum()), slacks, True, detail, elapsed, solver)
+
+
+def _piqp(cost, equalities, rhs_eq, rows, rhs_ub, bounds) -> tuple[np.ndarray | None, str]:
+    solver = piqp.SparseSolver()
+    solver.settings.eps_abs = solver.settings.eps_rel = PIQP_TOLERANCE
+    solver.settings.max_iter = PIQP_MAX_ITERATIONS
+    solver.settings.num_threads = 1
+    n = cost.size
+    solver.setup(P=sp.csc_matrix((n, n)), c=cost, A=equalities.tocsc(), b=rhs_eq, G=rows.tocsc(), h_u=rhs_ub,
+                 h_l=np.full(rhs_ub.size, -np.inf), x_l=bounds[:, 0], x_u=bounds[:, 1])
+    status = solver.solve()
+    if status != piqp.PIQP_SOLVED:
+        return None, status.name.lower()
+    return np.asarray(solver.result.x), "solved"
+
+
+def _highs(cost, equalities, rhs_eq, rows, rhs_ub, bounds, *, time_limit_s: float) -> tuple[np.ndarray | None, str]:
     result = linprog(cost, A_ub=rows, b_ub=rhs_ub, A_eq=equalities, b_eq=rhs_eq, bounds=bounds, method="highs",
                      options={"time_limit": time_limit_s, "presolve": True})
-    elapsed = (time.perf_counter() - started) * 1e3
+    detail = str(result.message)
     if result.status != 0 or result.x is None:
-        detail = str(result.message)
         if result.status == 1 and "time" in detail.lower():
             detail = f"time limit of {time_limit_s:g} s reached ({detail})"
-        return PhaseOneResult(float("nan"), np.full(n_rows, np.nan), False, detail, elapsed)
-    slacks = np.maximum(result.x[-n_rows:], 0.0)
-    return PhaseOneResult(float(slacks.sum()), slacks, True, str(result.message), elapsed)
+        return None, detail
+    return result.x, detail
 
 
 def _lp(shape: GameShape, params: GameParameters):

@@ -146,13 +146,22 @@ def test_a_large_infeasible_fleet_gets_a_short_message_naming_the_cause():
     assert f"{worst.ego} cannot stay outside {worst.obstacle}'s" in result.message
 
 
-def test_the_certificate_is_decided_within_its_time_bound_and_names_the_bound_when_hit():
-    from core.forward.certificate import phase_one
+def test_the_certificate_agrees_with_its_second_solver_and_names_a_bound_that_is_hit(monkeypatch):
+    from core.forward import certificate
     from core.model.scenario import as_scenario, game_parameters, game_shape
 
-    scenario = as_scenario(table_one_layout(6, 0.3, 14))  # 6 robots, 15 couples, 44 steps: 660 rows
-    shape, params = game_shape(scenario), game_parameters(scenario)
-    decided = phase_one(shape, params, time_limit_s=20.0)
-    assert decided.success and decided.total_violation_m > 1.0
-    stopped = phase_one(shape, params, time_limit_s=1e-4)
+    scenario = table_one_layout(6, 0.3, 14)  # 6 robots, 15 couples, 44 steps: 660 rows
+    model = as_scenario(scenario)
+    shape, params = game_shape(model), game_parameters(model)
+    by_piqp = certificate.phase_one(shape, params)
+    assert by_piqp.success and by_piqp.solver == "piqp" and by_piqp.total_violation_m > 1.0
+    monkeypatch.setattr(certificate, "_piqp", lambda *lp: (None, "max_iter_reached"))
+    by_highs = certificate.phase_one(shape, params)
+    assert by_highs.success and by_highs.solver == "highs"
+    assert by_highs.total_violation_m == pytest.approx(by_piqp.total_violation_m, rel=1e-6)
+    stopped = certificate.phase_one(shape, params, time_limit_s=1e-4)
     assert not stopped.success and "time limit of 0.0001 s reached" in stopped.detail
+    monkeypatch.setattr(certificate, "TIME_LIMIT_S", 1e-4)
+    monkeypatch.setattr(certificate.phase_one, "__kwdefaults__", {"time_limit_s": 1e-4})
+    result = core.solve(scenario)
+    assert result.status == "failed" and "time limit of 0.0001 s reached" in result.message
