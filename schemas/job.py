@@ -42,4 +42,5 @@ class Problem(BaseModel):
     status: int
     detail: str | None = None
     instance: str | None = None
-    errors: list[dict[str, Any]] | None = None
+    errors: list[dict[str, Any]] | None = Field(None, description="For validation problems: the first field errors.")
+    error_count: int | None = Field(None, description="For validation problems: how many field errors there were in all.")

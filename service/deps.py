@@ -7,6 +7,7 @@ sync dependency: it runs in the thread pool, not on the event loop.
 
 from __future__ import annotations
 
+import asyncio
 import hashlib
 import json
 import secrets
@@ -18,7 +19,7 @@ from pydantic import BaseModel, ValidationError
 
 from schemas import Job, LearnRequest, Scenario
 from service.metrics import Metrics
-from service.problems import NotFound, PayloadTooLarge, Unauthorized, invalid_request
+from service.problems import BodyTimeout, NotFound, PayloadTooLarge, Unauthorized, UnsupportedMediaType, invalid_request
 from service.settings import Settings
 from service.store import JobStore, StoredOutcome, StoredRecording
 from service.workers import WorkerPool
@@ -58,10 +59,11 @@ async def require_api_key(
     if settings.api_key is None:
         return
     expected = settings.api_key.get_secret_value().encode()
-    offered = x_api_key
-    if offered is None and authorization and authorization.lower().startswith("bearer "):
-        offered = authorization[7:].strip()
-    if offered is None or not secrets.compare_digest(offered.encode(), expected):
+    offered = [x_api_key] if x_api_key is not None else []
+    if authorization and authorization.lower().startswith("bearer "):
+        offered.append(authorization[7:].strip())
+    # Either header carrying the right key is enough: a stale X-API-Key must not override a good token.
+    if not any(secrets.compare_digest(key.encode(), expected) for key in offered):
         raise Unauthorized("send the API key as 'Authorization: Bearer <key>' or 'X-API-Key: <key>'",
                            headers={"WWW-Authenticate": 'Bearer realm="keepout"'})
 
@@ -72,7 +74,8 @@ JobIdDep = Annotated[str, Path(description="The job id returned by POST /v1/solv
 def found(value: _Found | None, job_id: str) -> _Found:
     """The one 404 for a job: ``value`` is what a store lookup of ``job_id`` returned."""
     if value is None:
-        raise NotFound(f"no job with id {job_id!r}")
+        shown = job_id if len(job_id) <= 64 else job_id[:64] + "…"
+        raise NotFound(f"no job with id {shown!r}")
     return value
 
 
@@ -110,20 +113,33 @@ class Submission:
         return hashlib.sha256(text.encode()).hexdigest()
 
 
-async def _read_limited(request: Request, limit: int) -> bytes:
+def _is_json(content_type: str | None) -> bool:
+    media_type = (content_type or "").split(";", 1)[0].strip().lower()
+    return media_type == "application/json" or (media_type.startswith("application/") and media_type.endswith("+json"))
+
+
+async def _read_limited(request: Request, limit: int, timeout_s: float) -> bytes:
     declared = request.headers.get("content-length")
     if declared is not None and declared.isdigit() and int(declared) > limit:
         raise PayloadTooLarge(f"the body has {declared} bytes; the limit is {limit} (KEEPOUT_MAX_BODY_BYTES)")
     body = bytearray()
-    async for chunk in request.stream():
-        body += chunk
-        if len(body) > limit:
-            raise PayloadTooLarge(f"the body exceeds the limit of {limit} bytes (KEEPOUT_MAX_BODY_BYTES)")
+    try:
+        async with asyncio.timeout(timeout_s):  # a client trickling its body must not hold a connection forever
+            async for chunk in request.stream():
+                body += chunk
+                if len(body) > limit:
+                    raise PayloadTooLarge(f"the body exceeds the limit of {limit} bytes (KEEPOUT_MAX_BODY_BYTES)")
+    except TimeoutError:
+        raise BodyTimeout(f"the body was not received within {timeout_s:g} s (KEEPOUT_BODY_TIMEOUT_S)",
+                          headers={"Connection": "close"}) from None
     return bytes(body)
 
 
 async def raw_body(request: Request, settings: SettingsDep) -> bytes:
-    return await _read_limited(request, settings.max_body_bytes)
+    # JSON only: a text/plain POST is a "simple" cross-origin request that any web page can send.
+    if not _is_json(request.headers.get("content-type")):
+        raise UnsupportedMediaType("send the body with 'Content-Type: application/json'")
+    return await _read_limited(request, settings.max_body_bytes, settings.body_timeout_s)
 
 
 RawBodyDep = Annotated[bytes, Depends(raw_body)]

@@ -6,8 +6,10 @@ from contextlib import asynccontextmanager
 from typing import AsyncIterator
 
 from fastapi import FastAPI
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
 from pydantic.json_schema import models_json_schema
+from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from schemas import LearnRequest, Problem, Scenario
 from service.api.routes import health, jobs, metrics
@@ -49,6 +51,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.settings, app.state.store, app.state.pool, app.state.metrics = settings, store, pool, registry
     install_problem_handler(app)
+    # A page in a browser must not reach a local server by a rebound DNS name, nor read its answers.
+    app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.trusted_hosts)
+    if settings.cors_origins:
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST", "DELETE"],
+                           allow_headers=["Authorization", "X-API-Key", "Content-Type", "Idempotency-Key"])
     for module in (jobs, health, metrics):
         app.include_router(module.router)
     app.openapi = lambda: _openapi(app)

@@ -59,6 +59,14 @@ class PayloadTooLarge(ServiceError):
     status, slug, title = 413, "payload-too-large", "Request body too large"
 
 
+class UnsupportedMediaType(ServiceError):
+    status, slug, title = 415, "unsupported-media-type", "The body must be application/json"
+
+
+class BodyTimeout(ServiceError):
+    status, slug, title = 408, "body-timeout", "The request body did not arrive in time"
+
+
 class Unauthorized(ServiceError):
     status, slug, title = 401, "unauthorized", "API key required"
 
@@ -121,6 +129,15 @@ def field_path(loc: Iterable[Any], *, root: str = "(root)") -> str:
     return ".".join(str(part) for part in loc) or root
 
 
+# A 422 lists at most this many field errors (each clipped), and says how many there were in all.
+MAX_LISTED_ERRORS = 20
+_MAX_ERROR_TEXT = 300
+
+
+def _clip(text: str, limit: int = _MAX_ERROR_TEXT) -> str:
+    return text if len(text) <= limit else text[: limit - 1] + "…"
+
+
 def validation_errors(errors: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     """Each error as its field path (``robots.0.position_m``), a JSON pointer into the body, and what is wrong."""
     listed = []
@@ -128,13 +145,13 @@ def validation_errors(errors: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
         loc = [part if isinstance(part, int) else str(part) for part in error.get("loc", ())]
         where, path = (loc[0], loc[1:]) if loc and loc[0] in ("body", "query", "header", "path") else ("body", loc)
         entry = {
-            "field": field_path(path),
+            "field": _clip(field_path(path)),
             "in": where,
-            "detail": error.get("msg", ""),
+            "detail": _clip(error.get("msg", "")),
             "type": error.get("type", ""),
         }
         if where == "body":
-            entry["pointer"] = "#" + "".join("/" + str(part).replace("~", "~0").replace("/", "~1") for part in path)
+            entry["pointer"] = _clip("#" + "".join("/" + str(part).replace("~", "~0").replace("/", "~1") for part in path))
         listed.append(entry)
     return listed
 
@@ -159,10 +176,14 @@ def problem_for(exc: BaseException, *, instance: str | None = None) -> Problem:
         return Problem(type=problem_type(exc.slug), title=exc.title, status=exc.status, detail=exc.detail,
                        instance=instance, errors=exc.errors)
     if isinstance(exc, (RequestValidationError, ValidationError)):
-        errors = validation_errors(exc.errors())
+        # A hostile body can hold hundreds of thousands of bad values: list the first few, count them all.
+        every = exc.errors()
+        errors = validation_errors(every[:MAX_LISTED_ERRORS])
+        shown = "; ".join(f"{e['field']}: {_clip(e['detail'])}" for e in errors[:5])
+        more = f" (the first {len(errors)} are listed)" if len(every) > len(errors) else ""
         return Problem(type=problem_type("validation-error"), title="Invalid request", status=422,
-                       detail=f"{len(errors)} invalid field(s): " + "; ".join(f"{e['field']}: {e['detail']}" for e in errors[:5]),
-                       instance=instance, errors=errors)
+                       detail=f"{len(every)} invalid field(s){more}: {shown}", instance=instance, errors=errors,
+                       error_count=len(every))
     if isinstance(exc, StarletteHTTPException):
         slug = {404: "not-found", 405: "method-not-allowed"}.get(exc.status_code, f"http-{exc.status_code}")
         return Problem(type=problem_type(slug), title=str(exc.detail) if exc.status_code != 404 else "Not found",

@@ -26,6 +26,11 @@ def run(*, host: str | None = None, port: int | None = None, data_dir: str | Pat
         for item in error.errors():
             print(f"error: invalid setting {field_path(item['loc'], root='settings')}: {item['msg']}", file=sys.stderr)
         return 2
+    if not settings.loopback and settings.api_key is None and not settings.allow_anonymous:
+        print(f"error: refusing to serve on {settings.host} without KEEPOUT_API_KEY: anyone who can reach it could "
+              "submit, list and delete jobs; set KEEPOUT_API_KEY, or KEEPOUT_ALLOW_ANONYMOUS=true to accept that",
+              file=sys.stderr)
+        return 2
     try:
         lock = DataDirectoryLock(settings.data_dir).acquire()
     except DataDirectoryInUse as error:
@@ -42,6 +47,7 @@ def _serve(settings: Settings) -> int:
     server = uvicorn.Server(uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=settings.log_level,
         timeout_graceful_shutdown=5, access_log=settings.log_level == "debug",
+        limit_concurrency=settings.max_connections,
     ))
     # uvicorn re-raises the signal that stopped it once it has shut down; with the default handlers that
     # would kill the process before atexit (and our exit code) ran. A stop by signal is a clean stop here.

@@ -15,6 +15,7 @@ from schemas import ScenarioLimits
 _DEFAULT_LIMITS = ScenarioLimits()
 # Keys nobody should deploy with; refusing them beats a service that only looks protected.
 _REFUSED_API_KEYS = {"changeme", "changethis", "secret", "password", "keepout"}
+_LOOPBACK_HOSTS = {"127.0.0.1", "localhost", "::1", "[::1]"}
 
 
 class Settings(BaseSettings):
@@ -28,6 +29,12 @@ class Settings(BaseSettings):
     api_key: SecretStr | None = Field(None, description="When set, every /v1 and /metrics request must carry it.")
 
     max_body_bytes: int = Field(1_000_000, ge=1024, description="Larger request bodies get 413.")
+    body_timeout_s: float = Field(10.0, gt=0, description="A request body not received within this gets 408.")
+    max_connections: int = Field(256, ge=1, description="Concurrent connections; beyond it new requests get 503.")
+    allowed_hosts: list[str] | None = Field(None, description=(
+        "Host headers accepted (DNS-rebinding guard); unset: the loopback names when bound to loopback, else any."))
+    cors_origins: list[str] = Field(default_factory=list, description="Origins allowed cross-origin; none by default.")
+    allow_anonymous: bool = Field(False, description="Allow a non-loopback bind without KEEPOUT_API_KEY.")
     max_steps: int = Field(_DEFAULT_LIMITS.max_steps, ge=1)
     max_robots: int = Field(_DEFAULT_LIMITS.max_robots, ge=1)
     max_robot_steps: int = Field(_DEFAULT_LIMITS.max_robot_steps, ge=1)
@@ -69,6 +76,16 @@ class Settings(BaseSettings):
         if self.max_robot_steps < self.max_steps:
             raise ValueError(f"max_robot_steps ({self.max_robot_steps}) must be at least max_steps ({self.max_steps})")
         return self
+
+    @property
+    def loopback(self) -> bool:
+        return self.host in _LOOPBACK_HOSTS or self.host.startswith("127.")
+
+    @property
+    def trusted_hosts(self) -> list[str]:
+        if self.allowed_hosts is not None:
+            return self.allowed_hosts
+        return sorted(_LOOPBACK_HOSTS) if self.loopback else ["*"]
 
     @property
     def limits(self) -> ScenarioLimits:

@@ -10,6 +10,7 @@ from tests.service.scenarios import slow_scenario
 from tests.service.server import submit, wait_for
 
 PROBLEM = "application/problem+json"
+JSON = {"content-type": "application/json"}
 
 
 def problem(response, status: int) -> dict:
@@ -47,7 +48,7 @@ def test_too_many_robot_steps_is_422_with_the_configured_limit(client):
 
 
 def test_invalid_json_unknown_field_and_bad_query_are_422(client):
-    assert problem(client.post("/v1/solve", content=b"{not json"), 422)["errors"][0]["type"] == "json_invalid"
+    assert problem(client.post("/v1/solve", content=b"{not json", headers=JSON), 422)["errors"][0]["type"] == "json_invalid"
     unknown = problem(client.post("/v1/solve", json={**paper_scenario(), "koz_radius": 3}), 422)
     assert unknown["errors"][0]["field"] == "koz_radius"
     assert problem(client.post("/v1/solve?soft=maybe", json=paper_scenario()), 422)["errors"][0]["in"] == "query"
@@ -58,9 +59,9 @@ def test_invalid_json_unknown_field_and_bad_query_are_422(client):
 
 def test_oversized_body_is_413_with_or_without_content_length(client):
     huge = json.dumps(modified(paper_scenario(), name="x" * 250_000)).encode()
-    assert "200000" in problem(client.post("/v1/solve", content=huge), 413)["detail"]
+    assert "200000" in problem(client.post("/v1/solve", content=huge, headers=JSON), 413)["detail"]
     chunks = (huge[i:i + 65536] for i in range(0, len(huge), 65536))
-    problem(client.post("/v1/solve", content=chunks), 413)
+    problem(client.post("/v1/solve", content=chunks, headers=JSON), 413)
 
 
 def test_api_key_is_required(anonymous, client):
@@ -106,7 +107,7 @@ def test_openapi_has_stable_operation_ids_and_documented_problems(client):
 
 def test_a_deeply_nested_body_is_422_not_a_crash(client):
     nested = b"[" * 50_000 + b"]" * 50_000  # under the 200000-byte limit
-    body = problem(client.post("/v1/solve", content=nested), 422)
+    body = problem(client.post("/v1/solve", content=nested, headers=JSON), 422)
     assert body["errors"][0]["type"] == "json_invalid" and "recursion" in body["errors"][0]["detail"]
 
 

@@ -15,7 +15,7 @@ def test_a_failed_jobs_result_is_a_409_problem_keeping_its_cause(tmp_path):
     fault = {"type": problem_type("solver-fault"), "title": "Solver fault", "status": 500,
              "detail": "every solver path failed"}
     assert store.finish(claimed.claim, "failed", fault["detail"], problem=fault)
-    client = TestClient(app)  # no lifespan: no workers are started, the store is used as is
+    client = TestClient(app, base_url="http://127.0.0.1")  # no lifespan: no workers are started, the store is used as is
     response = client.get(f"/v1/jobs/{job.id}/result")
     assert response.status_code == 409
     assert response.headers["content-type"] == "application/problem+json"

@@ -24,12 +24,12 @@ class Readiness(BaseModel):
     workers_configured: int
 
 
-@router.get("/livez", response_model=Liveness, operation_id="livez", summary="The process answers")
+@router.api_route("/livez", methods=["GET", "HEAD"], response_model=Liveness, operation_id="livez", summary="The process answers")
 def livez() -> Liveness:
     return Liveness()
 
 
-@router.get("/readyz", response_model=Readiness, operation_id="readyz", summary="Storage and workers are up",
+@router.api_route("/readyz", methods=["GET", "HEAD"], response_model=Readiness, operation_id="readyz", summary="Storage and workers are up",
             responses=documented(503))
 def readyz(store: StoreDep, pool: PoolDep) -> Readiness:
     try:

@@ -52,7 +52,7 @@ def _accept(kind: JobKind, submission: Submission, options: dict, key: str | Non
                                     fingerprint=submission.fingerprint(kind, options))
     except IdempotencyMismatch as mismatch:
         raise IdempotencyKeyReused(
-            f"Idempotency-Key {mismatch.key!r} was first used for job {mismatch.job_id} with another request body"
+            "this Idempotency-Key was first used with another request body; use a new key for a new request"
         ) from mismatch
     if created:
         metrics.submitted.labels(kind=kind).inc()
