@@ -11,7 +11,10 @@ import core
 import core.inverse.problem
 import core.inverse.learn
 from core.errors import ForwardSolveError, InvalidModelError
+from core.forward.pipeline import solve_game
 from core.inverse.problem import Evaluation, InverseProblem
+from core.inverse.sensitivity import DEGENERACY_LEVEL
+from core.model.scenario import as_scenario, game_parameters, game_shape
 from core.inverse.optimizers import levenberg_marquardt
 from schemas import LearnRequest
 from tests.builders import observation_of, paper_scenario, reference_scenario, with_hyperplanes
@@ -22,8 +25,13 @@ REFERENCE_TRUTH = (0.015, 20.0)
 # Issue 3's acceptance thresholds.
 OMEGA_TOLERANCE = 1e-4  # rad/s
 RHO_TOLERANCE_M = 0.5
-REFERENCE_OMEGA_TOLERANCE = 1e-2
-REFERENCE_RHO_TOLERANCE_M = 5.0
+# The reference code's experiment (K=15, dt=10 s): what each method reaches from the guess there.
+# `auto` fits the noiseless data exactly (measured |d omega| ~1e-11 rad/s, |d rho| ~6e-8 m): held to an
+# exact fit's accuracy with a wide margin. Adam, the paper's Algorithm 1 with the reference learning
+# rates, stops after its 100 steps at (0.014895, 20.64) (README: (0.01490, 20.6)), errors 1.05e-4 and
+# 0.64 m: held to about twice those. The guess is 0.007 rad/s and 10 m from the truth, so neither
+# bound can pass if the parameters do not move.
+REFERENCE_TOLERANCES = {"auto": (1e-6, 1e-3), "adam": (2.5e-4, 1.5)}
 # A sigma-5 fit: about the median |d omega| of `auto` at that noise (noise study), half the alias's.
 NOISY_OMEGA_TOLERANCE = 5e-4
 
@@ -100,7 +108,14 @@ def test_reference_codes_experiment(method):
     truth = reference_scenario(2)
     request = {"scenario": with_hyperplanes(truth, *PAPER_GUESS), "observation": observation_of(truth),
                "learn": {"method": method}}
-    assert_recovers(core.learn(request), REFERENCE_TRUTH, REFERENCE_OMEGA_TOLERANCE, REFERENCE_RHO_TOLERANCE_M)
+    result = core.learn(request)
+    omega, rho = learned(result)
+    # It moved: most of the way from the guess towards the truth, in both parameters.
+    for value, guess, true in ((omega, PAPER_GUESS[0], REFERENCE_TRUTH[0]), (rho, PAPER_GUESS[1], REFERENCE_TRUTH[1])):
+        assert (value - guess) / (true - guess) > 0.9, (method, omega, rho, result.message)
+    assert_recovers(result, REFERENCE_TRUTH, *REFERENCE_TOLERANCES[method])
+    if method == "auto":
+        assert result.status == "converged" and result.fit_rms_m < 1e-3, (result.status, result.fit_rms_m, result.message)
 
 
 def test_positions_only_observations_recover():
@@ -269,8 +284,69 @@ def test_a_radius_the_data_cannot_determine_gets_no_interval():
     for couple in (("r1", "r3"), ("r2", "r3")):
         low, high = planes[couple].koz_radius_ci95
         assert low <= 20.0 + 1e-3 and high >= 20.0 - 1e-3 and high > low
-    # The (r1, r2) plane sits on its contact radius: it touches the data with a zero multiplier.
-    assert result.diagnostics.degenerate_rows == 1
+    # The (r1, r2) plane sits on its contact radius: rho is as large as the data allow, so the plane
+    # touches the trajectory without pushing it (a zero multiplier). Such rows are what
+    # degenerate_rows counts; recount them from the learned equilibrium's own margins and multipliers.
+    learned_scenario = with_hyperplanes(truth, 0.015, 10.0)
+    for plane in learned_scenario["hyperplanes"]:
+        plane["koz_radius_m"] = planes[(plane["ego"], plane["obstacle"])].koz_radius_m
+    degenerate = weakly_active_rows(learned_scenario)
+    assert result.diagnostics.degenerate_rows == len(degenerate), degenerate
+    assert degenerate and {row[:2] for row in degenerate} == {("hyperplane", ("r1", "r2"))}, degenerate
+    contact = contact_radius(observation_of(truth), truth, ("r1", "r2"))
+    assert planes[("r1", "r2")].koz_radius_m == pytest.approx(contact, abs=1e-4)
+
+
+def _normals(scenario: dict, ego: str, obstacle: str) -> np.ndarray:
+    """(K, 2) n_k for k = 1..K: angle alpha + omega k dt, alpha from the initial planar offset ego - obstacle."""
+    start = {r["id"]: np.array(r["position_m"][:2], dtype=float) for r in scenario["robots"]}
+    plane = next(h for h in scenario["hyperplanes"] if (h["ego"], h["obstacle"]) == (ego, obstacle))
+    offset = start[ego] - start[obstacle]
+    angles = np.arctan2(offset[1], offset[0]) + plane["rotation_rate_rad_s"] * scenario["dt_s"] * np.arange(1, scenario["steps"] + 1)
+    return np.stack([np.cos(angles), np.sin(angles)], axis=1)
+
+
+def contact_radius(observation: dict, scenario: dict, couple: tuple[str, str]) -> float:
+    """The largest rho the observed trajectory satisfies for `couple`: min over k of n_k . (p_ego - p_obs)."""
+    track = {r["id"]: np.array(r["positions_m"], dtype=float)[1:, :2] for r in observation["robots"]}
+    return float(np.min(np.sum(_normals(scenario, *couple) * (track[couple[0]] - track[couple[1]]), axis=1)))
+
+
+def weakly_active_rows(scenario: dict, level: float = DEGENERACY_LEVEL, clearance: float = 5.0) -> list[tuple]:
+    """Inequality rows of the scenario's equilibrium that bind with a near-zero multiplier.
+
+    sensitivity.py's definition: a row is degenerate when its gap, over the problem's length (or
+    thrust) scale, and its multiplier, over the largest multiplier, are both below DEGENERACY_LEVEL.
+    Recomputed here from the trajectory (margins from n_k, thrust gaps from u_max) and the
+    equilibrium's multipliers. No row may sit within a factor `clearance` of the level, so the count
+    does not depend on which interior-point iterate or which scale convention was used.
+    """
+    parsed = as_scenario(scenario)
+    shape, params = game_shape(parsed), game_parameters(parsed)
+    equilibrium = solve_game(shape, params).equilibrium
+    assert equilibrium is not None
+    ids = [r["id"] for r in scenario["robots"]]
+    states, controls, d = equilibrium.states, equilibrium.controls, shape.dims
+    goals = np.concatenate([params.goals, np.zeros_like(params.goals)], axis=1)
+    length = max(float(np.abs(states[:, 1:] - goals[:, None]).max()), float(np.abs(controls).max()), 1.0)
+    multiplier = max(float(equilibrium.hyperplane_multipliers.max(initial=0.0)),
+                     float(np.abs(equilibrium.thrust_multipliers).max(initial=0.0)))
+    rows = []  # (kind, which, step, normalized max(gap, multiplier))
+    for c, plane in enumerate(scenario["hyperplanes"]):
+        ego, obstacle = ids.index(plane["ego"]), ids.index(plane["obstacle"])
+        margins = np.sum(_normals(scenario, plane["ego"], plane["obstacle"]) * (states[ego, 1:, :2] - states[obstacle, 1:, :2]), axis=1) - plane["koz_radius_m"]
+        for k in range(shape.steps):
+            weight = max(abs(margins[k]) / length, equilibrium.hyperplane_multipliers[c, k] / multiplier)
+            rows.append(("hyperplane", (plane["ego"], plane["obstacle"]), k + 1, weight))
+    for i, robot in enumerate(ids):
+        gaps = params.max_thrust[i] - np.abs(controls[i])
+        for k in range(shape.steps):
+            for axis in range(d):
+                weight = max(gaps[k, axis] / float(params.max_thrust.max()), abs(equilibrium.thrust_multipliers[i, k, axis]) / multiplier)
+                rows.append(("thrust", robot, (k, axis), weight))
+    ambiguous = [row for row in rows if level / clearance <= row[3] <= level * clearance]
+    assert not ambiguous, f"rows too close to the degeneracy level to classify: {ambiguous}"
+    return [row for row in rows if row[3] < level]
 
 
 def test_an_unsettled_active_set_is_a_failed_forward_solve(monkeypatch):

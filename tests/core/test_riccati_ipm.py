@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from core.forward.template import build_template
-from core.forward.acceptance import kkt_report
+from core.forward.acceptance import ACCEPTANCE_TOLERANCE, kkt_report
 from core.forward.solvers.shape_solvers import solvers_for
 from core.model.scenario import game_parameters, game_shape
 from core.forward.pipeline import unpack
@@ -106,23 +106,44 @@ def _random_scenario(rng: np.random.Generator) -> dict:
 
 
 def test_random_shapes_are_solved_exactly_or_certified_by_the_pipeline():
-    """Robots 1-4, planar or 3D, 1-30 steps, any couples, both cost forms, mixed masses and weights:
-    whichever path answers, a solved game passes the KKT check and matches PIQP's objective, and the
-    Riccati path answers most of them (the rest fall back to PIQP behind the same KKT check)."""
+    """Robots 1-4, planar or 3D, 1-30 steps, any couples, both cost forms, mixed masses and weights.
+
+    The Riccati path may decline a game (stop, or answer with a KKT residual above the acceptance
+    tolerance); that is allowed, because the pipeline then tries the next path behind the same check.
+    What must hold, case by case:
+    - a Riccati answer that passes the independent KKT check is the one the pipeline returns, and its
+      objective is PIQP's;
+    - a game the Riccati path declines is still solved by another path, within the KKT tolerance and
+      at PIQP's objective, or certified infeasible with its violations, and the decline is recorded.
+    How often the Riccati path answers is speed, not correctness (benchmarks/forward_benchmark.py), so
+    no rate is asserted; only that it answers at least one game, so its acceptance branch is exercised
+    (with this seed it declines some too; the declines are checked whenever they occur).
+    """
     import core
 
     rng = np.random.default_rng(7)
-    answered_by_riccati, solved = 0, 0
-    for _ in range(16):
+    accepted, declined = [], []
+    for case in range(16):
         data = _random_scenario(rng)
         result = core.solve(data)
-        assert result.status in ("solved", "infeasible"), result.message
-        if result.status != "solved":
+        assert result.status in ("solved", "infeasible"), (case, result.message)
+        shape, params, riccati, piqp = _both(lambda: data)
+        report = unpack(shape, params, riccati).kkt if riccati.success else None
+        riccati_passes = report is not None and report.is_optimal(ACCEPTANCE_TOLERANCE)
+        if result.status == "solved":
+            assert result.diagnostics.kkt_residual <= ACCEPTANCE_TOLERANCE, (case, result.diagnostics)
+            if piqp.success:  # the second opinion, when it has one
+                assert result.diagnostics.objective == pytest.approx(piqp.objective, rel=1e-6, abs=1e-9), case
+        if riccati_passes:
+            accepted.append(case)
+            assert result.status == "solved" and result.diagnostics.solver == "riccati-ipm", (case, result.diagnostics)
+            assert piqp.success, (case, f"PIQP stopped with {piqp.verdict} on a game the Riccati path solved")
+            assert riccati.objective == pytest.approx(piqp.objective, rel=1e-6, abs=1e-9), case
             continue
-        solved += 1
-        answered_by_riccati += result.diagnostics.solver == "riccati-ipm"
-        assert result.diagnostics.kkt_residual <= 1e-6
-        shape, params, _, piqp = _both(lambda: data)
-        if piqp.success:
-            assert result.diagnostics.objective == pytest.approx(piqp.objective, rel=1e-6, abs=1e-9)
-    assert solved >= 10 and answered_by_riccati >= 0.75 * solved  # 13 of 16 when written
+        declined.append(case)
+        why = riccati.verdict if report is None else f"KKT residual {report.residual:.2e}"
+        assert result.diagnostics.solver != "riccati-ipm", (case, why)
+        assert any("riccati-ipm" in note for note in result.diagnostics.notes), (case, result.diagnostics.notes)
+        if result.status == "infeasible":
+            assert result.violations and all(v.violation_m > 0 for v in result.violations), (case, result.message)
+    assert accepted, f"no random game was answered by the Riccati path (declined: {declined})"

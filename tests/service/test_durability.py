@@ -1,4 +1,8 @@
-"""kill -9 with jobs queued and running: after a restart on the same data directory every job finishes."""
+"""kill -9 with jobs queued and running: after a restart on the same data directory every job finishes.
+
+Checked by events and their order (the server's own timestamps against the moment of the kill), not
+by durations: every wait is a generous timeout that fails naming the event that did not come.
+"""
 
 from __future__ import annotations
 
@@ -7,53 +11,86 @@ import signal
 import subprocess
 import sys
 import time
+from datetime import datetime
 
 import httpx
 
 from tests.builders import paper_scenario
-from tests.service.scenarios import slow_scenario
+from tests.service.scenarios import paper_learn_request
 from tests.service.server import API_KEY, ROOT, Server, free_port, metric, pid_alive, submit, wait_for
 
-WORKER_EXIT_DEADLINE_S = 5.0
+EVENT_TIMEOUT_S = 60.0
+# The running job these tests interrupt: the paper's Adam for a fixed number of steps (an unreachable
+# gradient tolerance), a few seconds of small forward solves. Its length depends neither on how the
+# forward solve handles very long horizons nor on the compiled kernels being loaded yet.
+INTERRUPTED_ADAM_STEPS = 400
+
+
+def _epoch(stamp: str) -> float:
+    return datetime.fromisoformat(stamp).timestamp()
+
+
+def long_learn() -> dict:
+    request = paper_learn_request()
+    request["learn"] = {"method": "adam", "max_iterations": INTERRUPTED_ADAM_STEPS, "tolerance": 1e-12}
+    return request
+
+
+def assert_finished_with_a_result(client, job: dict) -> None:
+    assert job["status"] == "succeeded", job
+    result = client.get(job["links"]["result"]).json()
+    expected = ("solved",) if job["kind"] == "solve" else ("max_iterations", "converged")
+    assert result["status"] in expected, result
+    assert client.get(job["links"]["recording"]).status_code == 200
 
 
 def test_kill9_with_queued_and_running_jobs_then_restart_finishes_them_all(tmp_path):
     server = Server(data_dir=tmp_path / "data", workers=1, env={"KEEPOUT_API_KEY": API_KEY}).start()
     try:
         with server.client(api_key=API_KEY) as client:
-            running = submit(client, "/v1/solve", slow_scenario(1500))["id"]
-            wait_for(client, running, ("running",), timeout=10.0)
-            queued = [submit(client, "/v1/solve", paper_scenario())["id"] for _ in range(8)]
+            running = submit(client, "/v1/learn", long_learn())["id"]
+            wait_for(client, running, ("running",), timeout=EVENT_TIMEOUT_S)
+            queued = [submit(client, "/v1/solve", paper_scenario())["id"] for _ in range(8)]  # each answered 202
             assert {client.get(f"/v1/jobs/{job_id}").json()["status"] for job_id in queued} == {"queued"}
+        accepted = [running, *queued]
         workers = server.kill9()
+        killed_at = time.time()
         assert workers, "the server had worker processes"
-        deadline = time.monotonic() + WORKER_EXIT_DEADLINE_S
+        # The workers die with the server (they must not go on writing into the data directory):
+        # all of them are gone before the restart.
+        deadline = time.monotonic() + EVENT_TIMEOUT_S
         while any(pid_alive(pid) for pid in workers):
-            assert time.monotonic() < deadline, "worker processes outlived the killed server"
+            assert time.monotonic() < deadline, f"worker processes outlived the killed server: {[p for p in workers if pid_alive(p)]}"
             time.sleep(0.05)
 
         server.start()
         with server.client(api_key=API_KEY) as client:
-            for job_id in (running, *queued):
-                job = wait_for(client, job_id, timeout=30.0)
-                assert job["status"] == "succeeded", job
-                assert client.get(job["links"]["result"]).json()["status"] == "solved"
-                assert client.get(job["links"]["recording"]).status_code == 200
+            for job_id in accepted:
+                job = wait_for(client, job_id, timeout=EVENT_TIMEOUT_S)
+                assert_finished_with_a_result(client, job)
+                # Run after the restart: none had finished before the kill (the running one was
+                # interrupted and started again, the queued ones had not started).
+                assert _epoch(job["started_at"]) > killed_at and _epoch(job["finished_at"]) > killed_at, job
+            # Nothing lost, nothing run twice into a second job: the store holds exactly the accepted jobs.
+            listed = client.get("/v1/jobs", params={"limit": 100}).json()
+            assert sorted(j["id"] for j in listed["data"]) == sorted(accepted) and listed["next_cursor"] is None
     finally:
         server.stop()
 
 
 def test_crashed_workers_are_replaced_and_their_job_runs_again(server, client):
-    job = submit(client, "/v1/solve", slow_scenario(1997))["id"]
-    wait_for(client, job, ("running",), timeout=10.0)
+    job = submit(client, "/v1/learn", long_learn())["id"]
+    wait_for(client, job, ("running",), timeout=EVENT_TIMEOUT_S)
     crashes = metric(client, "keepout_worker_restarts_total", reason="crash")
     workers = server.worker_pids()
     assert len(workers) == 2
     for pid in workers:  # kill -9 stands in for a segfault inside a solver
         os.kill(pid, signal.SIGKILL)
+    killed_at = time.time()
     assert client.get("/livez").status_code == 200, "the API outlives its workers"
-    done = wait_for(client, job, timeout=30.0)
-    assert done["status"] == "succeeded", done
+    done = wait_for(client, job, timeout=EVENT_TIMEOUT_S)
+    assert_finished_with_a_result(client, done)
+    assert _epoch(done["started_at"]) > killed_at, f"the job was not run again after the crash: {done}"
     assert metric(client, "keepout_worker_restarts_total", reason="crash") == crashes + 2
 
 
