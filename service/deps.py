@@ -19,6 +19,7 @@ from pydantic import BaseModel, ValidationError
 
 from schemas import Job, LearnRequest, Scenario
 from service.metrics import Metrics
+from service.recorder import Recorder
 from service.problems import BodyTimeout, NotFound, PayloadTooLarge, Unauthorized, UnsupportedMediaType, invalid_request
 from service.settings import Settings
 from service.store import JobStore, StoredOutcome, StoredRecording
@@ -44,10 +45,15 @@ async def get_metrics(request: Request) -> Metrics:
     return request.app.state.metrics
 
 
+async def get_recorder(request: Request) -> Recorder:
+    return request.app.state.recorder
+
+
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 StoreDep = Annotated[JobStore, Depends(get_store)]
 PoolDep = Annotated[WorkerPool, Depends(get_pool)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
+RecorderDep = Annotated[Recorder, Depends(get_recorder)]
 
 
 async def require_api_key(

@@ -14,6 +14,7 @@ from starlette.middleware.trustedhost import TrustedHostMiddleware
 from schemas import LearnRequest, Problem, Scenario
 from service.api.routes import health, jobs, metrics
 from service.metrics import Metrics
+from service.recorder import Recorder
 from service.problems import EVERY_OPERATION, documented, install as install_problem_handler
 from service.settings import Settings, get_settings
 from service.store import JobStore
@@ -50,6 +51,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         responses=documented(*EVERY_OPERATION),
     )
     app.state.settings, app.state.store, app.state.pool, app.state.metrics = settings, store, pool, registry
+    app.state.recorder = Recorder(settings.recordings_dir, timeout_s=settings.recording_timeout_s)
     install_problem_handler(app)
     # A page in a browser must not reach a local server by a rebound DNS name, nor read its answers.
     app.add_middleware(TrustedHostMiddleware, allowed_hosts=settings.trusted_hosts)

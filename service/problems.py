@@ -75,6 +75,10 @@ class IdempotencyKeyReused(ServiceError):
     status, slug, title = 422, "idempotency-key-reused", "Idempotency-Key reused with a different request"
 
 
+class RecordingUnavailable(ServiceError):
+    status, slug, title = 503, "recording-unavailable", "The recording could not be rendered"
+
+
 class NotReady(ServiceError):
     status, slug, title = 503, "not-ready", "Service not ready"
 

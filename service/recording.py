@@ -1,5 +1,8 @@
 """Rerun recordings of finished jobs: one ``RecordingStream`` per job, written to a file, then closed.
 
+Run as ``python -m service.recording`` by service/recorder.py, one short-lived process per recording,
+with the job as JSON on standard input.
+
 Entity paths::
 
     world/robots/<id>                   position on the ``time`` timeline (seconds)
@@ -17,7 +20,9 @@ All geometry comes from ``core.geometry``; this module only logs it.
 
 from __future__ import annotations
 
+import json
 import os
+import sys
 from pathlib import Path
 
 import rerun as rr
@@ -25,7 +30,7 @@ import rerun.blueprint as rrb
 
 from core.geometry import SceneGeometry, observed_tracks, scene_geometry
 from schemas import Demonstration, Diagnostics, LearnRequest, LearnResult, Scenario, SolveResult
-from service.workers import PARTIAL_SUFFIX
+from service.recorder import PARTIAL_SUFFIX
 
 APPLICATION_ID = "keepout"
 _PALETTE = [(31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -142,3 +147,20 @@ def _log_observations(rec: rr.RecordingStream, demonstrations: list[Demonstratio
             rec.log(f"{prefix}/{robot_id}", points(positions, colors=[_OBSERVED_COLOUR], radii=[1.0]), static=True)
     for robot in trajectory.robots:
         rec.log(f"world/learned/{robot.id}", strips([robot.positions_m], radii=[0.7]), static=True)
+
+
+def main() -> int:
+    """Render one job's recording: {"job_id", "kind", "request", "result", "path"} on standard input."""
+    job = json.loads(sys.stdin.read())
+    path = Path(job["path"])
+    if job["kind"] == "solve":
+        write_solve_recording(path, job["job_id"], Scenario.model_validate_json(job["request"]),
+                              SolveResult.model_validate_json(job["result"]))
+    else:
+        write_learn_recording(path, job["job_id"], LearnRequest.model_validate_json(job["request"]),
+                              LearnResult.model_validate_json(job["result"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -42,7 +42,8 @@ class Settings(BaseSettings):
     retention_days: float | None = Field(None, gt=0, description="Finished jobs older than this are purged; None keeps them.")
     job_timeout_s: float = Field(900.0, gt=0, description="A job running longer is stopped and failed: a hung solver.")
     max_attempts: int = Field(2, ge=1, description="Runs of one job whose worker crashed before it is failed.")
-    recordings: bool = Field(True, description="Write a Rerun recording for every finished job.")
+    recordings: bool = Field(True, description="Serve a Rerun recording of every succeeded job (rendered on first download).")
+    recording_timeout_s: float = Field(120.0, gt=0, description="Rendering one recording longer than this gives 503.")
     sqlite_synchronous: Literal["NORMAL", "FULL"] = Field(
         "FULL", description="FULL makes an accepted job survive power loss, not only a killed process."
     )

@@ -44,7 +44,6 @@ CREATE TABLE IF NOT EXISTS jobs (
     options     TEXT NOT NULL DEFAULT '{}',
     result      TEXT,
     problem     TEXT,
-    recording   TEXT,
     attempts    INTEGER NOT NULL DEFAULT 0,
     claim       TEXT
 );
@@ -96,10 +95,11 @@ class StoredOutcome:
 
 @dataclass(frozen=True)
 class StoredRecording:
-    """What GET .../recording.rrd needs: the job and its recording's file name, if it has one."""
+    """What GET .../recording.rrd needs: the job, and the request and result its recording is made from."""
 
     job: Job
-    recording: str | None
+    request: str
+    result: str | None
 
 
 @dataclass(frozen=True)
@@ -251,8 +251,8 @@ class JobStore:
         return None if row is None else StoredOutcome(_job(row), *row[_N_JOB_COLUMNS:])
 
     def recording_of(self, job_id: str) -> StoredRecording | None:
-        row = self._connection().execute(f"SELECT {_JOB_COLUMNS}, recording FROM jobs WHERE id = ?", (job_id,)).fetchone()
-        return None if row is None else StoredRecording(_job(row), row[_N_JOB_COLUMNS])
+        row = self._connection().execute(f"SELECT {_JOB_COLUMNS}, request, result FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        return None if row is None else StoredRecording(_job(row), *row[_N_JOB_COLUMNS:])
 
     def cancel(self, job_id: str) -> Cancelled | None:
         """Queued or running -> cancelled at once. None if there is no such job."""
@@ -267,11 +267,10 @@ class JobStore:
                 )
             return Cancelled(job=self._get(db, job_id), previous=row[0], claim=row[1])
 
-    def delete(self, job_id: str) -> str | None:
-        """Remove a finished job with its result and idempotency keys; returns its recording file name."""
+    def delete(self, job_id: str) -> bool:
+        """Remove a finished job with its result and idempotency keys; False if there was none."""
         with self._transaction() as db:
-            row = db.execute("DELETE FROM jobs WHERE id = ? RETURNING recording", (job_id,)).fetchone()
-            return None if row is None else row[0]
+            return db.execute("DELETE FROM jobs WHERE id = ? RETURNING id", (job_id,)).fetchone() is not None
 
     def counts(self) -> dict[tuple[str, str], int]:
         rows = self._connection().execute("SELECT kind, status, COUNT(*) FROM jobs GROUP BY kind, status").fetchall()
@@ -304,12 +303,12 @@ class JobStore:
         return cursor.rowcount == 1
 
     def finish(self, claim: str, status: JobStatus, message: str, *, result: str | None = None,
-               problem: dict[str, Any] | None = None, recording: str | None = None) -> bool:
+               problem: dict[str, Any] | None = None) -> bool:
         """Record the end of a run; False when the job is no longer this run's (cancelled meanwhile)."""
         cursor = self._connection().execute(
-            "UPDATE jobs SET status = ?, progress = 1, message = ?, finished_at = ?, result = ?, problem = ?, "
-            "recording = ? WHERE claim = ? AND status = 'running'",
-            (status, message, time.time(), result, None if problem is None else json.dumps(problem), recording, claim),
+            "UPDATE jobs SET status = ?, progress = 1, message = ?, finished_at = ?, result = ?, problem = ? "
+            "WHERE claim = ? AND status = 'running'",
+            (status, message, time.time(), result, None if problem is None else json.dumps(problem), claim),
         )
         return cursor.rowcount == 1
 
@@ -358,13 +357,13 @@ class JobStore:
         return self._connection().execute("SELECT COUNT(*) FROM jobs WHERE status = 'queued'").fetchone()[0]
 
     def purge_finished_before(self, cutoff: float) -> list[str]:
-        """Delete terminal jobs finished before ``cutoff`` (unix s); returns their recording file names."""
+        """Delete terminal jobs finished before ``cutoff`` (unix s); returns their ids."""
         with self._transaction() as db:
             rows = db.execute(
-                f"DELETE FROM jobs WHERE status IN {_TERMINAL_SQL} AND finished_at < ? RETURNING recording",
+                f"DELETE FROM jobs WHERE status IN {_TERMINAL_SQL} AND finished_at < ? RETURNING id",
                 (cutoff,),
             ).fetchall()
-        return [row[0] for row in rows if row[0]]
+        return [row[0] for row in rows]
 
 
 @dataclass(frozen=True)

@@ -33,6 +33,7 @@ from core.errors import ForwardSolveError, SolverFaultError
 from schemas import LearnRequest, Scenario, ScenarioLimits
 from service.metrics import Metrics
 from service.problems import JobTimedOut, WorkerCrashed, failure, failure_message
+from service.recorder import PARTIAL_SUFFIX, recording_path
 from service.settings import Settings
 from service.store import ClaimedJob, JobStore
 
@@ -40,8 +41,6 @@ _IDLE_POLL_S = 0.5
 _PROGRESS_INTERVAL_S = 0.25
 _SUPERVISE_TICK_S = 0.2
 _HOUSEKEEPING_INTERVAL_S = 60.0
-# service.recording writes <id>.rrd as <id>.rrd.partial, renamed once whole: a kill mid-write leaves one.
-PARTIAL_SUFFIX = ".partial"
 KERNELS_LOCK = "kernels.lock"
 _log = logging.getLogger("keepout.workers")
 
@@ -51,16 +50,14 @@ class WorkerConfig:
     """What a worker process needs, picklable for the spawn start method."""
 
     database_path: Path
-    recordings_dir: Path
     limits: ScenarioLimits
-    recordings: bool
     log_level: str
     shape_cache_mb: float = 1024.0
 
     @classmethod
     def of(cls, settings: Settings) -> "WorkerConfig":
-        return cls(database_path=settings.database_path, recordings_dir=settings.recordings_dir, limits=settings.limits,
-                   recordings=settings.recordings, log_level=settings.log_level, shape_cache_mb=settings.shape_cache_mb)
+        return cls(database_path=settings.database_path, limits=settings.limits, log_level=settings.log_level,
+                   shape_cache_mb=settings.shape_cache_mb)
 
 
 @dataclass
@@ -275,8 +272,8 @@ class WorkerPool:
         _sweep_partials(self.settings.recordings_dir, older_than_s=self.settings.job_timeout_s)
         days = self.settings.retention_days
         if days is not None:
-            for name in self.store.purge_finished_before(time.time() - days * 86400.0):
-                (self.settings.recordings_dir / name).unlink(missing_ok=True)
+            for job_id in self.store.purge_finished_before(time.time() - days * 86400.0):
+                recording_path(self.settings.recordings_dir, job_id).unlink(missing_ok=True)
 
 
 def _sweep_partials(directory: Path, *, older_than_s: float) -> None:
@@ -344,7 +341,6 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig) -> Outcome:
     started = time.perf_counter()
     solve_s: float | None = None
     result_json: str | None = None
-    recording: str | None = None
     problem: dict[str, Any] | None = None
     context = {"limits": config.limits}
     try:
@@ -367,33 +363,12 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig) -> Outcome:
             problem = failure(SolverFaultError(result.message) if job.kind == "solve" else ForwardSolveError(result.message))
         else:
             status = "succeeded"
-            if config.recordings:
-                recording, note = _record(job, model, result, config.recordings_dir)
-                message += note
     except Exception as exc:  # a job's failure is data for the client, not a crash of the worker
         _log.warning("job %s failed", job.id, exc_info=True)
         problem = failure(exc, job_id=job.id)
         status, message = "failed", failure_message(problem)
-    stored = store.finish(job.claim, status, message, result=result_json, problem=problem, recording=recording)
-    if not stored and recording is not None:
-        (config.recordings_dir / recording).unlink(missing_ok=True)  # cancelled meanwhile: nothing will serve it
+    stored = store.finish(job.claim, status, message, result=result_json, problem=problem)
     return Outcome(status=status if stored else "cancelled", solve_s=solve_s, run_s=time.perf_counter() - started)
-
-
-def _record(job: ClaimedJob, model: Scenario | LearnRequest, result: Any, directory: Path) -> tuple[str | None, str]:
-    """Write the job's recording; a failure to record loses the recording, not the result."""
-    from service.recording import write_learn_recording, write_solve_recording
-
-    name = f"{job.id}.rrd"
-    try:
-        if job.kind == "solve":
-            write_solve_recording(directory / name, job.id, model, result)
-        else:
-            write_learn_recording(directory / name, job.id, model, result)
-    except Exception as exc:
-        _log.exception("recording of job %s failed", job.id)
-        return None, " (no recording: writing it failed; the server log has the cause)"
-    return name, ""
 
 
 class _ProgressReporter:

@@ -28,7 +28,8 @@ def test_same_key_with_another_body_is_422(client):
     assert first.status_code == 202
     changed = client.post("/v1/solve", json=modified(paper_scenario(), steps=40), headers=key)
     assert changed.status_code == 422 and changed.headers["content-type"] == "application/problem+json"
-    assert changed.json()["type"].endswith("idempotency-key-reused") and first.json()["id"] in changed.json()["detail"]
+    assert changed.json()["type"].endswith("idempotency-key-reused")
+    assert first.json()["id"] not in changed.text, "a reused key must not reveal the job it was first used for"
     soft = client.post("/v1/solve?soft=true", json=paper_scenario(), headers=key)
     assert soft.status_code == 422, "the query is part of the request"
     wait_for(client, first.json()["id"])

@@ -59,9 +59,9 @@ def test_restart_requeues_interrupted_runs(store):
 def test_retention_purges_finished_jobs_only(store):
     done, waiting = queue(store, 2)
     run = store.claim("w1")
-    assert store.finish(run.claim, "succeeded", "ok", result="{}", recording=f"{done}.rrd")
+    assert store.finish(run.claim, "succeeded", "ok", result="{}")
     assert store.purge_finished_before(time.time() - 3600) == []
-    assert store.purge_finished_before(time.time() + 1) == [f"{done}.rrd"]
+    assert store.purge_finished_before(time.time() + 1) == [done]
     assert store.get(done) is None and store.get(waiting).status == "queued"
 
 

@@ -17,8 +17,7 @@ from tests.service.scenarios import paper_learn_request
 @pytest.fixture
 def setup(tmp_path):
     store = JobStore(tmp_path / "jobs.sqlite3", synchronous="NORMAL")
-    config = WorkerConfig(database_path=store.path, recordings_dir=tmp_path, limits=ScenarioLimits(),
-                          recordings=True, log_level="warning")
+    config = WorkerConfig(database_path=store.path, limits=ScenarioLimits(), log_level="warning")
     return store, config
 
 
@@ -66,11 +65,10 @@ def test_an_unexpected_exception_fails_the_job_without_leaking_its_text(setup, m
     assert job.id in problem["detail"] and store.get(job.id).message == problem["detail"]
 
 
-def test_a_solved_job_stores_its_result_and_recording(setup):
+def test_a_solved_job_stores_its_result_and_writes_no_recording(setup, tmp_path):
     store, config = setup
     job, _ = store.submit("solve", json.dumps(paper_scenario()), {"soft": False})
     assert run_job(store.claim("w"), store, config).status == "succeeded"
     assert json.loads(store.outcome(job.id).result)["status"] == "solved"
-    stored = store.recording_of(job.id)
-    assert stored.job.status == "succeeded" and (config.recordings_dir / stored.recording).stat().st_size > 0
-    assert not list(config.recordings_dir.glob("*.partial")), "only whole recordings are left"
+    # Recordings are rendered on download in a process of their own, never in the long-lived worker.
+    assert not list(tmp_path.rglob("*.rrd*"))

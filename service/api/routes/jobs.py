@@ -16,6 +16,7 @@ from service.deps import (
     MetricsDep,
     OutcomeDep,
     PoolDep,
+    RecorderDep,
     RecordingDep,
     ScenarioBody,
     SettingsDep,
@@ -31,8 +32,10 @@ from service.problems import (
     JobFailed,
     JobNotFinished,
     NotFound,
+    RecordingUnavailable,
     invalid_parameter,
 )
+from service.recorder import RecordingFailed, recording_path
 from service.store import ACTIVE, IdempotencyMismatch, InvalidCursor
 
 router = APIRouter(prefix="/v1", tags=["jobs"], dependencies=[Depends(require_api_key)])
@@ -110,14 +113,22 @@ def get_job_result(outcome: OutcomeDep) -> Response:
 
 @router.get("/jobs/{job_id}/recording.rrd", operation_id="get_job_recording", summary="The job's Rerun recording",
             response_class=FileResponse, responses={
-                200: {"description": "The Rerun recording (.rrd)", "content": {"application/octet-stream": {}}}})
-def get_job_recording(stored: RecordingDep, settings: SettingsDep) -> FileResponse:
+                200: {"description": "The Rerun recording (.rrd), rendered on the first download", "content": {
+                    "application/octet-stream": {}}},
+                503: {"description": "The recording could not be rendered now"}})
+async def get_job_recording(stored: RecordingDep, settings: SettingsDep, recorder: RecorderDep) -> FileResponse:
     job = stored.job
     if job.status in ACTIVE:
-        raise JobNotFinished(f"job {job.id} is {job.status}; its recording is written when it finishes")
-    path = settings.recordings_dir / stored.recording if stored.recording else None
-    if path is None or not path.is_file():
+        raise JobNotFinished(f"job {job.id} is {job.status}; its recording can be rendered once it finishes")
+    if not settings.recordings:
+        raise NotFound("recordings are turned off on this server (KEEPOUT_RECORDINGS=false)")
+    if job.status != "succeeded" or stored.result is None:
         raise NotFound(f"job {job.id} ({job.status}) has no recording")
+    try:
+        path = await recorder.ensure(job.id, job.kind, stored.request, stored.result)
+    except RecordingFailed as error:
+        raise RecordingUnavailable(f"the recording of job {job.id} could not be rendered ({error}); try again later",
+                                   headers={"Retry-After": "10"}) from error
     return FileResponse(path, media_type="application/octet-stream", filename=f"{job.id}.rrd")
 
 
@@ -130,9 +141,8 @@ def cancel_job(job_id: JobIdDep, store: StoreDep, pool: PoolDep, settings: Setti
     if cancelled.previous == "running" and cancelled.claim is not None:
         pool.stop_run(cancelled.claim)
     if purge:
-        recording = store.delete(job_id)
-        if recording:
-            (settings.recordings_dir / recording).unlink(missing_ok=True)
+        store.delete(job_id)
+        recording_path(settings.recordings_dir, job_id).unlink(missing_ok=True)
         return Response(status_code=204)
     if cancelled.previous not in ACTIVE:
         raise JobAlreadyFinished(f"job {job_id} is already {cancelled.previous}; DELETE with ?purge=true removes it")
