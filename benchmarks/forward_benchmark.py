@@ -3,9 +3,9 @@
     python -m benchmarks.forward_benchmark [--repeats 300]
 
 Baseline ("naive"): the same model written directly in CasADi Opti and solved by IPOPT with its
-defaults, built and solved per call (core/reference.py). Ratios are baseline median / ours.
+defaults, built and solved per call (benchmarks/naive_opti.py). Ratios are baseline median / ours.
 A second table times the QP solve alone on both fast paths, the Riccati interior point
-(core/riccati_ipm.py) and PIQP on the CasADi template (core/piqp_workspace.py), interleaved call
+(core/forward/solvers/riccati_ipm.py) and PIQP on the CasADi template (core/forward/solvers/piqp_workspace.py), interleaved call
 by call so both see the same machine.
 """
 

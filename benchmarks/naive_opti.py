@@ -1,6 +1,6 @@
 """The naive formulation: the game's joint QP written directly in CasADi Opti, solved by IPOPT defaults.
 
-Written from MODEL.md without any of the fast path's choices (no goal shift, no stage ordering, no
+Written from docs/model.md without any of the fast path's choices (no goal shift, no stage ordering, no
 parameter template, no PIQP), it serves as the independent second solver in the tests and as the
 baseline in the benchmarks.
 """

@@ -5,7 +5,7 @@
 For each sigma and seed: the truth's equilibrium plus N(0, sigma^2) on every state component
 (positions in m and velocities in m/s, k = 0..K, as in the paper), learned from the paper's guess
 (0.008, 10). Per sigma and method it prints the median [IQR] of omega, rho and of the
-reconstruction error D = (1/(N(K+1))) sum_i sum_k ||p_true - p_learned||^2 (MODEL.md), the
+reconstruction error D = (1/(N(K+1))) sum_i sum_k ||p_true - p_learned||^2 (docs/model.md), the
 coverage of the 95% intervals, and the median time per learn.
 """
 

@@ -12,7 +12,7 @@ factorization of that matrix serves every parameter column. The map z*(p) is onl
 where a row binds with a (near-)zero multiplier, or nearly binds, the derivative is one-sided and
 the row is reported as degenerate.
 
-Multiplier signs follow CasADi (see core/qp.py): the Lagrangian is f + lam_g'g + lam_x'z, so a
+Multiplier signs follow CasADi (see core/forward/solution.py): the Lagrangian is f + lam_g'g + lam_x'z, so a
 hyperplane row (lower bound) has lam <= 0 and a thrust bound's multiplier has the sign of its side.
 """
 

@@ -39,7 +39,7 @@ def test_3d_matches_closed_form(dt_s, mass_kg):
     a_ref, b_ref = closed_form(n, dt_s, mass_kg)
     np.testing.assert_allclose(a, a_ref, rtol=TOLERANCE, atol=TOLERANCE)
     np.testing.assert_allclose(b, b_ref, rtol=1e-7, atol=1e-12)
-    # MODEL.md's two spot checks.
+    # docs/model.md's two spot checks.
     assert a[0, 0] == pytest.approx(4 - 3 * np.cos(n * dt_s), rel=1e-12)
     assert b[0, 0] == pytest.approx((1 - np.cos(n * dt_s)) / (mass_kg * n**2), rel=1e-9)
 

@@ -9,7 +9,7 @@ happens once per shape and thread.
 PIQP's problem is ``min 1/2 x'Px + c'x`` s.t. ``Ax = b`` (the dynamics rows), ``h_l <= Gx``
 (the hyperplane rows) and ``x_l <= x <= x_u`` (the thrust boxes). Its multipliers map to CasADi's
 convention (Lagrangian ``f + lam_a'(row values) + lam_x'z``) as ``lam_a = [y, z_u - z_l]`` and
-``lam_x = z_bu - z_bl``; core/scaling.py's formulas then take them to original units.
+``lam_x = z_bu - z_bl``; core/forward/scaling.py's formulas then take them to original units.
 """
 
 from __future__ import annotations

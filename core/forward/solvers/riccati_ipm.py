@@ -1,10 +1,10 @@
-"""The game's QP in stage-wise form, solved by the Riccati interior point of core/riccati_kernel.py.
+"""The game's QP in stage-wise form, solved by the Riccati interior point of riccati_kernel.py.
 
-The same QP as core/game.py's template, with the same scaling (core/scaling.py), written as
+The same QP as core/forward/template.py's, with the same scaling (core/forward/scaling.py), written as
 per-stage data straight from GameParameters: the robots' joint state x_k stacks each robot's
 [position - goal, velocity], A is block diagonal, the Hessian is diagonal, and each couple gives
 one row on x_k per step. The answer comes back in the template's layout and CasADi's multiplier
-signs (core/qp_solution.py), so the KKT check and the sensitivities treat it like any other path's.
+signs (core/forward/solution.py), so the KKT check and the sensitivities treat it like any other path's.
 Preparing the data and assembling the answer are compiled too: in numpy their few dozen small
 array operations cost as much as the solve.
 """
@@ -120,7 +120,7 @@ def _stage_problem(state_matrix, state_matrix_inverse, input_matrices, initial_s
             else:
                 q_diag[steps, r * nxr + j] = curvature
     # Row n_k.(p_ego - p_obs) >= rho - n_k.(g_ego - g_obs), n_k at alpha + omega k dt, alpha from the
-    # initial positions (as in core/game.py); divided by travel, its coefficients are n_k itself.
+    # initial positions (as in core/forward/template.py); divided by travel, its coefficients are n_k itself.
     normals = np.zeros((steps + 1, n_c, 2))
     offsets = np.zeros((steps + 1, n_c))
     for c in range(n_c):

@@ -24,7 +24,7 @@ from core.forward.solvers.riccati_ipm import solve_riccati
 from core.forward.scaling import Scales, problem_scales
 
 # PIQP: measured fastest of the CasADi conic plugins on these problems (benchmarks/). The game's
-# fast path calls it directly through a persistent workspace (core/piqp_workspace.py, where its
+# fast path calls it directly through a persistent workspace (piqp_workspace.py, where its
 # tolerances are explained); the soft mode's CasADi interface uses the same ones.
 PIQP_OPTIONS = {"eps_abs": PIQP_TOLERANCE, "eps_rel": PIQP_TOLERANCE, "max_iter": PIQP_MAX_ITERATIONS}
 IPOPT_OPTIONS = {
@@ -82,7 +82,7 @@ class Solvers:
 
     @cached_property
     def _piqp_workspace(self) -> PiqpWorkspace:
-        """PIQP through a persistent workspace on the scaled QP (core/piqp_workspace.py)."""
+        """PIQP through a persistent workspace on the scaled QP (piqp_workspace.py)."""
         return PiqpWorkspace(self.template)
 
     @cached_property
@@ -141,7 +141,7 @@ class Solvers:
         return self._piqp_workspace.solve(p, scales)
 
     def solve_riccati(self, params: GameParameters) -> QPSolution:
-        """The structured interior point on the same QP (core/riccati_ipm.py)."""
+        """The structured interior point on the same QP (riccati_ipm.py)."""
         return solve_riccati(self.shape, params)
 
     def solve_ipopt(self, p: np.ndarray, z_start: np.ndarray | None = None) -> QPSolution:
