@@ -23,6 +23,9 @@ class Job(BaseModel):
     status: JobStatus
     progress: float = Field(ge=0.0, le=1.0)
     message: str = ""
+    cost: int = Field(0, ge=0, description=(
+        "Estimated cost in robot-couple-steps (robots x couples x steps, times the expected forward solves "
+        "of a learn job): big jobs run in their own lane, and the run's timeout grows with it."))
     created_at: datetime
     started_at: datetime | None = None
     finished_at: datetime | None = None

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import BaseModel, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from schemas._errors import FieldErrors
 from schemas.result import SolveResult
@@ -58,11 +58,36 @@ class LearnSettings(StrictModel):
         return self
 
 
+def _absent_not_null(schema: dict[str, Any]) -> None:
+    """The JSON schema of an optional field that may be left out but not sent as null."""
+    options = [option for option in schema.pop("anyOf", []) if option.get("type") != "null"]
+    if options:
+        schema.update(options[0])
+    schema.pop("default", None)
+
+
+# Which sources a request gives, as JSON Schema can state it (the model validator says the same in words).
+_ONE_SOURCE = [
+    {"required": ["scenario", "observation"], "not": {"required": ["demonstrations"]}},
+    {"required": ["demonstrations"], "not": {"anyOf": [{"required": ["scenario"]}, {"required": ["observation"]}]}},
+]
+
+
 class LearnRequest(StrictModel):
-    scenario: Scenario | None = None
-    observation: Observation | None = None
-    demonstrations: list[Demonstration] | None = None
+    model_config = ConfigDict(json_schema_extra={"oneOf": _ONE_SOURCE})
+
+    scenario: Scenario | None = Field(None, json_schema_extra=_absent_not_null)
+    observation: Observation | None = Field(None, json_schema_extra=_absent_not_null)
+    demonstrations: list[Demonstration] | None = Field(None, min_length=1, json_schema_extra=_absent_not_null)
     learn: LearnSettings = Field(default_factory=LearnSettings)
+
+    @field_validator("scenario", "observation", "demonstrations", mode="before")
+    @classmethod
+    def _not_null(cls, value: object) -> object:
+        # Left out means "not this source"; an explicit null is refused, as the JSON schema says.
+        if value is None:
+            raise ValueError("leave the field out instead of sending null")
+        return value
 
     @model_validator(mode="after")
     def _check_one_source(self) -> "LearnRequest":

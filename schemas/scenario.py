@@ -48,13 +48,18 @@ class CostSpec(StrictModel):
     goal_weight: float = Field(1.0, ge=0.0, le=1e12, description="w in w*||p - g||^2 (1/m^2).")
 
 
+# Vectors have dims components; the scenario's validator checks that, and says so in the JSON schema
+# (Scenario's allOf below) rather than by min/max_length here, so that the error names dims.
+_VECTOR = {"minItems": 2, "maxItems": 3}
+
+
 class RobotSpec(StrictModel):
     id: str = Field(min_length=1, max_length=64)
     mass_kg: float = Field(100.0, gt=0.0, le=1e9)
     max_thrust_n: float = Field(1.0, gt=0.0, le=1e9, description="Per-axis thrust limit |u|_inf <= u_max.")
-    position_m: list[Metres]
-    velocity_m_s: list[MetresPerSecond]
-    goal_m: list[Metres]
+    position_m: list[Metres] = Field(json_schema_extra=_VECTOR)
+    velocity_m_s: list[MetresPerSecond] = Field(json_schema_extra=_VECTOR)
+    goal_m: list[Metres] = Field(json_schema_extra=_VECTOR)
     control_weight: float = Field(1e-4, gt=0.0, le=1e12, description="xi in xi*||u||^2 (1/N^2); > 0 keeps the QP strictly convex.")
 
 
@@ -65,7 +70,16 @@ class HyperplaneSpec(StrictModel):
     koz_radius_m: float = Field(gt=0.0, le=1e7)
 
 
+def _vectors_of(dims: int) -> dict:
+    vector = {"minItems": dims, "maxItems": dims}
+    robot = {"properties": {"position_m": vector, "velocity_m_s": vector, "goal_m": vector}}
+    return {"if": {"properties": {"dims": {"const": dims}}, "required": ["dims"]},
+            "then": {"properties": {"robots": {"items": robot}}}}
+
+
 class Scenario(StrictModel):
+    model_config = ConfigDict(json_schema_extra={"allOf": [_vectors_of(2), _vectors_of(3)]})
+
     name: str | None = None
     dims: Literal[2, 3]
     orbit: Orbit = Field(default_factory=Orbit)

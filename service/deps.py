@@ -18,6 +18,7 @@ from fastapi import Depends, Header, Path, Request
 from pydantic import BaseModel, ValidationError
 
 from schemas import Job, LearnRequest, Scenario
+from service.cost import estimate
 from service.metrics import Metrics
 from service.recorder import Recorder
 from service.problems import BodyTimeout, NotFound, PayloadTooLarge, Unauthorized, UnsupportedMediaType, invalid_request
@@ -74,6 +75,20 @@ async def require_api_key(
                            headers={"WWW-Authenticate": 'Bearer realm="keepout"'})
 
 
+async def client_identity(request: Request, settings: SettingsDep) -> str:
+    """Who a job counts against for max_active_jobs_per_client: the API key (by digest), else the address.
+
+    With one configured key every holder of it is one client, so the limit bounds the whole service.
+    """
+    if settings.api_key is not None:
+        digest = hashlib.sha256(settings.api_key.get_secret_value().encode()).hexdigest()[:16]
+        return f"key:{digest}"
+    return f"addr:{request.client.host if request.client else 'unknown'}"
+
+
+ClientDep = Annotated[str, Depends(client_identity)]
+
+
 JobIdDep = Annotated[str, Path(description="The job id returned by POST /v1/solve or /v1/learn.")]
 
 
@@ -110,9 +125,11 @@ IdempotencyKeyDep = Annotated[
 
 @dataclass(frozen=True)
 class Submission:
-    """A validated request body: its canonical JSON (what is stored, and what idempotency compares)."""
+    """A validated request body: its canonical JSON (what is stored, and what idempotency compares)
+    and its cost estimate (service.cost)."""
 
     canonical: str
+    cost: int
 
     def fingerprint(self, kind: str, options: dict[str, Any]) -> str:
         text = f"{kind}\n{json.dumps(options, sort_keys=True)}\n{self.canonical}"
@@ -158,7 +175,8 @@ def _submission(raw: bytes, settings: Settings, model: type[_Model]) -> Submissi
         validated = model.model_validate_json(raw, context={"limits": settings.limits})
     except ValidationError as error:
         raise invalid_request(error) from error
-    return Submission(canonical=validated.model_dump_json())
+    # Without nulls: a learn request's sources may be left out but not sent as null.
+    return Submission(canonical=validated.model_dump_json(exclude_none=True), cost=estimate(validated))
 
 
 def scenario_body(raw: RawBodyDep, settings: SettingsDep) -> Submission:

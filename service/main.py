@@ -13,6 +13,7 @@ from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from schemas import LearnRequest, Problem, Scenario
 from service.api.routes import health, jobs, metrics
+from service.logs import RequestLog
 from service.metrics import Metrics
 from service.recorder import Recorder
 from service.problems import EVERY_OPERATION, documented, install as install_problem_handler
@@ -58,10 +59,40 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST", "DELETE"],
                            allow_headers=["Authorization", "X-API-Key", "Content-Type", "Idempotency-Key"])
+    app.add_middleware(RequestLog)  # outermost: also logs what the host check and CORS refuse
     for module in (jobs, health, metrics):
         app.include_router(module.router)
     app.openapi = lambda: _openapi(app)
     return app
+
+
+# Either header carries the key (service.deps.require_api_key): each scheme alone satisfies an operation.
+_SECURITY_SCHEMES = {
+    "bearer": {"type": "http", "scheme": "bearer", "description": "Authorization: Bearer <KEEPOUT_API_KEY>"},
+    "apiKey": {"type": "apiKey", "in": "header", "name": "X-API-Key", "description": "X-API-Key: <KEEPOUT_API_KEY>"},
+}
+
+
+def _query_parameters_are_never_null(document: dict) -> None:
+    """An optional query parameter is absent or a string: FastAPI's ``anyOf [..., null]`` for ``X | None``
+    would invite ``?cursor=`` (null sent as empty), which the parameter's own type refuses."""
+    for operations in document["paths"].values():
+        for operation in operations.values():
+            for parameter in operation.get("parameters", []):
+                schema = parameter.get("schema", {})
+                options = [option for option in schema.get("anyOf", []) if option.get("type") != "null"]
+                if len(options) == 1 and len(schema["anyOf"]) == 2:
+                    del schema["anyOf"]
+                    schema.update(options[0])
+
+
+def _declare_security(document: dict) -> None:
+    """With a key configured, the /v1 operations and /metrics require it; the probes stay open."""
+    document["components"]["securitySchemes"] = _SECURITY_SCHEMES
+    for path, operations in document["paths"].items():
+        if path.startswith("/v1/") or path == "/metrics":
+            for operation in operations.values():
+                operation["security"] = [{"bearer": []}, {"apiKey": []}]
 
 
 def _openapi(app: FastAPI) -> dict:
@@ -75,5 +106,8 @@ def _openapi(app: FastAPI) -> dict:
         # Every operation documents our 422 (a problem listing each field path), so FastAPI's own is unused.
         for name in ("HTTPValidationError", "ValidationError"):
             schemas.pop(name, None)
+        _query_parameters_are_never_null(document)
+        if app.state.settings.api_key is not None:
+            _declare_security(document)
         app.openapi_schema = document
     return app.openapi_schema

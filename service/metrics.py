@@ -37,8 +37,12 @@ class Metrics:
         self.finished = Counter("keepout_jobs_finished_total", "Runs that ended, by outcome.", ["kind", "status"], registry=self.registry)
         self.solve_seconds = Histogram("keepout_solve_seconds", "Time inside core.solve / core.learn per run.", ["kind"],
                                        buckets=_SECONDS_BUCKETS, registry=self.registry)
-        self.run_seconds = Histogram("keepout_job_run_seconds", "Worker time per run, solve plus result and recording writing.",
+        self.run_seconds = Histogram("keepout_job_run_seconds", "Worker time per run, solve plus storing the result.",
                                      ["kind"], buckets=_SECONDS_BUCKETS, registry=self.registry)
         self.worker_restarts = Counter("keepout_worker_restarts_total", "Worker processes replaced, by reason.", ["reason"],
                                        registry=self.registry)
         self.workers_alive = Gauge("keepout_workers_alive", "Worker processes alive.", registry=self.registry)
+        self.worker_rss_bytes = Gauge("keepout_worker_rss_bytes", "Resident memory of each worker slot's process after its last job.",
+                                      ["slot"], registry=self.registry)
+        self.rejected = Counter("keepout_submissions_rejected_total", "Submissions refused before queueing, by cause.",
+                                ["cause"], registry=self.registry)

@@ -6,7 +6,9 @@
 
 from __future__ import annotations
 
+import errno
 import logging
+import sqlite3
 from typing import Any, Iterable
 
 from fastapi import FastAPI, Request
@@ -81,6 +83,42 @@ class RecordingUnavailable(ServiceError):
 
 class NotReady(ServiceError):
     status, slug, title = 503, "not-ready", "Service not ready"
+
+
+class TooManyJobs(ServiceError):
+    status, slug, title = 429, "too-many-jobs", "Too many queued and running jobs"
+
+
+class StorageUnavailable(ServiceError):
+    status, slug, title = 503, "storage-unavailable", "The job store cannot be written now"
+
+
+class StorageFull(StorageUnavailable):
+    slug, title = "storage-full", "The job store is full"
+
+
+# How long a client told to come back (429, 503) is asked to wait.
+RETRY_AFTER_S = 5
+
+
+def is_storage_full(exc: BaseException) -> bool:
+    """SQLite's SQLITE_FULL, or an ENOSPC from the file system."""
+    if isinstance(exc, sqlite3.OperationalError):
+        return "full" in str(exc).lower() or getattr(exc, "sqlite_errorcode", None) == 13  # SQLITE_FULL
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
+
+
+def storage_error(exc: BaseException) -> StorageUnavailable | None:
+    """The 503 for a store that cannot be written (disk full, locked, I/O error); None for other exceptions.
+
+    The text of SQLite's error stays in the log: it may name files.
+    """
+    if not isinstance(exc, (sqlite3.OperationalError, sqlite3.DatabaseError)) and not is_storage_full(exc):
+        return None
+    headers = {"Retry-After": str(RETRY_AFTER_S)}
+    if is_storage_full(exc):
+        return StorageFull("no space is left for the job store; nothing was stored: retry later", headers=headers)
+    return StorageUnavailable("the job store cannot be written now; nothing was stored: retry later", headers=headers)
 
 
 # --- the causes a job fails with, stored with the job (``failure``) and served by ``JobFailed`` -------
@@ -174,6 +212,7 @@ def invalid_parameter(name: str, value: Any, error: Exception, where: str = "que
 
 def problem_for(exc: BaseException, *, instance: str | None = None) -> Problem:
     """The problem document of any exception: the service's own, validation, HTTP, core errors, or a fault."""
+    exc = storage_error(exc) or exc
     if isinstance(exc, JobFailed):
         return served_failure(exc.stored, instance=instance)
     if isinstance(exc, ServiceError):
@@ -215,17 +254,37 @@ def problem_response(problem: Problem, headers: dict[str, str] | None = None) ->
 
 async def handle(request: Request, exc: Exception) -> JSONResponse:
     """The one exception handler of the app."""
+    storage = storage_error(exc)
+    if storage is not None:
+        _log.warning("%s %s: storage error: %s", request.method, request.url.path, exc)
+        exc = storage
     problem = problem_for(exc, instance=request.url.path)
     if problem.status >= 500 and not isinstance(exc, ServiceError):
         _log.error("%s %s failed", request.method, request.url.path, exc_info=exc)
         # Do not leak internals to clients; the log has the traceback.
         problem.detail = "unexpected error; see the server log"
     headers = getattr(exc, "headers", None)
+    if isinstance(exc, StarletteHTTPException) and exc.status_code == 405:
+        headers = {**(headers or {}), "Allow": _allowed_methods(request)}
     return problem_response(problem, headers)
 
 
+def _allowed_methods(request: Request) -> str:
+    """Every method some route serves at this path: the router's own 405 names only its first match's."""
+    from starlette.routing import Match
+
+    methods: set[str] = set()
+    for route in request.app.router.routes:
+        match, _ = route.matches(request.scope)
+        if match != Match.NONE:  # FULL or PARTIAL: the path is this route's, whatever the method
+            methods |= set(getattr(route, "methods", None) or ())
+    return ", ".join(sorted(methods))
+
+
 def install(app: FastAPI) -> None:
-    for kind in (ServiceError, RequestValidationError, ValidationError, StarletteHTTPException, KeepoutError, Exception):
+    # sqlite3.Error has a handler of its own: the catch-all Exception handler answers, then re-raises.
+    for kind in (ServiceError, RequestValidationError, ValidationError, StarletteHTTPException, KeepoutError,
+                 sqlite3.Error, Exception):
         app.add_exception_handler(kind, handle)
 
 
@@ -239,8 +298,11 @@ def documented(*statuses: int) -> dict[int | str, dict[str, Any]]:
         401: "API key missing or wrong",
         404: "No such job (or path)",
         409: "The job is not in a state that allows this",
+        408: "The request body did not arrive within KEEPOUT_BODY_TIMEOUT_S",
         413: "Request body larger than the configured limit",
+        415: "The body is not application/json",
         422: "Invalid request: each field path and what is wrong with it",
+        429: "This client already has its limit of queued and running jobs; retry after `Retry-After` seconds",
         503: "Storage or workers are down",
     }
     return {

@@ -10,6 +10,7 @@ import uvicorn
 from pydantic import ValidationError
 
 from service.lock import DataDirectoryInUse, DataDirectoryLock
+from service.logs import configure as configure_logging
 from service.main import create_app
 from service.problems import field_path
 from service.settings import Settings
@@ -43,10 +44,11 @@ def run(*, host: str | None = None, port: int | None = None, data_dir: str | Pat
 
 
 def _serve(settings: Settings) -> int:
+    configure_logging(settings.log_level)
     app = create_app(settings)
     server = uvicorn.Server(uvicorn.Config(
         app, host=settings.host, port=settings.port, log_level=settings.log_level,
-        timeout_graceful_shutdown=5, access_log=settings.log_level == "debug",
+        timeout_graceful_shutdown=5, access_log=False,  # service.logs.RequestLog logs each request
         limit_concurrency=settings.max_connections,
     ))
     # uvicorn re-raises the signal that stopped it once it has shut down; with the default handlers that

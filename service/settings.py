@@ -40,7 +40,22 @@ class Settings(BaseSettings):
     max_robot_steps: int = Field(_DEFAULT_LIMITS.max_robot_steps, ge=1)
 
     retention_days: float | None = Field(None, gt=0, description="Finished jobs older than this are purged; None keeps them.")
-    job_timeout_s: float = Field(900.0, gt=0, description="A job running longer is stopped and failed: a hung solver.")
+    job_timeout_s: float = Field(900.0, gt=0, description=(
+        "The longest any run may take; a run is stopped and failed after its own timeout, "
+        "job_timeout_min_s + cost x job_timeout_ms_per_cost, capped by this: a hung solver."))
+    job_timeout_min_s: float = Field(60.0, gt=0, description="The timeout of the cheapest jobs (before the cap).")
+    job_timeout_ms_per_cost: float = Field(10.0, ge=0, description=(
+        "Timeout added per unit of a job's cost estimate (robot-couple-steps); ~5x the slowest measured rate."))
+    big_job_cost: int = Field(10_000, ge=1, description=(
+        "Jobs whose cost estimate reaches this run in the big lane, which never holds every worker."))
+    big_job_workers: int | None = Field(None, ge=1, description=(
+        "How many big jobs may run at once; unset: all workers but one (with one worker, that one)."))
+    max_active_jobs_per_client: int = Field(100, ge=0, description=(
+        "Queued plus running jobs one client (API key, or address when anonymous) may have; beyond it 429. 0: no limit."))
+    worker_max_jobs: int = Field(10_000, ge=0, description=(
+        "A worker that has run this many jobs exits after its job and is replaced (0: never)."))
+    worker_max_rss_mb: float = Field(2048.0, ge=0, description=(
+        "A worker whose resident memory exceeds this after a job exits and is replaced (0: never)."))
     max_attempts: int = Field(2, ge=1, description="Runs of one job whose worker crashed before it is failed.")
     recordings: bool = Field(True, description="Serve a Rerun recording of every succeeded job (rendered on first download).")
     recording_timeout_s: float = Field(120.0, gt=0, description="Rendering one recording longer than this gives 503.")
@@ -76,7 +91,22 @@ class Settings(BaseSettings):
     def _limits_consistent(self) -> "Settings":
         if self.max_robot_steps < self.max_steps:
             raise ValueError(f"max_robot_steps ({self.max_robot_steps}) must be at least max_steps ({self.max_steps})")
+        # The shape cache alone may fill shape_cache_mb: a lower ceiling would recycle workers after every job.
+        if self.worker_max_rss_mb and self.worker_max_rss_mb <= self.shape_cache_mb:
+            raise ValueError(f"worker_max_rss_mb ({self.worker_max_rss_mb:g}) must exceed shape_cache_mb "
+                             f"({self.shape_cache_mb:g}), or be 0 to turn the ceiling off")
         return self
+
+    @property
+    def big_lane_workers(self) -> int:
+        """Big jobs running at once: all workers but one keep a worker free for small jobs."""
+        if self.big_job_workers is not None:
+            return self.big_job_workers
+        return max(1, self.workers - 1)
+
+    def timeout_s(self, cost: int) -> float:
+        """A run's timeout: grows with its cost estimate, capped by job_timeout_s."""
+        return min(self.job_timeout_s, self.job_timeout_min_s + cost * self.job_timeout_ms_per_cost / 1e3)
 
     @property
     def loopback(self) -> bool:

@@ -7,9 +7,9 @@ cancelled, re-queued or timed out meanwhile can never be overwritten by a late w
 
 from __future__ import annotations
 
-import base64
 import json
 import queue
+import re
 import sqlite3
 import threading
 import time
@@ -26,8 +26,10 @@ from service.problems import failure_message
 JOBS_PATH = "/v1/jobs"
 ACTIVE: tuple[JobStatus, ...] = ("queued", "running")
 TERMINAL: tuple[JobStatus, ...] = ("succeeded", "failed", "cancelled")
-# Cursors carry a job's seq, a positive SQLite INTEGER.
-_MAX_SEQ = 2**63
+# A cursor is a job's seq (a non-negative SQLite INTEGER, below 2**63) as 16 hex digits: the pattern
+# states exactly which cursors are accepted, so the OpenAPI document can say it.
+CURSOR_PATTERN = "^[0-7][0-9a-f]{15}$"
+_CURSOR = re.compile(CURSOR_PATTERN)
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS jobs (
@@ -45,7 +47,9 @@ CREATE TABLE IF NOT EXISTS jobs (
     result      TEXT,
     problem     TEXT,
     attempts    INTEGER NOT NULL DEFAULT 0,
-    claim       TEXT
+    claim       TEXT,
+    cost        INTEGER NOT NULL DEFAULT 0,
+    client      TEXT
 );
 CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs(status, seq);
 CREATE INDEX IF NOT EXISTS jobs_by_kind ON jobs(kind, seq);
@@ -57,10 +61,24 @@ CREATE TABLE IF NOT EXISTS idempotency (
     created_at  REAL NOT NULL
 );
 """
+# Columns added since the first release, for databases created before them.
+_ADDED_COLUMNS = {"cost": "INTEGER NOT NULL DEFAULT 0", "client": "TEXT"}
+# Indexes on added columns come after the columns exist.
+_INDEXES_ON_ADDED = """
+CREATE INDEX IF NOT EXISTS jobs_active_by_client ON jobs(client) WHERE status IN ('queued', 'running');
+"""
 
-_JOB_COLUMNS = "id, kind, status, progress, message, created_at, started_at, finished_at"
-_N_JOB_COLUMNS = 8
+_JOB_COLUMNS = "id, kind, status, progress, message, created_at, started_at, finished_at, cost"
+_N_JOB_COLUMNS = 9
 _TERMINAL_SQL = "(" + ", ".join(f"'{status}'" for status in TERMINAL) + ")"
+
+
+class TooManyActiveJobs(Exception):
+    """The client already has its limit of queued and running jobs."""
+
+    def __init__(self, active: int, limit: int) -> None:
+        super().__init__(active, limit)
+        self.active, self.limit = active, limit
 
 
 class IdempotencyMismatch(Exception):
@@ -78,6 +96,17 @@ class ClaimedJob:
     request: str
     options: dict[str, Any]
     claim: str
+    cost: int = 0
+    created_at: float = 0.0
+
+
+@dataclass(frozen=True)
+class Lanes:
+    """Which queued jobs a worker may claim: a job costing ``big_cost`` or more runs only while fewer
+    than ``big_slots`` such jobs run, so the remaining workers stay free for the small ones."""
+
+    big_cost: int
+    big_slots: int
 
 
 @dataclass(frozen=True)
@@ -118,13 +147,13 @@ def _job(row: tuple) -> Job:
     base = f"{JOBS_PATH}/{job_id}"
     return Job(
         id=job_id, kind=row[1], status=row[2], progress=row[3], message=row[4],
-        created_at=_datetime(row[5]), started_at=_datetime(row[6]), finished_at=_datetime(row[7]),
+        created_at=_datetime(row[5]), started_at=_datetime(row[6]), finished_at=_datetime(row[7]), cost=row[8],
         links=JobLinks(self=base, result=f"{base}/result", recording=f"{base}/recording.rrd"),
     )
 
 
-def _encode_cursor(seq: int) -> str:
-    return base64.urlsafe_b64encode(str(seq).encode()).decode().rstrip("=")
+def encode_cursor(seq: int) -> str:
+    return f"{seq:016x}"
 
 
 class InvalidCursor(ValueError):
@@ -133,14 +162,15 @@ class InvalidCursor(ValueError):
 
 def decode_cursor(cursor: str) -> int:
     """The seq a cursor points below; InvalidCursor (a ValueError) for a cursor this store did not hand out."""
-    padded = cursor + "=" * (-len(cursor) % 4)
-    try:
-        seq = int(base64.urlsafe_b64decode(padded.encode()).decode())
-    except (ValueError, UnicodeDecodeError) as error:
-        raise InvalidCursor(f"not a cursor returned by this API: {cursor!r}") from error
-    if not 0 < seq < _MAX_SEQ:  # SQLite would overflow on it
-        raise InvalidCursor(f"not a cursor returned by this API: {cursor!r} (expected a position in 1..2**63-1)")
-    return seq
+    if not _CURSOR.fullmatch(cursor):
+        shown = cursor if len(cursor) <= 32 else cursor[:32] + "…"
+        raise InvalidCursor(f"not a cursor returned by this API: {shown!r} (16 hex digits, the first 0-7)")
+    return int(cursor, 16)
+
+
+def _like_prefix(prefix: str) -> str:
+    """A LIKE pattern (ESCAPE '\\') matching every string that starts with ``prefix``."""
+    return prefix.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%"
 
 
 def _requeue(db: sqlite3.Connection, where: str, args: tuple, message: str) -> int:
@@ -166,7 +196,13 @@ class JobStore:
         self.synchronous = synchronous
         self._local = threading.local()
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._connection().executescript(_SCHEMA)
+        db = self._connection()
+        db.executescript(_SCHEMA)
+        present = {row[1] for row in db.execute("PRAGMA table_info(jobs)")}
+        for name, declaration in _ADDED_COLUMNS.items():
+            if name not in present:
+                db.execute(f"ALTER TABLE jobs ADD COLUMN {name} {declaration}")
+        db.executescript(_INDEXES_ON_ADDED)
         self._committer = _GroupCommitter(self)
 
     def _connection(self) -> sqlite3.Connection:
@@ -192,12 +228,16 @@ class JobStore:
     # --- the API side -------------------------------------------------------------------------
 
     def submit(self, kind: JobKind, request: str, options: dict[str, Any], *,
-               idempotency_key: str | None = None, fingerprint: str | None = None) -> tuple[Job, bool]:
+               idempotency_key: str | None = None, fingerprint: str | None = None,
+               cost: int = 0, client: str | None = None, max_active: int = 0) -> tuple[Job, bool]:
         """Queue a job; with a key already used, return its job instead. Returns (job, created).
 
-        Concurrent submissions share one transaction, so one commit (one fsync under FULL) serves many.
+        With ``max_active``, a ``client`` that already has that many queued or running jobs gets
+        TooManyActiveJobs (a retry of an accepted job is still answered). Concurrent submissions
+        share one transaction, so one commit (one fsync under FULL) serves many.
         """
-        return self._committer.submit(_Submission(kind, request, options, idempotency_key, fingerprint))
+        return self._committer.submit(_Submission(kind, request, options, idempotency_key, fingerprint,
+                                                  cost, client, max_active))
 
     @classmethod
     def _insert(cls, db: sqlite3.Connection, item: "_Submission") -> tuple[Job, bool]:
@@ -207,10 +247,17 @@ class JobStore:
                 if row[0] != item.fingerprint:
                     raise IdempotencyMismatch(item.key, row[1])
                 return cls._get(db, row[1]), False
+        if item.max_active and item.client is not None:
+            # In the batch's transaction: submissions batched together count each other.
+            active = db.execute("SELECT COUNT(*) FROM jobs WHERE client = ? AND status IN ('queued', 'running')",
+                                (item.client,)).fetchone()[0]
+            if active >= item.max_active:
+                raise TooManyActiveJobs(active, item.max_active)
         job_id, now = str(uuid.uuid4()), time.time()
         db.execute(
-            "INSERT INTO jobs (id, kind, status, created_at, request, options) VALUES (?, ?, 'queued', ?, ?, ?)",
-            (job_id, item.kind, now, item.request, json.dumps(item.options)),
+            "INSERT INTO jobs (id, kind, status, created_at, request, options, cost, client) "
+            "VALUES (?, ?, 'queued', ?, ?, ?, ?, ?)",
+            (job_id, item.kind, now, item.request, json.dumps(item.options), item.cost, item.client),
         )
         if item.key is not None:
             db.execute("INSERT INTO idempotency (key, fingerprint, job_id, created_at) VALUES (?, ?, ?, ?)",
@@ -244,7 +291,7 @@ class JobStore:
         ).fetchall()
         more = len(rows) > limit
         rows = rows[:limit]
-        return JobPage(data=[_job(row) for row in rows], next_cursor=_encode_cursor(rows[-1][-1]) if more else None)
+        return JobPage(data=[_job(row) for row in rows], next_cursor=encode_cursor(rows[-1][-1]) if more else None)
 
     def outcome(self, job_id: str) -> StoredOutcome | None:
         row = self._connection().execute(f"SELECT {_JOB_COLUMNS}, result, problem FROM jobs WHERE id = ?", (job_id,)).fetchone()
@@ -281,19 +328,28 @@ class JobStore:
 
     # --- the worker side ----------------------------------------------------------------------
 
-    def claim(self, worker: str) -> ClaimedJob | None:
-        """Take the oldest queued job, or None."""
+    def claim(self, worker: str, lanes: Lanes | None = None) -> ClaimedJob | None:
+        """Take the oldest queued job this worker may run (see Lanes), or None."""
+        return self._claim(self._connection(), worker, lanes)
+
+    @staticmethod
+    def _claim(db: sqlite3.Connection, worker: str, lanes: Lanes | None) -> ClaimedJob | None:
         token = f"{worker}:{uuid.uuid4().hex[:12]}"
-        row = self._connection().execute(
-            "UPDATE jobs SET status = 'running', started_at = ?, claim = ?, attempts = attempts + 1, "
+        # One statement, so the count of running big jobs and the claim are one atomic write.
+        eligible = "" if lanes is None else (
+            "AND (cost < :big OR (SELECT COUNT(*) FROM jobs WHERE status = 'running' AND cost >= :big) < :slots) ")
+        row = db.execute(
+            "UPDATE jobs SET status = 'running', started_at = :now, claim = :claim, attempts = attempts + 1, "
             "progress = 0, message = 'running' "
-            "WHERE seq = (SELECT seq FROM jobs WHERE status = 'queued' ORDER BY seq LIMIT 1) "
-            "RETURNING id, kind, request, options",
-            (time.time(), token),
+            f"WHERE seq = (SELECT seq FROM jobs WHERE status = 'queued' {eligible}ORDER BY seq LIMIT 1) "
+            "RETURNING id, kind, request, options, cost, created_at",
+            {"now": time.time(), "claim": token, "big": 0 if lanes is None else lanes.big_cost,
+             "slots": 0 if lanes is None else lanes.big_slots},
         ).fetchone()
         if row is None:
             return None
-        return ClaimedJob(id=row[0], kind=row[1], request=row[2], options=json.loads(row[3]), claim=token)
+        return ClaimedJob(id=row[0], kind=row[1], request=row[2], options=json.loads(row[3]), claim=token,
+                          cost=row[4], created_at=row[5])
 
     def report_progress(self, claim: str, fraction: float, message: str) -> bool:
         cursor = self._connection().execute(
@@ -315,11 +371,14 @@ class JobStore:
     # --- the supervisor side ------------------------------------------------------------------
 
     def running_claims(self, worker: str) -> list[str]:
+        return [claim for claim, _ in self.running_jobs(worker)]
+
+    def running_jobs(self, worker: str) -> list[tuple[str, str]]:
+        """(claim, job id) of the runs ``worker`` holds."""
         rows = self._connection().execute(
-            "SELECT claim FROM jobs WHERE status = 'running' AND claim LIKE ? ESCAPE '\\'",
-            (worker.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + ":%",),
+            "SELECT claim, id FROM jobs WHERE status = 'running' AND claim LIKE ? ESCAPE '\\'", (_like_prefix(worker + ":"),),
         ).fetchall()
-        return [row[0] for row in rows]
+        return [(row[0], row[1]) for row in rows]
 
     def release(self, claim: str, *, max_attempts: int, problem: dict[str, Any], count_attempt: bool = True) -> JobStatus | None:
         """A run ended without finishing (its worker died): queue it again, or fail it after max_attempts."""
@@ -341,20 +400,26 @@ class JobStore:
         """Fail this run's job; False when the job is no longer this run's (finished or cancelled meanwhile)."""
         return _fail(self._connection(), "claim = ?", (claim,), problem) == 1
 
-    def requeue_interrupted(self, *, max_attempts: int, problem: dict[str, Any]) -> tuple[int, int]:
-        """At start-up no run can be alive (one server per data directory): every 'running' job was cut short.
+    def requeue_interrupted(self, *, max_attempts: int, problem: dict[str, Any], boot: str | None = None) -> tuple[int, int]:
+        """At start-up no run of an earlier boot can be alive (one server per data directory): every
+        'running' job not claimed by this ``boot`` was cut short.
 
         A graceful stop has already re-queued its runs uncounted, so what is left was stopped by a kill
         of the whole server. Such a run counts as an attempt: a job that takes the server down with it
         runs again until ``max_attempts``, then fails with ``problem``. Returns (re-queued, failed).
         """
+        if boot is None:
+            where, args = "1", ()
+        else:
+            where, args = "(claim IS NULL OR claim NOT LIKE ? ESCAPE '\\')", (_like_prefix(boot),)
         with self._transaction() as db:
-            requeued = _requeue(db, "attempts < ?", (max_attempts,), "re-queued after a restart")
-            failed = _fail(db, "1", (), problem)
+            requeued = _requeue(db, f"attempts < ? AND {where}", (max_attempts, *args), "re-queued after a restart")
+            failed = _fail(db, where, args, problem)
         return requeued, failed
 
-    def queued_count(self) -> int:
-        return self._connection().execute("SELECT COUNT(*) FROM jobs WHERE status = 'queued'").fetchone()[0]
+    def has_queued(self) -> bool:
+        """Whether any job is queued: a read, so idle workers poll without taking the write lock."""
+        return self._connection().execute("SELECT 1 FROM jobs WHERE status = 'queued' LIMIT 1").fetchone() is not None
 
     def purge_finished_before(self, cutoff: float) -> list[str]:
         """Delete terminal jobs finished before ``cutoff`` (unix s); returns their ids."""
@@ -373,6 +438,9 @@ class _Submission:
     options: dict[str, Any]
     key: str | None
     fingerprint: str | None
+    cost: int = 0
+    client: str | None = None
+    max_active: int = 0
 
 
 class _GroupCommitter:
@@ -414,8 +482,8 @@ class _GroupCommitter:
                     for item, future in batch:
                         try:
                             outcomes.append((future, self.store._insert(db, item)))
-                        except IdempotencyMismatch as mismatch:  # refuses this one, writes nothing for it
-                            outcomes.append((future, mismatch))
+                        except (IdempotencyMismatch, TooManyActiveJobs) as refusal:  # writes nothing for this one
+                            outcomes.append((future, refusal))
             except Exception as error:  # the transaction rolled back: nobody's job was queued
                 for _, future in batch:
                     future.set_exception(error)

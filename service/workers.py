@@ -2,8 +2,18 @@
 
 Processes, not threads: a segfault or a hang inside a solver kills or blocks one worker, never the
 API. Each worker keeps core's per-shape templates warm across jobs. The supervisor (a thread of the
-API process) replaces workers that exit, fails runs that exceed ``job_timeout_s``, and stops a
-cancelled run by killing its worker (SIGKILL: immediate) and starting a replacement.
+API process) replaces workers that exit, fails runs that exceed their timeout (it grows with the
+job's cost estimate, capped by ``job_timeout_s``), and stops a cancelled run by killing its worker
+(SIGKILL: immediate) and starting a replacement.
+
+Lanes: a job whose cost estimate reaches ``big_job_cost`` is claimed only while fewer than
+``big_lane_workers`` such jobs run, so with two or more workers a small job never waits behind big
+ones. Recycling: a worker that has run ``worker_max_jobs`` jobs, or whose resident memory exceeds
+``worker_max_rss_mb`` after a job, says so and exits; its replacement is not counted as a crash.
+
+Storage that cannot be written (a full disk) stops nothing for good: a worker retries its claim and
+the storing of its result until the store takes them, the supervisor retries its own writes, and
+it always starts a replacement for a worker that exited.
 
 Wake-ups go through a counting semaphore released once per submission; a worker also polls every
 ``_IDLE_POLL_S`` so a lost wake-up (or a job queued by another process) only costs latency.
@@ -16,31 +26,39 @@ from __future__ import annotations
 
 import ctypes
 import itertools
+import json
 import logging
 import multiprocessing
 import multiprocessing.connection
 import os
 import signal
+import sqlite3
 import threading
 import time
 import uuid
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from core.errors import ForwardSolveError, SolverFaultError
 from schemas import LearnRequest, Scenario, ScenarioLimits
+from service.logs import job_event
 from service.metrics import Metrics
 from service.problems import JobTimedOut, WorkerCrashed, failure, failure_message
 from service.recorder import PARTIAL_SUFFIX, recording_path
 from service.settings import Settings
-from service.store import ClaimedJob, JobStore
+from service.store import ClaimedJob, JobStore, Lanes
 
 _IDLE_POLL_S = 0.5
 _PROGRESS_INTERVAL_S = 0.25
 _SUPERVISE_TICK_S = 0.2
 _HOUSEKEEPING_INTERVAL_S = 60.0
+# A store that cannot be written is retried after this, doubling up to the maximum.
+_STORAGE_RETRY_FIRST_S = 0.1
+_STORAGE_RETRY_MAX_S = 2.0
+# One warning per this while the same storage trouble lasts, not one per retry.
+_STORAGE_LOG_INTERVAL_S = 30.0
 KERNELS_LOCK = "kernels.lock"
 _log = logging.getLogger("keepout.workers")
 
@@ -53,11 +71,25 @@ class WorkerConfig:
     limits: ScenarioLimits
     log_level: str
     shape_cache_mb: float = 1024.0
+    lanes: Lanes | None = None
+    max_jobs: int = 0
+    max_rss_mb: float = 0.0
 
     @classmethod
     def of(cls, settings: Settings) -> "WorkerConfig":
         return cls(database_path=settings.database_path, limits=settings.limits, log_level=settings.log_level,
-                   shape_cache_mb=settings.shape_cache_mb)
+                   shape_cache_mb=settings.shape_cache_mb,
+                   lanes=Lanes(big_cost=settings.big_job_cost, big_slots=settings.big_lane_workers),
+                   max_jobs=settings.worker_max_jobs, max_rss_mb=settings.worker_max_rss_mb)
+
+
+@dataclass
+class _Run:
+    claim: str
+    job_id: str
+    kind: str
+    started: float  # monotonic
+    timeout_s: float | None  # None while the worker waits for the store to take the finished run
 
 
 @dataclass
@@ -67,13 +99,14 @@ class _Worker:
     process: multiprocessing.process.BaseProcess
     conn: Connection
     ready: bool = False  # core imported, claiming jobs
-    current: tuple[str, float] | None = None  # (claim, monotonic start) of the run in progress
-    stop_reason: str | None = None  # set when the supervisor kills it on purpose
+    current: _Run | None = None  # the run in progress
+    stop_reason: str | None = None  # set when the supervisor kills it on purpose, or it retires
     cancelled_claim: str | None = None  # cancelled before its "started" message was read: kill when it is
+    after_retirement: bool = False  # started for a worker that retired: readiness need not drop meanwhile
 
     def kill_if_running(self, claim: str, reason: str) -> bool:
         """Kill the process if its run in progress is ``claim``; call with the pool's lock held."""
-        if self.current is None or self.current[0] != claim or not self.process.is_alive():
+        if self.current is None or self.current.claim != claim or not self.process.is_alive():
             return False
         self.stop_reason, self.current = reason, None
         self.process.kill()
@@ -84,11 +117,33 @@ class _Worker:
 class PoolHealth:
     configured: int
     alive: int
+    replacing_retired: int = 0
 
     @property
     def ok(self) -> bool:
-        # One live worker still runs jobs; a replacement starting after a cancel must not flap readiness.
-        return self.configured == 0 or self.alive > 0
+        # One live worker still runs jobs; a replacement starting after a cancel or a recycling must
+        # not flap readiness.
+        return self.configured == 0 or self.alive > 0 or self.replacing_retired > 0
+
+
+class _Throttled:
+    """Logs a recurring trouble once per _STORAGE_LOG_INTERVAL_S, and once more when it clears."""
+
+    def __init__(self, logger: logging.Logger) -> None:
+        self.logger, self._since, self._last = logger, None, 0.0
+
+    def trouble(self, what: str, error: BaseException) -> None:
+        now = time.monotonic()
+        if self._since is None:
+            self._since = now
+        if now - self._last >= _STORAGE_LOG_INTERVAL_S:
+            self._last = now
+            self.logger.warning("%s: %s (retrying)", what, error)
+
+    def cleared(self, what: str) -> None:
+        if self._since is not None:
+            self.logger.warning("%s: resumed after %.1f s", what, time.monotonic() - self._since)
+            self._since, self._last = None, 0.0
 
 
 class WorkerPool:
@@ -98,26 +153,27 @@ class WorkerPool:
         self._wake = self._context.Semaphore(0)
         self._config = WorkerConfig.of(settings)
         self._workers: dict[int, _Worker] = {}
+        self._vacant: dict[int, bool] = {}  # slot -> whether its last worker retired (spawned next tick)
+        self._unreleased: dict[str, bool] = {}  # exited worker -> count_attempt, runs the store has not re-queued yet
+        self._requeue_pending = False
         self._lock = threading.Lock()
         self._boot = uuid.uuid4().hex[:8]
         self._generation = itertools.count()
         self._stopping = threading.Event()
         self._thread: threading.Thread | None = None
         self._next_housekeeping = 0.0
+        self._storage = _Throttled(_log)
 
     # --- called from the API --------------------------------------------------------------------
 
     def start(self) -> None:
         self.settings.recordings_dir.mkdir(parents=True, exist_ok=True)
         _sweep_partials(self.settings.recordings_dir, older_than_s=0.0)  # no run is alive yet
-        crashed = failure(WorkerCrashed(
-            f"the server stopped while running this job, {self.settings.max_attempts} time(s)"))
-        requeued, failed = self.store.requeue_interrupted(max_attempts=self.settings.max_attempts, problem=crashed)
-        if requeued or failed:
-            _log.warning("of the job(s) interrupted by the previous stop, %d re-queued and %d failed after "
-                         "max_attempts = %d", requeued, failed, self.settings.max_attempts)
+        self._requeue_pending = True
+        self._requeue_interrupted()
         for slot in range(self.settings.workers):
-            self._spawn(slot)
+            self._vacant[slot] = False
+        self._fill_vacancies()
         self._thread = threading.Thread(target=self._supervise, name="keepout-supervisor", daemon=True)
         self._thread.start()
 
@@ -132,9 +188,13 @@ class WorkerPool:
             worker.process.kill()
         for worker in workers:
             worker.process.join(timeout=5)
-            # Runs cut short by a stop are not the job's fault: queue them again, uncounted.
-            for claim in self.store.running_claims(worker.name):
-                self.store.release(claim, max_attempts=self.settings.max_attempts, problem={}, count_attempt=False)
+            # Runs cut short by a stop are not the job's fault: queue them again, uncounted. If the
+            # store cannot be written now, the next start re-queues them (counted, as after a kill).
+            try:
+                for claim in self.store.running_claims(worker.name):
+                    self.store.release(claim, max_attempts=self.settings.max_attempts, problem={}, count_attempt=False)
+            except sqlite3.Error as error:
+                _log.warning("could not re-queue the runs of worker %s at stop: %s", worker.name, error)
             worker.conn.close()
         self.metrics.workers_alive.set(0)
 
@@ -159,22 +219,39 @@ class WorkerPool:
 
     def health(self) -> PoolHealth:
         with self._lock:
-            alive = sum(worker.ready and worker.process.is_alive() for worker in self._workers.values())
-        return PoolHealth(configured=self.settings.workers, alive=alive)
+            workers = list(self._workers.values())
+        alive = sum(worker.ready and worker.process.is_alive() for worker in workers)
+        replacing = sum(worker.after_retirement and not worker.ready for worker in workers) + sum(list(self._vacant.values()))
+        return PoolHealth(configured=self.settings.workers, alive=alive, replacing_retired=replacing)
 
     # --- the supervisor thread ------------------------------------------------------------------
 
-    def _spawn(self, slot: int) -> None:
+    def _spawn(self, slot: int, *, after_retirement: bool = False) -> None:
         receiver, sender = self._context.Pipe(duplex=False)
         name = f"{self._boot}.{slot}.{next(self._generation)}"
         process = self._context.Process(
             target=worker_main, args=(name, self._config, sender, self._wake, os.getpid()),
             name=f"keepout-worker-{slot}", daemon=True,
         )
-        process.start()
-        sender.close()
+        try:
+            process.start()
+        finally:
+            sender.close()
         with self._lock:
-            self._workers[slot] = _Worker(slot=slot, name=name, process=process, conn=receiver)
+            self._workers[slot] = _Worker(slot=slot, name=name, process=process, conn=receiver,
+                                          after_retirement=after_retirement)
+
+    def _fill_vacancies(self) -> None:
+        """Start a worker in every vacant slot; a slot whose start fails stays vacant for the next tick."""
+        for slot, retired in list(self._vacant.items()):
+            if self._stopping.is_set():
+                return
+            try:
+                self._spawn(slot, after_retirement=retired)
+            except Exception:
+                _log.exception("could not start a worker in slot %d; trying again", slot)
+                continue
+            del self._vacant[slot]
 
     def _supervise(self) -> None:
         while not self._stopping.is_set():
@@ -202,8 +279,10 @@ class WorkerPool:
             else:
                 self._drain(worker)
         for worker in {w.name: w for w in exited}.values():
-            self._replace(worker)
+            self._retire(worker)
+        self._fill_vacancies()
         self._enforce_timeouts()
+        self._catch_up_on_storage()
         self._housekeeping()
 
     def _drain(self, worker: _Worker) -> None:
@@ -214,65 +293,141 @@ class WorkerPool:
             pass  # the worker is gone; its sentinel reports it
 
     def _on_message(self, worker: _Worker, message: tuple) -> None:
-        if message[0] == "ready":
+        kind = message[0]
+        if kind == "ready":
             worker.ready = True
             self.metrics.workers_alive.set(self.health().alive)
-        elif message[0] == "started":
+        elif kind == "started":
+            _, claim, job_id, job_kind, cost, created_at = message
             with self._lock:
-                worker.current = (message[1], time.monotonic())
-                if worker.cancelled_claim == message[1]:
-                    worker.kill_if_running(message[1], "cancel")
-        elif message[0] == "finished":
-            _, claim, kind, status, solve_s, run_s = message
+                worker.current = _Run(claim, job_id, job_kind, time.monotonic(), self.settings.timeout_s(cost))
+                if worker.cancelled_claim == claim:
+                    worker.kill_if_running(claim, "cancel")
+            job_event("running", job_id, kind=job_kind, cost=cost, wait_s=max(0.0, time.time() - created_at),
+                      worker=worker.name)
+        elif kind == "stalled":
+            with self._lock:
+                if worker.current is not None and worker.current.claim == message[1]:
+                    worker.current.timeout_s = None  # solved already: a full disk is no reason to kill it
+        elif kind == "finished":
+            _, claim, job_id, job_kind, status, solve_s, run_s, rss_bytes = message
             with self._lock:
                 worker.current = None
                 if worker.cancelled_claim == claim:
                     worker.cancelled_claim = None
-            self.metrics.finished.labels(kind=kind, status=status).inc()
+            if status != "cancelled":  # a cancel is logged by the request that made it
+                job_event(status, job_id, kind=job_kind, solve_s=solve_s, run_s=run_s, worker=worker.name)
+            self.metrics.finished.labels(kind=job_kind, status=status).inc()
             if solve_s is not None:
-                self.metrics.solve_seconds.labels(kind=kind).observe(solve_s)
-            self.metrics.run_seconds.labels(kind=kind).observe(run_s)
+                self.metrics.solve_seconds.labels(kind=job_kind).observe(solve_s)
+            self.metrics.run_seconds.labels(kind=job_kind).observe(run_s)
+            if rss_bytes is not None:
+                self.metrics.worker_rss_bytes.labels(slot=str(worker.slot)).set(rss_bytes)
+        elif kind == "retiring":
+            worker.stop_reason = "recycle"
+            _log.info("worker %s retires (%s); a new one takes its slot", worker.name, message[1])
 
-    def _replace(self, worker: _Worker) -> None:
-        self._drain(worker)
-        worker.process.join(timeout=1)
-        code = worker.process.exitcode
-        reason = worker.stop_reason or "crash"
-        if reason == "crash":
-            _log.error("worker %s exited with code %s", worker.name, code)
+    def _retire(self, worker: _Worker) -> None:
+        """A worker exited: queue its runs again (or fail them after max_attempts), and free its slot."""
+        try:
+            self._drain(worker)  # a "retiring" message may still be in the pipe
+            worker.process.join(timeout=1)
+            code = worker.process.exitcode
+            reason = worker.stop_reason or "crash"
+            if reason == "crash":
+                _log.error("worker %s exited with code %s", worker.name, code)
+            self.metrics.worker_restarts.labels(reason=reason).inc()
+            self._unreleased[worker.name] = worker.stop_reason is None
+            self._release_runs(worker.name, code)
+        except Exception:
+            _log.exception("could not settle the runs of worker %s; trying again", worker.name)
+        finally:
+            with self._lock:
+                if self._workers.get(worker.slot) is worker:
+                    del self._workers[worker.slot]
+            try:
+                worker.conn.close()
+            except OSError:
+                pass
+            self.metrics.workers_alive.set(self.health().alive)
+            if not self._stopping.is_set():
+                self._vacant[worker.slot] = worker.stop_reason == "recycle"
+
+    def _release_runs(self, name: str, code: int | None = None) -> None:
+        count_attempt = self._unreleased[name]
         crash = failure(WorkerCrashed(f"the worker process running this job exited with code {code}, "
                                       f"{self.settings.max_attempts} time(s)"))
-        for claim in self.store.running_claims(worker.name):
-            self.store.release(claim, max_attempts=self.settings.max_attempts, problem=crash,
-                               count_attempt=worker.stop_reason is None)
-        worker.conn.close()
-        self.metrics.worker_restarts.labels(reason=reason).inc()
-        self.metrics.workers_alive.set(self.health().alive)
-        if not self._stopping.is_set():
-            self._spawn(worker.slot)
+        for claim, job_id in self.store.running_jobs(name):
+            outcome = self.store.release(claim, max_attempts=self.settings.max_attempts, problem=crash,
+                                         count_attempt=count_attempt)
+            if outcome is not None:
+                job_event(outcome, job_id, cause="worker-exited", exit_code=code)
+        del self._unreleased[name]
+
+    def _requeue_interrupted(self) -> None:
+        crashed = failure(WorkerCrashed(
+            f"the server stopped while running this job, {self.settings.max_attempts} time(s)"))
+        try:
+            # This boot's own runs (claimed by workers started meanwhile) are alive: left alone.
+            requeued, failed = self.store.requeue_interrupted(max_attempts=self.settings.max_attempts, problem=crashed,
+                                                              boot=f"{self._boot}.")
+        except sqlite3.Error as error:
+            self._storage.trouble("re-queueing the runs interrupted by the previous stop", error)
+            return
+        self._requeue_pending = False
+        if requeued or failed:
+            _log.warning("of the job(s) interrupted by the previous stop, %d re-queued and %d failed after "
+                         "max_attempts = %d", requeued, failed, self.settings.max_attempts)
+
+    def _catch_up_on_storage(self) -> None:
+        """Writes that failed earlier (a full disk): the start's re-queue, and exited workers' runs."""
+        if self._requeue_pending:
+            self._requeue_interrupted()
+        for name in list(self._unreleased):
+            try:
+                self._release_runs(name)
+            except sqlite3.Error as error:
+                self._storage.trouble(f"re-queueing the runs of exited worker {name}", error)
+                return
+        if not self._requeue_pending and not self._unreleased:
+            self._storage.cleared("the supervisor's writes to the store")
 
     def _enforce_timeouts(self) -> None:
-        limit = self.settings.job_timeout_s
         now = time.monotonic()
         with self._lock:
-            overdue = [(w, w.current[0]) for w in self._workers.values() if w.current is not None and now - w.current[1] > limit]
-        for worker, claim in overdue:
-            timed_out = failure(JobTimedOut(f"the run exceeded job_timeout_s = {limit:g} s and was stopped"))
-            # Fenced on the claim: False when the run finished meanwhile, and then its worker is left alone.
-            if self.store.fail(claim, timed_out):
+            overdue = [(w, w.current) for w in self._workers.values()
+                       if w.current is not None and w.current.timeout_s is not None and now - w.current.started > w.current.timeout_s]
+        for worker, run in overdue:
+            assert run.timeout_s is not None
+            timed_out = failure(JobTimedOut(
+                f"the run exceeded its timeout of {run.timeout_s:g} s (KEEPOUT_JOB_TIMEOUT_MIN_S plus "
+                f"KEEPOUT_JOB_TIMEOUT_MS_PER_COST per unit of its cost, at most KEEPOUT_JOB_TIMEOUT_S) and was stopped"))
+            try:
+                # Fenced on the claim: False when the run finished meanwhile, and then its worker is left alone.
+                failed = self.store.fail(run.claim, timed_out)
+            except sqlite3.Error as error:
+                self._storage.trouble(f"failing the overdue job {run.job_id}", error)
+                continue
+            if failed:
+                job_event("failed", run.job_id, kind=run.kind, cause="timeout", timeout_s=run.timeout_s)
                 with self._lock:
-                    worker.kill_if_running(claim, "timeout")
+                    worker.kill_if_running(run.claim, "timeout")
 
     def _housekeeping(self, *, force: bool = False) -> None:
         """Every _HOUSEKEEPING_INTERVAL_S: sweep orphaned partial recordings, purge jobs past retention."""
         if not force and time.monotonic() < self._next_housekeeping:
             return
         self._next_housekeeping = time.monotonic() + _HOUSEKEEPING_INTERVAL_S
-        # A run is stopped after job_timeout_s, so a partial file untouched for longer has no writer left.
-        _sweep_partials(self.settings.recordings_dir, older_than_s=self.settings.job_timeout_s)
+        # A rendering is stopped after recording_timeout_s, so a partial file untouched for longer has no writer left.
+        _sweep_partials(self.settings.recordings_dir, older_than_s=self.settings.recording_timeout_s)
         days = self.settings.retention_days
         if days is not None:
-            for job_id in self.store.purge_finished_before(time.time() - days * 86400.0):
+            try:
+                purged = self.store.purge_finished_before(time.time() - days * 86400.0)
+            except sqlite3.Error as error:
+                self._storage.trouble("purging jobs past retention", error)
+                return
+            for job_id in purged:
                 recording_path(self.settings.recordings_dir, job_id).unlink(missing_ok=True)
 
 
@@ -301,6 +456,27 @@ def _die_with_parent(parent_pid: int) -> None:
         os._exit(0)
 
 
+_PAGE_BYTES = os.sysconf("SC_PAGE_SIZE") if hasattr(os, "sysconf") else 4096
+
+
+def rss_bytes() -> int | None:
+    """This process's resident memory (Linux), or None where /proc is not there."""
+    try:
+        with open("/proc/self/statm", "rb") as statm:
+            return int(statm.read().split()[1]) * _PAGE_BYTES
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def retirement_reason(config: WorkerConfig, jobs_run: int, rss: int | None) -> str | None:
+    """Why a worker should exit after its latest job (and be replaced), or None to go on."""
+    if config.max_jobs and jobs_run >= config.max_jobs:
+        return f"ran {jobs_run} jobs, worker_max_jobs = {config.max_jobs}"
+    if config.max_rss_mb and rss is not None and rss > config.max_rss_mb * 2**20:
+        return f"resident memory {rss / 2**20:.0f} MB after a job, worker_max_rss_mb = {config.max_rss_mb:g}"
+    return None
+
+
 def worker_main(name: str, config: WorkerConfig, conn: Connection, wake: Any, parent_pid: int) -> None:
     _die_with_parent(parent_pid)
     # Ctrl-C reaches the whole process group; the API decides when workers stop.
@@ -316,15 +492,29 @@ def worker_main(name: str, config: WorkerConfig, conn: Connection, wake: Any, pa
     SHAPE_CACHE.set_budget_mb(config.shape_cache_mb)
 
     store = JobStore(config.database_path, synchronous="NORMAL")
+    storage = _Throttled(_log)
     conn.send(("ready",))
+    jobs_run = 0
     while os.getppid() == parent_pid:
-        job = store.claim(name) if store.queued_count() else None
+        try:
+            job = store.claim(name, config.lanes) if store.has_queued() else None
+        except sqlite3.Error as error:  # e.g. the disk is full: claiming is a write
+            storage.trouble("claiming a job", error)
+            time.sleep(_STORAGE_RETRY_MAX_S)
+            continue
+        storage.cleared("claiming jobs")
         if job is None:
             wake.acquire(timeout=_IDLE_POLL_S)
             continue
-        conn.send(("started", job.claim, job.kind))
-        outcome = run_job(job, store, config)
-        conn.send(("finished", job.claim, job.kind, outcome.status, outcome.solve_s, outcome.run_s))
+        conn.send(("started", job.claim, job.id, job.kind, job.cost, job.created_at))
+        outcome = run_job(job, store, config, on_stall=lambda claim=job.claim: conn.send(("stalled", claim)))
+        jobs_run += 1
+        rss = rss_bytes()
+        conn.send(("finished", job.claim, job.id, job.kind, outcome.status, outcome.solve_s, outcome.run_s, rss))
+        reason = retirement_reason(config, jobs_run, rss)
+        if reason is not None:
+            conn.send(("retiring", reason))
+            return
 
 
 @dataclass(frozen=True)
@@ -334,8 +524,22 @@ class Outcome:
     run_s: float
 
 
-def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig) -> Outcome:
-    """Run one claimed job to its end and record it; every exception becomes a failed job with its problem."""
+def _parsed(job: ClaimedJob, context: dict[str, Any]) -> Scenario | LearnRequest:
+    if job.kind == "solve":
+        return Scenario.model_validate_json(job.request, context=context)
+    # A request may be stored with explicit nulls for the sources it leaves out (as requests were
+    # canonicalised before nulls were refused): left out is what they meant.
+    request = {name: value for name, value in json.loads(job.request).items() if value is not None}
+    return LearnRequest.model_validate(request, context=context)
+
+
+def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *,
+            on_stall: Callable[[], None] | None = None) -> Outcome:
+    """Run one claimed job to its end and record it; every exception becomes a failed job with its problem.
+
+    If the store cannot take the outcome (a full disk), ``on_stall`` is called once and storing is
+    retried until it can: the result is not thrown away, and the job stays running meanwhile.
+    """
     import core
 
     started = time.perf_counter()
@@ -344,15 +548,13 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig) -> Outcome:
     problem: dict[str, Any] | None = None
     context = {"limits": config.limits}
     try:
-        if job.kind == "solve":
-            model: Scenario | LearnRequest = Scenario.model_validate_json(job.request, context=context)
-            began = time.perf_counter()
+        model = _parsed(job, context)
+        began = time.perf_counter()
+        if isinstance(model, Scenario):
             result = core.solve(model, soft=bool(job.options.get("soft", False)))
         else:
             from core import learn  # lazily: learning pulls in more of core than solving does
 
-            model = LearnRequest.model_validate_json(job.request, context=context)
-            began = time.perf_counter()
             result = learn(model, progress=_ProgressReporter(store, job.claim))
         solve_s = time.perf_counter() - began
         result_json = result.model_dump_json()
@@ -367,8 +569,27 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig) -> Outcome:
         _log.warning("job %s failed", job.id, exc_info=True)
         problem = failure(exc, job_id=job.id)
         status, message = "failed", failure_message(problem)
-    stored = store.finish(job.claim, status, message, result=result_json, problem=problem)
+    stored = _store_outcome(store, job, status, message, result_json, problem, on_stall)
     return Outcome(status=status if stored else "cancelled", solve_s=solve_s, run_s=time.perf_counter() - started)
+
+
+def _store_outcome(store: JobStore, job: ClaimedJob, status: str, message: str, result: str | None,
+                   problem: dict[str, Any] | None, on_stall: Callable[[], None] | None) -> bool:
+    delay_s = _STORAGE_RETRY_FIRST_S
+    storage = _Throttled(_log)
+    while True:
+        try:
+            stored = store.finish(job.claim, status, message, result=result, problem=problem)
+        except sqlite3.Error as error:
+            if on_stall is not None:
+                on_stall()
+                on_stall = None
+            storage.trouble(f"storing the outcome of job {job.id}", error)
+            time.sleep(delay_s)
+            delay_s = min(2 * delay_s, _STORAGE_RETRY_MAX_S)
+            continue
+        storage.cleared(f"storing the outcome of job {job.id}")
+        return stored
 
 
 class _ProgressReporter:
@@ -384,5 +605,7 @@ class _ProgressReporter:
         now = time.monotonic()
         if now - self._last >= _PROGRESS_INTERVAL_S:
             self._last = now
-            self.store.report_progress(self.claim, self._fraction, message)
-
+            try:
+                self.store.report_progress(self.claim, self._fraction, message)
+            except sqlite3.Error:
+                pass  # progress is advisory: a store that cannot take it now must not fail the job

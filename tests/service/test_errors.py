@@ -111,8 +111,7 @@ def test_a_deeply_nested_body_is_422_not_a_crash(client):
     assert body["errors"][0]["type"] == "json_invalid" and "recursion" in body["errors"][0]["detail"]
 
 
-def test_cursors_out_of_the_sequence_range_are_422(client):
-    for seq in (2**70, 2**63, 0, -5):
-        cursor = base64.urlsafe_b64encode(str(seq).encode()).decode().rstrip("=")
+def test_cursors_the_api_did_not_hand_out_are_422(client):
+    for cursor in (f"{2**70:x}", f"{2**63:016x}", "", "MTA", base64.urlsafe_b64encode(b"5").decode()):
         (error,) = problem(client.get("/v1/jobs", params={"cursor": cursor}), 422)["errors"]
-        assert error["field"] == "cursor" and error["in"] == "query", seq
+        assert error["field"] == "cursor" and error["in"] == "query", cursor

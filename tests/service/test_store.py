@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import base64
 import sqlite3
 import threading
 import time
 
 import pytest
 
-from service.store import IdempotencyMismatch, JobStore, decode_cursor
+from service.store import IdempotencyMismatch, JobStore, Lanes, TooManyActiveJobs, decode_cursor, encode_cursor
 
 
 @pytest.fixture
@@ -97,11 +96,55 @@ def test_pages_are_newest_first_and_forged_cursors_refused(store):
         store.page(cursor="%%%")
 
 
-@pytest.mark.parametrize("seq", [0, -1, 2**63, 2**70])
-def test_cursors_outside_the_sequence_range_are_refused(seq):
-    forged = base64.urlsafe_b64encode(str(seq).encode()).decode()
+@pytest.mark.parametrize("forged", ["", "MTA", "8000000000000000", "000000000000000A", "0" * 15, "0" * 17, "-000000000000001"])
+def test_cursors_other_than_16_hex_digits_below_2_63_are_refused(forged):
     with pytest.raises(ValueError, match="not a cursor"):
         decode_cursor(forged)
+
+
+def test_every_cursor_in_the_sequence_range_round_trips():
+    for seq in (0, 1, 2**63 - 1):
+        assert decode_cursor(encode_cursor(seq)) == seq
+
+
+def test_big_jobs_never_take_the_last_workers(store):
+    lanes = Lanes(big_cost=1000, big_slots=2)
+    big = [store.submit("solve", "{}", {}, cost=5000)[0].id for _ in range(3)]
+    small = store.submit("solve", "{}", {}, cost=10)[0].id
+    claimed = [store.claim(f"w{i}", lanes).id for i in range(3)]
+    # Two big jobs fill the big lane; the third worker skips the queued big one for the small one behind it.
+    assert claimed == [big[0], big[1], small]
+    assert store.claim("w3", lanes) is None, "the third big job waits for the big lane, not for any worker"
+    (claim,) = store.running_claims("w0")
+    assert store.finish(claim, "succeeded", "ok", result="{}")  # a big run finishing frees the lane
+    assert store.claim("w0", lanes).id == big[2]
+
+
+def test_a_client_over_its_limit_is_refused_but_its_retries_are_answered(store):
+    for _ in range(2):
+        store.submit("solve", "{}", {}, client="a", max_active=2)
+    with pytest.raises(TooManyActiveJobs) as refused:
+        store.submit("solve", "{}", {}, client="a", max_active=2)
+    assert (refused.value.active, refused.value.limit) == (2, 2)
+    store.submit("solve", "{}", {}, client="b", max_active=2)  # another client has its own count
+    first, _ = store.submit("solve", "{}", {}, client="c", max_active=1, idempotency_key="k", fingerprint="f")
+    again, created = store.submit("solve", "{}", {}, client="c", max_active=1, idempotency_key="k", fingerprint="f")
+    assert again.id == first.id and not created, "a retry of an accepted job is not a new job"
+    store.cancel(first.id)  # finished jobs do not count
+    store.submit("solve", "{}", {}, client="c", max_active=1)
+
+
+def test_a_store_made_before_cost_and_client_columns_gains_them(tmp_path):
+    path = tmp_path / "old.sqlite3"
+    with sqlite3.connect(path) as db:
+        db.execute("CREATE TABLE jobs (seq INTEGER PRIMARY KEY AUTOINCREMENT, id TEXT NOT NULL UNIQUE, kind TEXT NOT NULL, "
+                   "status TEXT NOT NULL, progress REAL NOT NULL DEFAULT 0, message TEXT NOT NULL DEFAULT '', "
+                   "created_at REAL NOT NULL, started_at REAL, finished_at REAL, request TEXT NOT NULL, "
+                   "options TEXT NOT NULL DEFAULT '{}', result TEXT, problem TEXT, attempts INTEGER NOT NULL DEFAULT 0, claim TEXT)")
+        db.execute("INSERT INTO jobs (id, kind, status, created_at, request) VALUES ('old', 'solve', 'queued', 0, '{}')")
+    store = JobStore(path, synchronous="NORMAL")
+    assert store.get("old").cost == 0
+    assert store.submit("solve", "{}", {}, cost=7, client="a")[0].cost == 7
 
 
 def test_a_failed_commit_rolls_back_and_leaves_the_store_usable(store):

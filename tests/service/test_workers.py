@@ -3,13 +3,15 @@
 from __future__ import annotations
 
 import json
+import sqlite3
+from pathlib import Path
 
 import pytest
 
 import core
 from schemas import ScenarioLimits
 from service.store import JobStore
-from service.workers import WorkerConfig, run_job
+from service.workers import WorkerConfig, retirement_reason, rss_bytes, run_job
 from tests.builders import paper_scenario
 from tests.service.scenarios import paper_learn_request
 
@@ -72,3 +74,41 @@ def test_a_solved_job_stores_its_result_and_writes_no_recording(setup, tmp_path)
     assert json.loads(store.outcome(job.id).result)["status"] == "solved"
     # Recordings are rendered on download in a process of their own, never in the long-lived worker.
     assert not list(tmp_path.rglob("*.rrd*"))
+
+
+def test_a_result_the_store_cannot_take_is_kept_and_stored_once_it_can(setup, monkeypatch):
+    store, config = setup
+    job, _ = store.submit("solve", json.dumps(paper_scenario()), {"soft": False})
+    real_finish, attempts, stalls = store.finish, [], []
+
+    def full_twice(*args, **kwargs):
+        attempts.append(1)
+        if len(attempts) <= 2:
+            raise sqlite3.OperationalError("database or disk is full")
+        return real_finish(*args, **kwargs)
+
+    monkeypatch.setattr(store, "finish", full_twice)
+    monkeypatch.setattr("service.workers._STORAGE_RETRY_FIRST_S", 0.001)
+    outcome = run_job(store.claim("w"), store, config, on_stall=lambda: stalls.append(1))
+    assert outcome.status == "succeeded" and len(attempts) == 3
+    assert stalls == [1], "the supervisor is told once that the run waits for the store"
+    assert json.loads(store.outcome(job.id).result)["status"] == "solved"
+
+
+def test_a_learn_request_stored_with_explicit_nulls_still_runs(setup):
+    store, config = setup
+    request = {**paper_learn_request(), "demonstrations": None}
+    request["learn"] = {"method": "adam", "max_iterations": 2}
+    job, _ = store.submit("learn", json.dumps(request), {})
+    assert run_job(store.claim("w"), store, config).status == "succeeded", store.get(job.id).message
+
+
+def test_a_worker_retires_after_its_job_count_or_memory_ceiling():
+    config = WorkerConfig(database_path=Path("unused"), limits=ScenarioLimits(), log_level="warning",
+                          max_jobs=3, max_rss_mb=100.0)
+    assert retirement_reason(config, 2, 50 * 2**20) is None
+    assert "worker_max_jobs = 3" in retirement_reason(config, 3, 50 * 2**20)
+    assert "worker_max_rss_mb = 100" in retirement_reason(config, 1, 101 * 2**20)
+    unlimited = WorkerConfig(database_path=Path("unused"), limits=ScenarioLimits(), log_level="warning")
+    assert retirement_reason(unlimited, 10**9, 10**12) is None
+    assert rss_bytes() > 10 * 2**20, "this process's own resident memory, from /proc"

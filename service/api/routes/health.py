@@ -24,12 +24,15 @@ class Readiness(BaseModel):
     workers_configured: int
 
 
-@router.api_route("/livez", methods=["GET", "HEAD"], response_model=Liveness, operation_id="livez", summary="The process answers")
+# HEAD is served but not documented: the document would need a second operation id per probe.
+@router.head("/livez", include_in_schema=False)
+@router.get("/livez", response_model=Liveness, operation_id="livez", summary="The process answers")
 def livez() -> Liveness:
     return Liveness()
 
 
-@router.api_route("/readyz", methods=["GET", "HEAD"], response_model=Readiness, operation_id="readyz", summary="Storage and workers are up",
+@router.head("/readyz", include_in_schema=False)
+@router.get("/readyz", response_model=Readiness, operation_id="readyz", summary="Storage and workers are up",
             responses=documented(503))
 def readyz(store: StoreDep, pool: PoolDep) -> Readiness:
     try:

@@ -9,6 +9,7 @@ from fastapi.responses import FileResponse
 
 from schemas import Job, JobKind, JobPage, JobStatus, LearnRequest, LearnResult, Scenario, SolveResult
 from service.deps import (
+    ClientDep,
     IdempotencyKeyDep,
     JobDep,
     JobIdDep,
@@ -33,33 +34,63 @@ from service.problems import (
     JobNotFinished,
     NotFound,
     RecordingUnavailable,
+    RETRY_AFTER_S,
+    TooManyJobs,
+    documented,
     invalid_parameter,
 )
+from service.examples import PAPER_LEARN_REQUEST, PAPER_SCENARIO
+from service.logs import job_event
 from service.recorder import RecordingFailed, recording_path
-from service.store import ACTIVE, IdempotencyMismatch, InvalidCursor
+from service.settings import Settings
+from service.store import ACTIVE, CURSOR_PATTERN, IdempotencyMismatch, InvalidCursor, TooManyActiveJobs
 
 router = APIRouter(prefix="/v1", tags=["jobs"], dependencies=[Depends(require_api_key)])
 
-_ACCEPTED = {202: {"description": "Accepted: the queued job; `Location` points at it."}}
+_RETRY_AFTER = {"Retry-After": {"description": "Seconds to wait before retrying.", "schema": {"type": "integer"}}}
+# From a submission's 202, where the job can be followed: what clients (and a fuzzer) do next.
+_JOB_ID = {"job_id": "$response.body#/id"}
+_JOB_LINKS = {
+    "GetJob": {"operationId": "get_job", "parameters": _JOB_ID, "description": "Poll the job."},
+    "GetJobResult": {"operationId": "get_job_result", "parameters": _JOB_ID, "description": "Its result, once finished."},
+    "PurgeJob": {"operationId": "cancel_job", "parameters": {**_JOB_ID, "purge": True},
+                 "description": "Cancel the job and delete it with its result."},
+}
+_SUBMIT_RESPONSES = {
+    202: {"description": "Accepted: the queued job; `Location` points at it.", "links": _JOB_LINKS},
+    **documented(408, 415),
+    429: {**documented(429)[429], "headers": _RETRY_AFTER},
+    503: {**documented(503)[503], "description": "The job store cannot be written now (e.g. its disk is full); "
+          "nothing was stored: retry after `Retry-After` seconds", "headers": _RETRY_AFTER},
+}
 
 
-def _body_schema(model: type) -> dict:
+def _body_schema(model: type, summary: str, example: dict) -> dict:
     return {"requestBody": {"required": True, "content": {"application/json": {
-        "schema": {"$ref": f"#/components/schemas/{model.__name__}"}}}}}
+        "schema": {"$ref": f"#/components/schemas/{model.__name__}"},
+        "examples": {"paper": {"summary": summary, "value": example}}}}}}
 
 
-def _accept(kind: JobKind, submission: Submission, options: dict, key: str | None,
-            store: StoreDep, pool: PoolDep, metrics: MetricsDep, response: Response) -> Job:
+def _accept(kind: JobKind, submission: Submission, options: dict, key: str | None, client: str,
+            settings: Settings, store: StoreDep, pool: PoolDep, metrics: MetricsDep, response: Response) -> Job:
     try:
         job, created = store.submit(kind, submission.canonical, options, idempotency_key=key,
-                                    fingerprint=submission.fingerprint(kind, options))
+                                    fingerprint=submission.fingerprint(kind, options), cost=submission.cost,
+                                    client=client, max_active=settings.max_active_jobs_per_client)
     except IdempotencyMismatch as mismatch:
         raise IdempotencyKeyReused(
             "this Idempotency-Key was first used with another request body; use a new key for a new request"
         ) from mismatch
+    except TooManyActiveJobs as refusal:
+        metrics.rejected.labels(cause="too-many-jobs").inc()
+        raise TooManyJobs(
+            f"this client already has {refusal.active} queued or running job(s), the limit "
+            f"(KEEPOUT_MAX_ACTIVE_JOBS_PER_CLIENT = {refusal.limit}); retry once some have finished",
+            headers={"Retry-After": str(RETRY_AFTER_S)}) from refusal
     if created:
         metrics.submitted.labels(kind=kind).inc()
         pool.notify()
+        job_event("queued", job.id, kind=kind, cost=submission.cost, client=client)
     else:
         response.headers["Idempotent-Replayed"] = "true"
     response.headers["Location"] = job.links.self
@@ -67,26 +98,28 @@ def _accept(kind: JobKind, submission: Submission, options: dict, key: str | Non
 
 
 @router.post("/solve", status_code=202, response_model=Job, operation_id="submit_solve",
-             summary="Queue a forward solve of a scenario",
-             responses=_ACCEPTED, openapi_extra=_body_schema(Scenario))
-def submit_solve(submission: ScenarioBody, store: StoreDep, pool: PoolDep, metrics: MetricsDep, response: Response,
-                 idempotency_key: IdempotencyKeyDep = None,
+             summary="Queue a forward solve of a scenario", responses=_SUBMIT_RESPONSES,
+             openapi_extra=_body_schema(Scenario, "The paper's two-robot crossing", PAPER_SCENARIO))
+def submit_solve(submission: ScenarioBody, client: ClientDep, settings: SettingsDep, store: StoreDep, pool: PoolDep,
+                 metrics: MetricsDep, response: Response, idempotency_key: IdempotencyKeyDep = None,
                  soft: Annotated[bool, Query(description="If infeasible, return the least-violating plan.")] = False) -> Job:
-    return _accept("solve", submission, {"soft": soft}, idempotency_key, store, pool, metrics, response)
+    return _accept("solve", submission, {"soft": soft}, idempotency_key, client, settings, store, pool, metrics, response)
 
 
 @router.post("/learn", status_code=202, response_model=Job, operation_id="submit_learn",
-             summary="Queue learning hyperplane parameters from observed trajectories",
-             responses=_ACCEPTED, openapi_extra=_body_schema(LearnRequest))
-def submit_learn(submission: LearnBody, store: StoreDep, pool: PoolDep, metrics: MetricsDep, response: Response,
-                 idempotency_key: IdempotencyKeyDep = None) -> Job:
-    return _accept("learn", submission, {}, idempotency_key, store, pool, metrics, response)
+             summary="Queue learning hyperplane parameters from observed trajectories", responses=_SUBMIT_RESPONSES,
+             openapi_extra=_body_schema(LearnRequest, "Learn the paper's (omega, rho) from its observed crossing",
+                                        PAPER_LEARN_REQUEST))
+def submit_learn(submission: LearnBody, client: ClientDep, settings: SettingsDep, store: StoreDep, pool: PoolDep,
+                 metrics: MetricsDep, response: Response, idempotency_key: IdempotencyKeyDep = None) -> Job:
+    return _accept("learn", submission, {}, idempotency_key, client, settings, store, pool, metrics, response)
 
 
 @router.get("/jobs", response_model=JobPage, operation_id="list_jobs", summary="A page of jobs, newest first")
 def list_jobs(store: StoreDep, status: JobStatus | None = None, kind: JobKind | None = None,
               limit: Annotated[int, Query(ge=1, le=1000)] = 50,
-              cursor: Annotated[str | None, Query(description="next_cursor of the previous page")] = None) -> JobPage:
+              cursor: Annotated[str | None, Query(description="next_cursor of the previous page",
+                                                  pattern=CURSOR_PATTERN)] = None) -> JobPage:
     try:
         return store.page(status=status, kind=kind, limit=limit, cursor=cursor)
     except InvalidCursor as error:
@@ -138,6 +171,8 @@ async def get_job_recording(stored: RecordingDep, settings: SettingsDep, recorde
 def cancel_job(job_id: JobIdDep, store: StoreDep, pool: PoolDep, settings: SettingsDep,
                purge: Annotated[bool, Query(description="Delete the job, its result and recording.")] = False) -> Job | Response:
     cancelled = found(store.cancel(job_id), job_id)  # the lookup is the cancel's own transaction
+    if cancelled.previous in ACTIVE:
+        job_event("cancelled", job_id, kind=cancelled.job.kind, was=cancelled.previous)
     if cancelled.previous == "running" and cancelled.claim is not None:
         pool.stop_run(cancelled.claim)
     if purge:
