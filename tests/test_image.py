@@ -1,5 +1,6 @@
-"""The Docker image (issue 8): built from this repository, a fresh container answers /readyz without
-recompiling the numba kernels and solves the paper's example through the HTTP API.
+"""The Docker image (issue 8): built from this repository, a fresh container answers /readyz, its
+workers load the numba kernels from the image's cache instead of compiling them, and it solves the
+paper's example through the HTTP API.
 
 Skipped only when no Docker engine answers `docker info`. Deselect with `-m "not image"`.
 The base image: $KEEPOUT_TEST_BASE_IMAGE if set, else local/python:3.11-bookworm when that image
@@ -29,6 +30,8 @@ NUMBA_CACHE_DIR = "/var/cache/keepout/numba"  # the Dockerfile's NUMBA_CACHE_DIR
 BUILD_TIMEOUT_S = 1500  # a cold build downloads ~0.5 GB of wheels and compiles the kernels
 READY_TIMEOUT_S = 120
 JOB_TIMEOUT_S = 120
+WORKERS = 2
+KERNELS_READY = "Riccati kernels ready: "  # each worker logs it, then how: "loaded from cache" or "compiled"
 TERMINAL = {"succeeded", "failed", "cancelled"}
 
 
@@ -75,7 +78,8 @@ def container(image: str):
     name = f"keepout-test-{uuid.uuid4().hex[:12]}"
     api_key = secrets.token_hex(16)  # the image binds 0.0.0.0, where the service refuses to run without one
     # Docker picks a free localhost port: no race between choosing one and binding it.
-    _docker("run", "-d", "--name", name, "-e", f"KEEPOUT_API_KEY={api_key}", "-p", "127.0.0.1::8000", image)
+    _docker("run", "-d", "--name", name, "-e", f"KEEPOUT_API_KEY={api_key}", "-e", f"KEEPOUT_WORKERS={WORKERS}",
+            "-p", "127.0.0.1::8000", image)
     try:
         mapping = _docker("port", name, "8000/tcp").stdout.split()[0]  # e.g. 127.0.0.1:32768
         yield name, f"http://{mapping}", api_key
@@ -101,6 +105,20 @@ def _wait_ready(name: str, base_url: str) -> float:
     pytest.fail(f"/readyz not 200 within {READY_TIMEOUT_S} s:\n{(logs.stdout + logs.stderr)[-4000:]}")
 
 
+def _kernel_loads(name: str) -> list[str]:
+    """How each worker got its kernels, once all have (workers load them in the background)."""
+    deadline = time.monotonic() + READY_TIMEOUT_S
+    while True:
+        logs = _docker("logs", name, check=False)
+        loads = [line.split(KERNELS_READY, 1)[1] for line in (logs.stdout + logs.stderr).splitlines() if KERNELS_READY in line]
+        if len(loads) >= WORKERS:
+            return loads
+        if time.monotonic() > deadline:
+            pytest.fail(f"{len(loads)} of {WORKERS} workers loaded the kernels within {READY_TIMEOUT_S} s:\n"
+                        f"{(logs.stdout + logs.stderr)[-4000:]}")
+        time.sleep(0.25)
+
+
 def _numba_cache_writes(name: str) -> list[str]:
     """Files the container added or changed in the image's numba cache: any means it compiled."""
     changed = _docker("diff", name).stdout.splitlines()
@@ -111,7 +129,9 @@ def test_fresh_container_serves_a_solve(container, record_property):
     name, base_url, api_key = container
     ready_s = _wait_ready(name, base_url)
     record_property("ready_s", round(ready_s, 2))
-    assert _numba_cache_writes(name) == [], "the workers recompiled kernels the image should have cached"
+    loads = _kernel_loads(name)
+    assert all(how.startswith("loaded from cache") for how in loads), loads
+    assert _numba_cache_writes(name) == [], "the workers compiled kernels the image should have cached"
 
     with httpx.Client(base_url=base_url, headers={"X-API-Key": api_key}, timeout=10.0) as client:
         submitted = client.post("/v1/solve", content=EXAMPLE.read_bytes(), headers={"content-type": "application/json"})
