@@ -1,6 +1,6 @@
 """A primal-dual interior-point method for the game's stage-wise QP; each Newton step is a Riccati sweep.
 
-The problem, in scaled units (core/riccati_ipm.py builds it):
+The problem, in scaled units (core/forward/solvers/riccati_ipm.py builds it):
 
     min  sum_k 1/2 x_k' diag(q_k) x_k + 1/2 u_k' diag(r) u_k
     s.t. x_{k+1} = A x_k + B u_k + drift          x_0 given; A = I_N (x) A_robot, B = diag(B_i)
@@ -24,9 +24,18 @@ Two choices make it fast:
 - It is compiled with numba, in explicit loops whose block sizes (the robot's state and control
   dimensions) are compile-time constants, so they unroll: the matrices have a few dozen entries,
   where a BLAS call's overhead would cost more than the arithmetic.
+
+Layout: ``_solve`` is the method in prose, one call per step: ``_start``; then in every iteration
+``_costates`` and ``_residuals`` (the convergence test), ``_barrier_weights``, ``_factorize``,
+``_direction`` for the predictor and, after ``_centring_target``, for the corrector, ``_step_length``
+and ``_take_step``; last ``_to_state_coordinates``. The steps share two containers of arrays:
+``StageData``, the problem in w-coordinates (read only), and ``Workspace``, everything the iterations
+write (allocated once, before the first iteration).
 """
 
 from __future__ import annotations
+
+from collections import namedtuple
 
 import numpy as np
 from numba import literally, njit
@@ -40,17 +49,47 @@ SOLVED, MAX_ITERATIONS, NUMERICAL_FAILURE = 0, 1, 2
 # an iterate within this factor of every tolerance whose next Newton step is no longer finite or
 # is blocked below BLOCKED_STEP by the boundary (rounding, not progress, then decides the step).
 STALL_FACTOR, ROUNDING_FLOOR, BLOCKED_STEP = 100.0, 1e-12, 0.1
-# Slacks of the hyperplane rows start at least this far from zero (scaled metres): 1.0 cost the
-# reference set-up 30 iterations and a random velocity case its convergence, 0.1 took 20 and
-# solved it; over 31 feasible cases the mean fell from 18.7 to 16.3 iterations (paper 17 -> 15).
+# Slacks of the hyperplane rows start at least this far from zero (scaled metres, rows of order
+# one): positive, so no step is blocked at the start, but small, because the rows that bind have
+# zero slack at the solution and a start far from it costs iterations (a floor of 1.0 takes about
+# 1.5 times as many on the reference set-ups).
 INITIAL_ROW_SLACK = 0.1
 
+# The entry points, callable from Python.
 _jit = njit(cache=True, nogil=True, error_model="numpy")
+# Everything else is called only from compiled code, so it needs no wrapper converting Python objects
+# (unboxing a workspace of ~40 arrays is much code to compile, for every function that takes one).
+_internal = njit(cache=True, nogil=True, error_model="numpy", no_cpython_wrapper=True)
+# Inlined by numba into their caller. A compiled function counts a reference to every array of the
+# tuples it receives, on entry and on exit, and numba prunes those counts only in a function that calls
+# no other (after LLVM's inlining); the callees of _direction and _step_length are inlined to make
+# them such leaves, as they run twice an iteration.
+_inlined = njit(cache=True, nogil=True, error_model="numpy", no_cpython_wrapper=True, inline="always")
+
+# The stage data in w-coordinates: A^k and A^-k (K+1, nxr, nxr); b_hat (K, N, nxr, d) = A^-(k+1) B_i;
+# d_hat (K, N*nxr) = A^-(k+1) drift; q_hat (K+1, N, nxr, nxr) = A^k' diag(q_k) A^k per robot;
+# rows (K+1, C, nxr) the couples' rows on a robot's w-block; and the data used as given.
+StageData = namedtuple("StageData", (
+    "powers", "inverse_powers", "b_hat", "d_hat", "q_hat", "rows", "couples", "offsets", "r_diag", "u_max"))
+
+# Shapes: states (K+1, N*nxr), controls and box rows (K, N*d), hyperplane rows (K+1, C) (row 0, x_0's,
+# is unused), y and y_size (K+2, N*nxr) (y_{K+1} = 0 closes the backward recursion).
+Workspace = namedtuple("Workspace", (
+    # the iterate: states, controls, costates (and the magnitudes they are summed from), slacks, multipliers
+    "w", "u", "y", "y_size", "s_h", "lam_h", "s_lo", "lam_lo", "s_hi", "lam_hi",
+    # residuals of stationarity in u and of the inequality rows; barrier weights lam/s
+    "r_u", "r_h", "r_lo", "r_hi", "sigma_h", "sigma_lo", "sigma_hi",
+    # the factorization: value Hessians P_k, gains, Cholesky factors of H_uu, and its scratch
+    "value_hessians", "gains", "factors", "bp", "huu", "floors",
+    # the right-hand side: complementarity residuals c and the reduced gradients; the sweep's vectors
+    "c_h", "c_lo", "c_hi", "q_rhs", "r_rhs", "linear", "feedforward",
+    # the direction
+    "dw", "du", "ds_h", "dl_h", "ds_lo", "dl_lo", "ds_hi", "dl_hi"))
 
 
 # --- small dense pieces ----------------------------------------------------------------------------
 
-@_jit
+@_internal
 def _cholesky(matrix, floors, factors, k):
     """Lower Cholesky factor L of H_uu = R~ + B'PB into factors[k], with 1/L_ii on its diagonal (the
     solves then multiply instead of divide).
@@ -71,7 +110,7 @@ def _cholesky(matrix, floors, factors, k):
                 factors[k, i, j] = acc * factors[k, j, j]
 
 
-@_jit
+@_inlined
 def _max_step(values, steps, alpha):
     """Largest alpha' <= alpha keeping values + alpha'*steps >= 0."""
     for i in range(values.shape[0]):
@@ -83,10 +122,39 @@ def _max_step(values, steps, alpha):
     return alpha
 
 
-# --- the stage data in drift-free coordinates ------------------------------------------------------
+@_internal
+def _row_value(rows, couples, k, c, w, nxr):
+    """n'(p_ego - p_obs) at step k from w: the row acts on ego's block and, negated, on the obstacle's."""
+    ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
+    acc = 0.0
+    for j in range(nxr):
+        acc += rows[k, c, j] * (w[k, ego + j] - w[k, obstacle + j])
+    return acc
 
-@_jit
-def _transformed_data(a_robot, a_inverse, b_robots, drift, q_diag, couples, normals, nxr, d):
+
+@_internal
+def _rollout_step(b_hat, w, u, k, nxr, d):
+    """w[k+1] = w[k] + B_k u[k] (drift-free coordinates)."""
+    for r in range(b_hat.shape[1]):
+        for i in range(nxr):
+            acc = w[k, r * nxr + i]
+            for j in range(d):
+                acc += b_hat[k, r, i, j] * u[k, r * d + j]
+            w[k + 1, r * nxr + i] = acc
+
+
+@_internal
+def _rollout(b_hat, d_hat, w, u, k, nxr, d):
+    """w[k+1] = w[k] + B_k u[k] + d_k: the iterate's states, always the rollout of its controls."""
+    _rollout_step(b_hat, w, u, k, nxr, d)
+    for i in range(w.shape[1]):
+        w[k + 1, i] += d_hat[k, i]
+
+
+# --- the stage data and the workspace --------------------------------------------------------------
+
+@_internal
+def _stage_data(a_robot, a_inverse, b_robots, drift, q_diag, r_diag, couples, normals, offsets, u_max, nxr, d):
     """Powers of A, and B, drift, the state Hessian and the hyperplane rows in w-coordinates."""
     steps = q_diag.shape[0] - 1
     n_robots = b_robots.shape[0]
@@ -138,35 +206,175 @@ def _transformed_data(a_robot, a_inverse, b_robots, drift, q_diag, couples, norm
         for c in range(n_c):
             for j in range(nxr):
                 rows[k, c, j] = normals[k, c, 0] * powers[k, 0, j] + normals[k, c, 1] * powers[k, 1, j]
-    return powers, inverse_powers, b_hat, d_hat, q_hat, rows
+    return StageData(powers, inverse_powers, b_hat, d_hat, q_hat, rows, couples, offsets, r_diag, u_max)
 
 
-@_jit
-def _row_value(rows, couples, k, c, w, nxr):
-    """n'(p_ego - p_obs) at step k from w: the row acts on ego's block and, negated, on the obstacle's."""
-    ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
-    acc = 0.0
-    for j in range(nxr):
-        acc += rows[k, c, j] * (w[k, ego + j] - w[k, obstacle + j])
-    return acc
+@_internal
+def _allocate(steps, n_x, n_u, n_c):
+    """Every array the iterations write, zeroed (y_{K+1} = 0 and row 0 of ds_h stay so)."""
+    states, controls, rows = (steps + 1, n_x), (steps, n_u), (steps + 1, n_c)
+    return Workspace(
+        w=np.zeros(states), u=np.zeros(controls), y=np.zeros((steps + 2, n_x)), y_size=np.zeros((steps + 2, n_x)),
+        s_h=np.zeros(rows), lam_h=np.zeros(rows), s_lo=np.zeros(controls), lam_lo=np.zeros(controls),
+        s_hi=np.zeros(controls), lam_hi=np.zeros(controls),
+        r_u=np.zeros(controls), r_h=np.zeros(rows), r_lo=np.zeros(controls), r_hi=np.zeros(controls),
+        sigma_h=np.zeros(rows), sigma_lo=np.zeros(controls), sigma_hi=np.zeros(controls),
+        value_hessians=np.zeros((steps + 1, n_x, n_x)), gains=np.zeros((steps, n_u, n_x)),
+        factors=np.zeros((steps, n_u, n_u)), bp=np.zeros((n_u, n_x)), huu=np.zeros((n_u, n_u)), floors=np.zeros(n_u),
+        c_h=np.zeros(rows), c_lo=np.zeros(controls), c_hi=np.zeros(controls), q_rhs=np.zeros(states),
+        r_rhs=np.zeros(controls), linear=np.zeros(states), feedforward=np.zeros(controls),
+        dw=np.zeros(states), du=np.zeros(controls), ds_h=np.zeros(rows), dl_h=np.zeros(rows),
+        ds_lo=np.zeros(controls), dl_lo=np.zeros(controls), ds_hi=np.zeros(controls), dl_hi=np.zeros(controls))
 
 
-# --- the Newton step -------------------------------------------------------------------------------
+# --- the steps of an iteration ---------------------------------------------------------------------
 
-@_jit
-def _factorize(b_hat, q_hat, r_diag, couples, rows, sigma_h, sigma_lo, sigma_hi,
-               value_hessians, gains, factors, bp, huu, nxr, d):
+@_internal
+def _start(data, ws, x0, nxr, d):
+    """The starting point: u = 0 and its rollout, box slacks exact, row slacks max(G w - h, INITIAL_ROW_SLACK),
+    every multiplier 1."""
+    b_hat, d_hat, rows, couples = data.b_hat, data.d_hat, data.rows, data.couples
+    offsets, u_max = data.offsets, data.u_max
+    w, u, s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.w, ws.u, ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
+    steps, n_x, n_u, n_c = u.shape[0], w.shape[1], u.shape[1], s_h.shape[1]
+    # Loops rather than slice assignments, which numba compiles into much more code (seconds of compile time).
+    for i in range(n_x):
+        w[0, i] = x0[i]
+    for k in range(steps):
+        for i in range(n_u):
+            u[k, i] = 0.0
+        _rollout(b_hat, d_hat, w, u, k, nxr, d)
+        for i in range(n_u):
+            s_lo[k, i] = u[k, i] + u_max[i]
+            s_hi[k, i] = u_max[i] - u[k, i]
+            lam_lo[k, i], lam_hi[k, i] = 1.0, 1.0
+    for k in range(steps + 1):
+        for c in range(n_c):
+            # Row 0 stands for x_0, which has no rows: never used, it stays at s = lam = 1.
+            s_h[k, c] = max(_row_value(rows, couples, k, c, w, nxr) - offsets[k, c], INITIAL_ROW_SLACK) if k else 1.0
+            lam_h[k, c] = 1.0
+
+
+@_internal
+def _costates(data, ws, nxr):
+    """Costates from stationarity in w, backwards: y_k = y_{k+1} - Q_k w_k + D_k' lam_k, with y_size_k
+    the same recursion on magnitudes. Returns scale_w, the largest term |Q_k w_k| or |D_k' lam_k|.
+
+    Stationarity in u is judged against y_size, the size of its rounding error, rather than against
+    the (much smaller) net thrust gradient.
+    """
+    q_hat, rows, couples = data.q_hat, data.rows, data.couples
+    w, y, y_size, lam_h = ws.w, ws.y, ws.y_size, ws.lam_h
+    steps, n_robots, n_c = w.shape[0] - 1, q_hat.shape[1], couples.shape[0]
+    scale_w = 0.0
+    for k in range(steps, 0, -1):
+        for r in range(n_robots):
+            o = r * nxr
+            for i in range(nxr):
+                term, size = 0.0, 0.0
+                for j in range(nxr):
+                    product = q_hat[k, r, i, j] * w[k, o + j]
+                    term += product
+                    size += abs(product)
+                y[k, o + i] = y[k + 1, o + i] - term
+                y_size[k, o + i] = y_size[k + 1, o + i] + size
+                scale_w = max(scale_w, abs(term))
+        for c in range(n_c):
+            ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
+            for j in range(nxr):
+                force = rows[k, c, j] * lam_h[k, c]
+                y[k, ego + j] += force
+                y[k, obstacle + j] -= force
+                y_size[k, ego + j] += abs(force)
+                y_size[k, obstacle + j] += abs(force)
+                scale_w = max(scale_w, abs(force))
+    return scale_w
+
+
+@_internal
+def _residuals(data, ws, scale_w, tolerance, nxr, d):
+    """Residuals of the rest of the KKT conditions: r_u = R u_k - B_k' y_{k+1} - lam_lo + lam_hi, r_h = G w - h - s_h,
+    r_lo = u + u_max - s_lo, r_hi = u_max - u - s_hi; and the mean complementarity mu = s'lam / m.
+
+    Returns (finite, mu, worst, relative_dual, at_rounding_floor): whether the residuals are finite;
+    mu; the largest of primal/tolerance and each kind's max s*lam / (tolerance * its scale);
+    max |r_u| relative to its terms; and whether max |r_u| is within ROUNDING_FLOOR of the sums of
+    magnitudes it is made of.
+    """
+    b_hat, rows, couples = data.b_hat, data.rows, data.couples
+    offsets, r_diag, u_max = data.offsets, data.r_diag, data.u_max
+    w, u, y, y_size = ws.w, ws.u, ws.y, ws.y_size
+    s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
+    r_u, r_h, r_lo, r_hi = ws.r_u, ws.r_h, ws.r_lo, ws.r_hi
+    steps, n_u, n_c, n_robots = u.shape[0], u.shape[1], couples.shape[0], b_hat.shape[1]
+    n_inequalities = steps * n_c + 2 * steps * n_u
+    primal, gap, complementarity_h = 0.0, 0.0, 0.0
+    for k in range(steps, 0, -1):
+        for c in range(n_c):
+            r_h[k, c] = _row_value(rows, couples, k, c, w, nxr) - offsets[k, c] - s_h[k, c]
+            primal = max(primal, abs(r_h[k, c]))
+            product = s_h[k, c] * lam_h[k, c]
+            gap += product
+            complementarity_h = max(complementarity_h, product)
+    dual_u, scale_u, size_u, complementarity_u = 0.0, 0.0, 0.0, 0.0
+    for k in range(steps):
+        for r in range(n_robots):
+            for i in range(d):
+                pushed, pushed_size = 0.0, 0.0
+                for m in range(nxr):
+                    pushed -= b_hat[k, r, m, i] * y[k + 1, r * nxr + m]
+                    pushed_size += abs(b_hat[k, r, m, i]) * y_size[k + 1, r * nxr + m]
+                j = r * d + i
+                term = r_diag[j] * u[k, j]
+                r_u[k, j] = term + pushed - lam_lo[k, j] + lam_hi[k, j]
+                scale_u = max(scale_u, abs(term), abs(pushed))
+                size_u = max(size_u, pushed_size)
+                dual_u = max(dual_u, abs(r_u[k, j]))
+        for i in range(n_u):
+            r_lo[k, i] = u[k, i] + u_max[i] - s_lo[k, i]
+            r_hi[k, i] = u_max[i] - u[k, i] - s_hi[k, i]
+            primal = max(primal, abs(r_lo[k, i]), abs(r_hi[k, i]))
+            lo, hi = s_lo[k, i] * lam_lo[k, i], s_hi[k, i] * lam_hi[k, i]
+            gap += lo + hi
+            complementarity_u = max(complementarity_u, lo, hi)
+    mu = gap / n_inequalities
+    finite = np.isfinite(dual_u) and np.isfinite(primal) and np.isfinite(mu)
+    worst = max(primal / tolerance, complementarity_h / (tolerance * scale_w),
+                complementarity_u / (tolerance * scale_u))
+    return finite, mu, worst, dual_u / scale_u, dual_u <= ROUNDING_FLOOR * size_u
+
+
+@_internal
+def _barrier_weights(ws):
+    """sigma = lam / s for every inequality row: the barrier's curvature in the Newton system."""
+    s_h, lam_h, sigma_h = ws.s_h, ws.lam_h, ws.sigma_h
+    s_lo, lam_lo, sigma_lo, s_hi, lam_hi, sigma_hi = ws.s_lo, ws.lam_lo, ws.sigma_lo, ws.s_hi, ws.lam_hi, ws.sigma_hi
+    for k in range(1, s_h.shape[0]):
+        for c in range(s_h.shape[1]):
+            sigma_h[k, c] = lam_h[k, c] / s_h[k, c]
+    for k in range(s_lo.shape[0]):
+        for i in range(s_lo.shape[1]):
+            sigma_lo[k, i] = lam_lo[k, i] / s_lo[k, i]
+            sigma_hi[k, i] = lam_hi[k, i] / s_hi[k, i]
+
+
+@_internal
+def _factorize(data, ws, nxr, d):
     """Backward sweep for the matrices: value Hessians P_k, feedback gains K_k, Cholesky factors of H_uu.
 
     With the identity as transition: H_uu = R + B'PB, H_ux = B'P, P_k = Q_k + P - P B H_uu^-1 B' P.
     Every innermost loop runs along a row of length n_x, so it vectorizes; arrays are indexed in
     place rather than through row views, whose reference counting would cost more than the loops.
     """
+    b_hat, q_hat, r_diag, couples, rows = data.b_hat, data.q_hat, data.r_diag, data.couples, data.rows
+    sigma_h, sigma_lo, sigma_hi = ws.sigma_h, ws.sigma_lo, ws.sigma_hi
+    value_hessians, gains, factors, bp, huu, floors = ws.value_hessians, ws.gains, ws.factors, ws.bp, ws.huu, ws.floors
     steps = q_hat.shape[0] - 1
     n_robots = q_hat.shape[1]
     n_x, n_u = n_robots * nxr, n_robots * d
-    floors = np.empty(n_u)
-    value_hessians[steps, :, :] = 0.0
+    for i in range(n_x):
+        for c in range(n_x):
+            value_hessians[steps, i, c] = 0.0
     _add_stage_hessian(value_hessians, steps, q_hat, couples, rows, sigma_h, nxr)
     for k in range(steps - 1, -1, -1):
         # bp = B'P (n_u, n_x): row r*d+j is sum_m b[r, m, j] P[r*nxr + m, :] (P symmetric).
@@ -220,10 +428,9 @@ def _factorize(b_hat, q_hat, r_diag, couples, rows, sigma_h, sigma_lo, sigma_hi,
             scale = -factors[k, i, i]
             for c in range(n_x):
                 gains[k, i, c] *= scale
-    return True
 
 
-@_jit
+@_internal
 def _add_stage_hessian(p, k, q_hat, couples, rows, sigma_h, nxr):
     """p[k] += blockdiag(Q_hat_k) + sum_c sigma_c a_c a_c', a_c the couple's row (ego block +, obstacle block -)."""
     for r in range(q_hat.shape[1]):
@@ -242,13 +449,63 @@ def _add_stage_hessian(p, k, q_hat, couples, rows, sigma_h, nxr):
                 p[k, obstacle + i, ego + j] -= value
 
 
-@_jit
-def _solve_step(b_hat, value_hessians, gains, factors, q_rhs, r_rhs, linear, feedforward, dw, du, nxr, d):
-    """Right-hand-side sweep on a stored factorization, then the forward rollout (dw_0 = 0).
+@_internal
+def _direction(data, ws, corrector, target, nxr, d):
+    """The Newton direction (dw, du, ds, dlam) towards s*lam = target on the stored factorization; for the
+    corrector, s*lam + ds_aff*dlam_aff = target (the affine step's second-order term, from ds, dl as they
+    stand). Returns whether du is finite."""
+    _newton_rhs(data, ws, corrector, target, nxr)
+    _solve_step(data, ws, nxr, d)
+    _inequality_steps(data, ws, nxr)
+    return np.isfinite(ws.du.sum())
+
+
+@_inlined
+def _newton_rhs(data, ws, corrector, target, nxr):
+    """c = s*lam (+ ds*dlam) - target per row, and the reduced gradients q_rhs = D'(c_h/s_h + sigma_h r_h)
+    in w, r_rhs = r_u + (c_lo/s_lo + sigma_lo r_lo) - (c_hi/s_hi + sigma_hi r_hi) in u.
+
+    Stationarity in w holds by construction (r_w = 0), so only the rows enter q_rhs.
+    """
+    rows, couples = data.rows, data.couples
+    s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
+    r_u, r_h, r_lo, r_hi = ws.r_u, ws.r_h, ws.r_lo, ws.r_hi
+    sigma_h, sigma_lo, sigma_hi = ws.sigma_h, ws.sigma_lo, ws.sigma_hi
+    ds_h, dl_h, ds_lo, dl_lo, ds_hi, dl_hi = ws.ds_h, ws.dl_h, ws.ds_lo, ws.dl_lo, ws.ds_hi, ws.dl_hi
+    c_h, c_lo, c_hi, q_rhs, r_rhs = ws.c_h, ws.c_lo, ws.c_hi, ws.q_rhs, ws.r_rhs
+    steps, n_x = q_rhs.shape[0] - 1, q_rhs.shape[1]
+    n_u, n_c = r_rhs.shape[1], couples.shape[0]
+    for k in range(1, steps + 1):
+        for i in range(n_x):
+            q_rhs[k, i] = 0.0
+        for c in range(n_c):
+            cross = ds_h[k, c] * dl_h[k, c] if corrector else 0.0
+            c_h[k, c] = s_h[k, c] * lam_h[k, c] + cross - target
+            weight = c_h[k, c] / s_h[k, c] + sigma_h[k, c] * r_h[k, c]
+            ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
+            for j in range(nxr):
+                q_rhs[k, ego + j] += rows[k, c, j] * weight
+                q_rhs[k, obstacle + j] -= rows[k, c, j] * weight
+    for k in range(steps):
+        for i in range(n_u):
+            cross_lo = ds_lo[k, i] * dl_lo[k, i] if corrector else 0.0
+            cross_hi = ds_hi[k, i] * dl_hi[k, i] if corrector else 0.0
+            c_lo[k, i] = s_lo[k, i] * lam_lo[k, i] + cross_lo - target
+            c_hi[k, i] = s_hi[k, i] * lam_hi[k, i] + cross_hi - target
+            r_rhs[k, i] = (r_u[k, i] + c_lo[k, i] / s_lo[k, i] + sigma_lo[k, i] * r_lo[k, i]
+                           - c_hi[k, i] / s_hi[k, i] - sigma_hi[k, i] * r_hi[k, i])
+
+
+@_inlined
+def _solve_step(data, ws, nxr, d):
+    """Right-hand-side sweep on the stored factorization, then the forward rollout (dw_0 = 0).
 
     q_rhs[k], r_rhs[k] are the reduced gradients in w_k and u_k. The iterates always satisfy the
     dynamics (states are the rollout of the controls), so the step has no dynamics defect.
     """
+    b_hat = data.b_hat
+    gains, factors, q_rhs, r_rhs = ws.gains, ws.factors, ws.q_rhs, ws.r_rhs
+    linear, feedforward, dw, du = ws.linear, ws.feedforward, ws.dw, ws.du
     steps, n_x = q_rhs.shape[0] - 1, q_rhs.shape[1]
     n_robots = b_hat.shape[1]
     n_u = n_robots * d
@@ -291,20 +548,104 @@ def _solve_step(b_hat, value_hessians, gains, factors, q_rhs, r_rhs, linear, fee
         _rollout_step(b_hat, dw, du, k, nxr, d)
 
 
-@_jit
-def _rollout_step(b_hat, w, u, k, nxr, d):
-    """w[k+1] = w[k] + B_k u[k] (drift-free coordinates)."""
-    for r in range(b_hat.shape[1]):
-        for i in range(nxr):
-            acc = w[k, r * nxr + i]
-            for j in range(d):
-                acc += b_hat[k, r, i, j] * u[k, r * d + j]
-            w[k + 1, r * nxr + i] = acc
+@_inlined
+def _inequality_steps(data, ws, nxr):
+    """The slacks' and multipliers' steps from (dw, du): ds = G dz + r_i, dlam = -(c + lam*ds)/s."""
+    rows, couples = data.rows, data.couples
+    dw, du = ws.dw, ws.du
+    s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
+    r_h, r_lo, r_hi, c_h, c_lo, c_hi = ws.r_h, ws.r_lo, ws.r_hi, ws.c_h, ws.c_lo, ws.c_hi
+    ds_h, dl_h, ds_lo, dl_lo, ds_hi, dl_hi = ws.ds_h, ws.dl_h, ws.ds_lo, ws.dl_lo, ws.ds_hi, ws.dl_hi
+    steps, n_u, n_c = du.shape[0], du.shape[1], couples.shape[0]
+    for k in range(1, steps + 1):
+        for c in range(n_c):
+            ds_h[k, c] = _row_value(rows, couples, k, c, dw, nxr) + r_h[k, c]
+            dl_h[k, c] = -(c_h[k, c] + lam_h[k, c] * ds_h[k, c]) / s_h[k, c]
+    for k in range(steps):
+        for i in range(n_u):
+            ds_lo[k, i] = du[k, i] + r_lo[k, i]
+            ds_hi[k, i] = -du[k, i] + r_hi[k, i]
+            dl_lo[k, i] = -(c_lo[k, i] + lam_lo[k, i] * ds_lo[k, i]) / s_lo[k, i]
+            dl_hi[k, i] = -(c_hi[k, i] + lam_hi[k, i] * ds_hi[k, i]) / s_hi[k, i]
+
+
+@_internal
+def _step_length(ws):
+    """The largest alpha <= 1 keeping every slack and multiplier of (s, lam) + alpha (ds, dlam) >= 0."""
+    alpha = _max_step(ws.s_h, ws.ds_h, 1.0)
+    alpha = _max_step(ws.lam_h, ws.dl_h, alpha)
+    alpha = _max_step(ws.s_lo, ws.ds_lo, alpha)
+    alpha = _max_step(ws.lam_lo, ws.dl_lo, alpha)
+    alpha = _max_step(ws.s_hi, ws.ds_hi, alpha)
+    return _max_step(ws.lam_hi, ws.dl_hi, alpha)
+
+
+@_internal
+def _centring_target(ws, alpha, mu):
+    """Mehrotra's target sigma*mu with sigma = (mu_aff / mu)^3, mu_aff the mean of (s + alpha ds)(lam + alpha dlam)
+    after the affine step (ds, dlam) of length alpha."""
+    s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
+    ds_h, dl_h, ds_lo, dl_lo, ds_hi, dl_hi = ws.ds_h, ws.dl_h, ws.ds_lo, ws.dl_lo, ws.ds_hi, ws.dl_hi
+    steps, n_u, n_c = s_lo.shape[0], s_lo.shape[1], s_h.shape[1]
+    n_inequalities = steps * n_c + 2 * steps * n_u
+    affine_gap = 0.0
+    for k in range(1, steps + 1):
+        for c in range(n_c):
+            affine_gap += (s_h[k, c] + alpha * ds_h[k, c]) * (lam_h[k, c] + alpha * dl_h[k, c])
+    for k in range(steps):
+        for i in range(n_u):
+            affine_gap += (s_lo[k, i] + alpha * ds_lo[k, i]) * (lam_lo[k, i] + alpha * dl_lo[k, i])
+            affine_gap += (s_hi[k, i] + alpha * ds_hi[k, i]) * (lam_hi[k, i] + alpha * dl_hi[k, i])
+    return (affine_gap / n_inequalities / mu) ** 3 * mu
+
+
+@_internal
+def _take_step(data, ws, alpha, nxr, d):
+    """(u, s, lam) += alpha (du, ds, dlam), and w the rollout of the new controls (not w + alpha dw:
+    the same up to rounding, which the rollout keeps from accumulating)."""
+    b_hat, d_hat = data.b_hat, data.d_hat
+    w, u, du = ws.w, ws.u, ws.du
+    s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
+    ds_h, dl_h, ds_lo, dl_lo, ds_hi, dl_hi = ws.ds_h, ws.dl_h, ws.ds_lo, ws.dl_lo, ws.ds_hi, ws.dl_hi
+    steps, n_u, n_c = u.shape[0], u.shape[1], s_h.shape[1]
+    for k in range(1, steps + 1):
+        for c in range(n_c):
+            s_h[k, c] += alpha * ds_h[k, c]
+            lam_h[k, c] += alpha * dl_h[k, c]
+    for k in range(steps):
+        for i in range(n_u):
+            u[k, i] += alpha * du[k, i]
+            s_lo[k, i] += alpha * ds_lo[k, i]
+            lam_lo[k, i] += alpha * dl_lo[k, i]
+            s_hi[k, i] += alpha * ds_hi[k, i]
+            lam_hi[k, i] += alpha * dl_hi[k, i]
+        _rollout(b_hat, d_hat, w, u, k, nxr, d)
+
+
+@_internal
+def _to_state_coordinates(data, ws, nxr):
+    """x_k = A^k w_k, and y_k = A^-k' y_hat_k (the w-row is A^-k times the x-row)."""
+    powers, inverse_powers = data.powers, data.inverse_powers
+    w, y = ws.w, ws.y
+    steps, n_x = w.shape[0] - 1, w.shape[1]
+    x = np.zeros((steps + 1, n_x))
+    y_x = np.zeros((steps + 1, n_x))
+    for k in range(steps + 1):
+        for r in range(data.b_hat.shape[1]):
+            o = r * nxr
+            for i in range(nxr):
+                acc, acc_y = 0.0, 0.0
+                for j in range(nxr):
+                    acc += powers[k, i, j] * w[k, o + j]
+                    acc_y += inverse_powers[k, j, i] * y[k, o + j]
+                x[k, o + i] = acc
+                y_x[k, o + i] = acc_y
+    return x, y_x
 
 
 # --- the method ------------------------------------------------------------------------------------
 
-@_jit
+@_internal
 def _solve(a_robot, a_inverse, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets,
            u_max, tolerance, dual_tolerance, max_iterations, nxr, d):
     """Mehrotra predictor-corrector on the stage-wise QP above.
@@ -332,240 +673,44 @@ def _solve(a_robot, a_inverse, b_robots, drift, x0, q_diag, r_diag, couples, nor
     literally(nxr)
     literally(d)
     steps, n_x = q_diag.shape[0] - 1, q_diag.shape[1]
-    n_robots = b_robots.shape[0]
-    n_u, n_c = r_diag.shape[0], couples.shape[0]
-    n_inequalities = steps * n_c + 2 * steps * n_u
-    powers, inverse_powers, b_hat, d_hat, q_hat, rows = _transformed_data(
-        a_robot, a_inverse, b_robots, drift, q_diag, couples, normals, nxr, d)
-
-    w = np.zeros((steps + 1, n_x))
-    u = np.zeros((steps, n_u))
-    y = np.zeros((steps + 2, n_x))  # y[K+1] = 0 closes the backward recursion
-    y_size = np.zeros((steps + 2, n_x))
-    s_h = np.ones((steps + 1, n_c))
-    lam_h = np.ones((steps + 1, n_c))
-    s_lo = np.empty((steps, n_u))
-    s_hi = np.empty((steps, n_u))
-    lam_lo = np.ones((steps, n_u))
-    lam_hi = np.ones((steps, n_u))
-    # Start: u = 0 and its rollout, box slacks exact, row slacks at least INITIAL_ROW_SLACK, multipliers 1.
-    w[0] = x0
-    for k in range(steps):
-        _rollout(b_hat, d_hat, w, u, k, nxr, d)
-        for i in range(n_u):
-            s_lo[k, i] = u[k, i] + u_max[i]
-            s_hi[k, i] = u_max[i] - u[k, i]
-    for k in range(1, steps + 1):
-        for c in range(n_c):
-            s_h[k, c] = max(_row_value(rows, couples, k, c, w, nxr) - offsets[k, c], INITIAL_ROW_SLACK)
-
-    value_hessians = np.zeros((steps + 1, n_x, n_x))
-    gains = np.zeros((steps, n_u, n_x))
-    factors = np.zeros((steps, n_u, n_u))
-    bp = np.zeros((n_u, n_x))
-    huu = np.zeros((n_u, n_u))
-    linear = np.zeros((steps + 1, n_x))
-    feedforward = np.zeros((steps, n_u))
-    r_u = np.zeros((steps, n_u))
-    r_h = np.zeros((steps + 1, n_c))
-    r_lo = np.zeros((steps, n_u))
-    r_hi = np.zeros((steps, n_u))
-    sigma_h = np.zeros((steps + 1, n_c))
-    sigma_lo = np.zeros((steps, n_u))
-    sigma_hi = np.zeros((steps, n_u))
-    q_rhs = np.zeros((steps + 1, n_x))
-    r_rhs = np.zeros((steps, n_u))
-    dw = np.zeros((steps + 1, n_x))
-    du = np.zeros((steps, n_u))
-    ds_h = np.zeros((steps + 1, n_c))
-    dl_h = np.zeros((steps + 1, n_c))
-    ds_lo = np.zeros((steps, n_u))
-    dl_lo = np.zeros((steps, n_u))
-    ds_hi = np.zeros((steps, n_u))
-    dl_hi = np.zeros((steps, n_u))
-    c_h = np.zeros((steps + 1, n_c))
-    c_lo = np.zeros((steps, n_u))
-    c_hi = np.zeros((steps, n_u))
+    data = _stage_data(a_robot, a_inverse, b_robots, drift, q_diag, r_diag, couples, normals, offsets, u_max, nxr, d)
+    ws = _allocate(steps, n_x, r_diag.shape[0], couples.shape[0])
+    _start(data, ws, x0, nxr, d)
 
     status, iterations = MAX_ITERATIONS, max_iterations
     for iteration in range(max_iterations + 1):
-        # Costates from stationarity in w_k: y_k = y_{k+1} - Q_k w_k + D_k' lam_k, and beside them the
-        # sums of the magnitudes they are made of: stationarity in u is judged against those, the
-        # size of its rounding error, rather than against the (much smaller) net thrust gradient.
-        primal, gap, scale_w = 0.0, 0.0, 0.0
-        complementarity_h = 0.0
-        for k in range(steps, 0, -1):
-            for r in range(n_robots):
-                o = r * nxr
-                for i in range(nxr):
-                    term, size = 0.0, 0.0
-                    for j in range(nxr):
-                        product = q_hat[k, r, i, j] * w[k, o + j]
-                        term += product
-                        size += abs(product)
-                    y[k, o + i] = y[k + 1, o + i] - term
-                    y_size[k, o + i] = y_size[k + 1, o + i] + size
-                    scale_w = max(scale_w, abs(term))
-            for c in range(n_c):
-                ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
-                for j in range(nxr):
-                    force = rows[k, c, j] * lam_h[k, c]
-                    y[k, ego + j] += force
-                    y[k, obstacle + j] -= force
-                    y_size[k, ego + j] += abs(force)
-                    y_size[k, obstacle + j] += abs(force)
-                    scale_w = max(scale_w, abs(force))
-                r_h[k, c] = _row_value(rows, couples, k, c, w, nxr) - offsets[k, c] - s_h[k, c]
-                primal = max(primal, abs(r_h[k, c]))
-                product = s_h[k, c] * lam_h[k, c]
-                gap += product
-                complementarity_h = max(complementarity_h, product)
-        dual_u, scale_u, size_u, complementarity_u = 0.0, 0.0, 0.0, 0.0
-        for k in range(steps):
-            for r in range(n_robots):
-                for i in range(d):
-                    pushed, pushed_size = 0.0, 0.0
-                    for m in range(nxr):
-                        pushed -= b_hat[k, r, m, i] * y[k + 1, r * nxr + m]
-                        pushed_size += abs(b_hat[k, r, m, i]) * y_size[k + 1, r * nxr + m]
-                    j = r * d + i
-                    term = r_diag[j] * u[k, j]
-                    r_u[k, j] = term + pushed - lam_lo[k, j] + lam_hi[k, j]
-                    scale_u = max(scale_u, abs(term), abs(pushed))
-                    size_u = max(size_u, pushed_size)
-                    dual_u = max(dual_u, abs(r_u[k, j]))
-            for i in range(n_u):
-                r_lo[k, i] = u[k, i] + u_max[i] - s_lo[k, i]
-                r_hi[k, i] = u_max[i] - u[k, i] - s_hi[k, i]
-                primal = max(primal, abs(r_lo[k, i]), abs(r_hi[k, i]))
-                lo, hi = s_lo[k, i] * lam_lo[k, i], s_hi[k, i] * lam_hi[k, i]
-                gap += lo + hi
-                complementarity_u = max(complementarity_u, lo, hi)
-        mu = gap / n_inequalities
-        if not (np.isfinite(dual_u) and np.isfinite(primal) and np.isfinite(mu)):
+        scale_w = _costates(data, ws, nxr)
+        finite, mu, worst, relative_dual, at_rounding_floor = _residuals(data, ws, scale_w, tolerance, nxr, d)
+        if not finite:
             status, iterations = NUMERICAL_FAILURE, iteration
             break
-        worst = max(primal / tolerance, complementarity_h / (tolerance * scale_w),
-                    complementarity_u / (tolerance * scale_u))
-        relative_dual = dual_u / scale_u
-        # Converged; or, within STALL_FACTOR of the tolerances, at the rounding floor of stationarity
-        # (measured against the magnitudes the costates are summed from), where further iterations
-        # only grow the barrier terms until the factorization overflows.
+        # Converged; or, within STALL_FACTOR of the tolerances, at the rounding floor of stationarity,
+        # where further iterations only grow the barrier terms until the factorization overflows.
         if worst <= 1.0 and (relative_dual <= dual_tolerance or (
-                relative_dual <= STALL_FACTOR * dual_tolerance and dual_u <= ROUNDING_FLOOR * size_u)):
+                relative_dual <= STALL_FACTOR * dual_tolerance and at_rounding_floor)):
             status, iterations = SOLVED, iteration
             break
         nearly_converged = max(worst, relative_dual / dual_tolerance) <= STALL_FACTOR
         if iteration == max_iterations:
             break
 
-        for k in range(1, steps + 1):
-            for c in range(n_c):
-                sigma_h[k, c] = lam_h[k, c] / s_h[k, c]
-        for k in range(steps):
-            for i in range(n_u):
-                sigma_lo[k, i] = lam_lo[k, i] / s_lo[k, i]
-                sigma_hi[k, i] = lam_hi[k, i] / s_hi[k, i]
-        _factorize(b_hat, q_hat, r_diag, couples, rows, sigma_h, sigma_lo, sigma_hi,
-                   value_hessians, gains, factors, bp, huu, nxr, d)
-
+        _barrier_weights(ws)
+        _factorize(data, ws, nxr, d)
         # Predictor (affine scaling, target mu = 0), then the corrector on the same factorization.
-        alpha = 1.0
-        for corrector in range(2):
-            if corrector == 0:
-                target = 0.0
-            else:
-                affine_gap = 0.0
-                for k in range(1, steps + 1):
-                    for c in range(n_c):
-                        affine_gap += (s_h[k, c] + alpha * ds_h[k, c]) * (lam_h[k, c] + alpha * dl_h[k, c])
-                for k in range(steps):
-                    for i in range(n_u):
-                        affine_gap += (s_lo[k, i] + alpha * ds_lo[k, i]) * (lam_lo[k, i] + alpha * dl_lo[k, i])
-                        affine_gap += (s_hi[k, i] + alpha * ds_hi[k, i]) * (lam_hi[k, i] + alpha * dl_hi[k, i])
-                target = (affine_gap / n_inequalities / mu) ** 3 * mu
-            # c = s*lam (+ ds_aff*dlam_aff - sigma*mu); reduced rhs r_d + G'(c/s + sigma*r_i), where
-            # stationarity in w holds by construction (r_w = 0).
-            for k in range(1, steps + 1):
-                for i in range(n_x):
-                    q_rhs[k, i] = 0.0
-                for c in range(n_c):
-                    cross = ds_h[k, c] * dl_h[k, c] if corrector else 0.0
-                    c_h[k, c] = s_h[k, c] * lam_h[k, c] + cross - target
-                    weight = c_h[k, c] / s_h[k, c] + sigma_h[k, c] * r_h[k, c]
-                    ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
-                    for j in range(nxr):
-                        q_rhs[k, ego + j] += rows[k, c, j] * weight
-                        q_rhs[k, obstacle + j] -= rows[k, c, j] * weight
-            for k in range(steps):
-                for i in range(n_u):
-                    cross_lo = ds_lo[k, i] * dl_lo[k, i] if corrector else 0.0
-                    cross_hi = ds_hi[k, i] * dl_hi[k, i] if corrector else 0.0
-                    c_lo[k, i] = s_lo[k, i] * lam_lo[k, i] + cross_lo - target
-                    c_hi[k, i] = s_hi[k, i] * lam_hi[k, i] + cross_hi - target
-                    r_rhs[k, i] = (r_u[k, i] + c_lo[k, i] / s_lo[k, i] + sigma_lo[k, i] * r_lo[k, i]
-                                   - c_hi[k, i] / s_hi[k, i] - sigma_hi[k, i] * r_hi[k, i])
-            _solve_step(b_hat, value_hessians, gains, factors, q_rhs, r_rhs, linear, feedforward, dw, du, nxr, d)
-            alpha = 1.0
-            for k in range(1, steps + 1):
-                for c in range(n_c):
-                    ds_h[k, c] = _row_value(rows, couples, k, c, dw, nxr) + r_h[k, c]
-                    dl_h[k, c] = -(c_h[k, c] + lam_h[k, c] * ds_h[k, c]) / s_h[k, c]
-            for k in range(steps):
-                for i in range(n_u):
-                    ds_lo[k, i] = du[k, i] + r_lo[k, i]
-                    ds_hi[k, i] = -du[k, i] + r_hi[k, i]
-                    dl_lo[k, i] = -(c_lo[k, i] + lam_lo[k, i] * ds_lo[k, i]) / s_lo[k, i]
-                    dl_hi[k, i] = -(c_hi[k, i] + lam_hi[k, i] * ds_hi[k, i]) / s_hi[k, i]
-            if not np.isfinite(du.sum()):
-                break
-            alpha = _max_step(s_h, ds_h, alpha)
-            alpha = _max_step(lam_h, dl_h, alpha)
-            alpha = _max_step(s_lo, ds_lo, alpha)
-            alpha = _max_step(lam_lo, dl_lo, alpha)
-            alpha = _max_step(s_hi, ds_hi, alpha)
-            alpha = _max_step(lam_hi, dl_hi, alpha)
-        if not np.isfinite(du.sum()) or (nearly_converged and alpha < BLOCKED_STEP):
+        finite = _direction(data, ws, False, 0.0, nxr, d)
+        if finite:
+            finite = _direction(data, ws, True, _centring_target(ws, _step_length(ws), mu), nxr, d)
+        alpha = _step_length(ws) if finite else 0.0
+        if not finite or (nearly_converged and alpha < BLOCKED_STEP):
             # The barrier terms (~1/mu) outgrew double precision (a non-finite or blocked step): keep
             # the current iterate, which counts as solved if it is within STALL_FACTOR of every tolerance.
             status, iterations = (SOLVED if nearly_converged else NUMERICAL_FAILURE), iteration
             break
         alpha *= min(max(STEP_TO_BOUNDARY, 1.0 - mu), LAST_STEP_TO_BOUNDARY)
-        for k in range(1, steps + 1):
-            for c in range(n_c):
-                s_h[k, c] += alpha * ds_h[k, c]
-                lam_h[k, c] += alpha * dl_h[k, c]
-        for k in range(steps):
-            for i in range(n_u):
-                u[k, i] += alpha * du[k, i]
-                s_lo[k, i] += alpha * ds_lo[k, i]
-                lam_lo[k, i] += alpha * dl_lo[k, i]
-                s_hi[k, i] += alpha * ds_hi[k, i]
-                lam_hi[k, i] += alpha * dl_hi[k, i]
-            _rollout(b_hat, d_hat, w, u, k, nxr, d)
+        _take_step(data, ws, alpha, nxr, d)
 
-    # Back to x-coordinates: x_k = A^k w_k, and y_k = A^-k' y_hat_k (the w-row is A^-k times the x-row).
-    x = np.zeros((steps + 1, n_x))
-    y_x = np.zeros((steps + 1, n_x))
-    for k in range(steps + 1):
-        for r in range(n_robots):
-            o = r * nxr
-            for i in range(nxr):
-                acc, acc_y = 0.0, 0.0
-                for j in range(nxr):
-                    acc += powers[k, i, j] * w[k, o + j]
-                    acc_y += inverse_powers[k, j, i] * y[k, o + j]
-                x[k, o + i] = acc
-                y_x[k, o + i] = acc_y
-    return x, u, y_x, lam_h, lam_lo, lam_hi, iterations, status
-
-
-@_jit
-def _rollout(b_hat, d_hat, w, u, k, nxr, d):
-    """w[k+1] = w[k] + B_k u[k] + d_k: the iterate's states, always the rollout of its controls."""
-    _rollout_step(b_hat, w, u, k, nxr, d)
-    for i in range(w.shape[1]):
-        w[k + 1, i] += d_hat[k, i]
+    x, y = _to_state_coordinates(data, ws, nxr)
+    return x, ws.u, y, ws.lam_h, ws.lam_lo, ws.lam_hi, iterations, status
 
 
 # Entry points with the robot's block sizes fixed at compile time (state [p, v] of 2*dims, thrust of dims).
