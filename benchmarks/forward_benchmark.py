@@ -1,12 +1,15 @@
 """Forward-solve benchmark: core.solve against the naive formulation, in the same process.
 
-    python -m benchmarks.forward_benchmark [--repeats 300]
+    python -m benchmarks.forward_benchmark [--repeats 300] [--no-scaling]
 
 Baseline ("naive"): the same model written directly in CasADi Opti and solved by IPOPT with its
 defaults, built and solved per call (benchmarks/naive_opti.py). Ratios are baseline median / ours.
 A second table times the QP solve alone on both fast paths, the Riccati interior point
 (core/forward/solvers/riccati_ipm.py) and PIQP on the CasADi template (core/forward/solvers/piqp_workspace.py), interleaved call
-by call so both see the same machine.
+by call so both see the same machine. A third table shows how core.solve grows with the horizon K
+and the fleet N (Table I's dt 5 s throughout): the paper scenario for N = 2, the reference layout
+with all pairs for N = 6 and 20 (rho 20 m, and 5 m for 20 robots, whose neighbours start 15.7 m
+apart); median ms, the Riccati iterations and the path that answered.
 """
 
 from __future__ import annotations
@@ -24,6 +27,18 @@ from core.forward.solvers.shape_solvers import solvers_for
 from benchmarks.naive_opti import solve_with_opti
 from core.model.scenario import game_parameters, game_shape
 from core.model.scenario import as_scenario
+
+SCALING_STEPS = (44, 300, 1000, 2000)
+SCALING_FLEETS = (2, 6, 20)
+# Samples per cell: fewer where one solve takes seconds.
+SCALING_SAMPLES_BUDGET_S = 6.0
+
+
+def scaling_scenario(n_robots: int, steps: int) -> dict:
+    scenario = paper_scenario() if n_robots == 2 else reference_scenario(n_robots, koz_radius=5.0 if n_robots > 6 else 20.0)
+    scenario.update(steps=steps, dt_s=5.0, name=f"scaling-{n_robots}x{steps}")
+    return scenario
+
 
 SCENARIOS = {
     "paper 2-robot (K=44)": paper_scenario,
@@ -46,6 +61,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--baseline-repeats", type=int, default=10)
+    parser.add_argument("--no-scaling", action="store_true", help="skip the K x N scaling table")
     args = parser.parse_args()
     rows, qp_rows = [], []
     for name, build in SCENARIOS.items():
@@ -81,6 +97,26 @@ def main() -> None:
     print("|" + "|".join("-" * len(part) for part in header.split("|")[1:-1]) + "|")
     for name, r_iter, r_med, p_iter, p_med, ratio in qp_rows:
         print(f"| {name:38s} | {r_iter:22d} | {r_med:11.2f} | {p_iter:15d} | {p_med:11.2f} | {ratio:7.1f}x |")
+    if not args.no_scaling:
+        print()
+        scaling_table()
+
+
+def scaling_table() -> None:
+    print("| robots (couples) | K | status | path | riccati iterations | median (ms) | samples | ms per step |")
+    print("|---|---|---|---|---|---|---|---|")
+    for n_robots in SCALING_FLEETS:
+        for steps in SCALING_STEPS:
+            scenario = as_scenario(scaling_scenario(n_robots, steps))
+            first_ms = once_ms(lambda: core.solve(scenario))  # builds whatever the shape needs
+            result = core.solve(scenario)
+            samples = [once_ms(lambda: core.solve(scenario))
+                       for _ in range(max(1, min(50, int(SCALING_SAMPLES_BUDGET_S * 1e3 / max(first_ms, 1e-3)))))]
+            shape, params = game_shape(scenario), game_parameters(scenario)
+            iterations = solvers_for(shape).solve_riccati(params).iterations
+            median = statistics.median(samples)
+            print(f"| {n_robots} ({len(scenario.hyperplanes)}) | {steps} | {result.status} | {result.diagnostics.solver} | "
+                  f"{iterations} | {median:.1f} | {len(samples)} | {median / steps:.3f} |", flush=True)
 
 
 if __name__ == "__main__":
