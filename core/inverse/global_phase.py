@@ -30,9 +30,10 @@ SMOOTHING_HALF_WIDTH = 3
 TURNS = 2.0
 
 
-def _contact_radius(problem: InverseProblem, theta: np.ndarray, omegas: np.ndarray) -> dict[tuple, np.ndarray]:
-    """rho_max per theta key (couple, or None when shared) on the omega grid; NaN where no data."""
-    curves: dict[tuple, np.ndarray] = {}
+def _contact_radius(problem: InverseProblem, theta: np.ndarray, omegas: np.ndarray) -> dict[int, np.ndarray]:
+    """rho_max per theta index of the couple's radius (or of its rate, when the radius is not learned)
+    on the omega grid; NaN where no data."""
+    curves: dict[int, np.ndarray] = {}
     for demo in problem.demos:
         params = demo.params_at(theta)
         alphas = params.initial_angles(demo.shape)
@@ -46,7 +47,7 @@ def _contact_radius(problem: InverseProblem, theta: np.ndarray, omegas: np.ndarr
                 continue
             angles = alphas[c] + omegas[:, None] * steps[None, seen] * params.dt_s
             reach = np.cos(angles) * relative[seen, 0] + np.sin(angles) * relative[seen, 1]
-            key = demo.rho_of.get(c, demo.omega_of.get(c))
+            key = demo.rho_of[c] if c in demo.rho_of else demo.omega_of[c]
             curve = reach.min(axis=1)
             curves[key] = np.fmin(curves.get(key, curve), curve)
     return curves
@@ -150,7 +151,8 @@ def _coordinate_sweeps(problem: InverseProblem, best: tuple[float, np.ndarray], 
     for _ in range(COORDINATE_SWEEPS):
         improved = False
         for t, keys in sorted(own_curves.items()):
-            candidates, peaks = [], []
+            candidates: list[np.ndarray] = []
+            peaks: list[int] = []
             for j, omega in enumerate(omegas):
                 trial = np.array(best[1])
                 trial[t] = omega
@@ -209,10 +211,10 @@ def _zoomed(problem: InverseProblem, candidates: list[np.ndarray], peaks: list[i
         for i in picks:
             if i not in losses:
                 losses[int(i)] = problem.loss_or_inf(candidates[i])[0]
-        level = [i for i in picks if np.isfinite(losses[i])]
+        level = [int(i) for i in picks if np.isfinite(losses[i])]
         if not level:
             break
-        where = int(np.searchsorted(picks, min(level, key=losses.get)))
+        where = int(np.searchsorted(picks, min(level, key=lambda i: losses[i])))
         if all(j in losses for j in range(lo, hi + 1)):
             break  # every grid point in the range is solved
         lo, hi = int(picks[max(where - 1, 0)]), int(picks[min(where + 1, len(picks) - 1)])

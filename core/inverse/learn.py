@@ -280,6 +280,8 @@ def _covariance(evaluation: Evaluation, free: np.ndarray | None = None) -> np.nd
     """s^2 (J'J)^-1 with s^2 = ||r||^2 / (m - n) over the ``free`` columns (default all; the others are
     NaN); None when too few observations or J'J is singular."""
     jac, res = evaluation.jacobian, evaluation.residual
+    if jac is None:
+        return None
     m, n = jac.shape
     free = np.ones(n, dtype=bool) if free is None else free
     k = int(free.sum())

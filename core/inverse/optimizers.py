@@ -68,6 +68,7 @@ def levenberg_marquardt(
             trace.status, trace.message = "failed", f"cancelled after {iteration - 1} iterations"
             return trace
         jac, res = current.jacobian, current.residual
+        assert jac is not None, "the optimizers evaluate with the Jacobian"
         gradient = jac.T @ res
         normal = jac.T @ jac
         diag = np.diag(normal).copy()
@@ -141,6 +142,7 @@ def adam(
         if cancel is not None and cancel():
             trace.status, trace.message = "failed", f"cancelled after {iteration - 1} iterations"
             return trace
+        assert current.jacobian is not None, "the optimizers evaluate with the Jacobian"
         gradient = 2.0 * current.jacobian.T @ current.residual
         if np.linalg.norm(gradient) < gradient_tolerance:
             trace.status = "converged"

@@ -112,7 +112,7 @@ class InverseProblem:
         initial: list[float] = []
         learn_planes = {"rotation_rate", "koz_radius"} & set(settings.parameters)
         wanted = {tuple(c) for c in settings.couples} if settings.couples else None
-        index: dict[tuple, int] = {}
+        index: dict[ThetaEntry, int] = {}
 
         def theta_index(entry: ThetaEntry, value: float) -> int:
             if entry not in index:
