@@ -35,6 +35,14 @@ class Demonstration(StrictModel):
         return self
 
 
+def _learning_rates_schema(schema: dict[str, Any]) -> None:
+    """State what _check_learning_rates enforces: known parameter names, each with a positive rate."""
+    for option in schema.get("anyOf", [schema]):
+        if option.get("type") == "object":
+            option["propertyNames"] = {"enum": list(LEARNABLE)}
+            option["additionalProperties"] = {"type": "number", "exclusiveMinimum": 0}
+
+
 class LearnSettings(StrictModel):
     parameters: list[LearnableParameter] = Field(default_factory=lambda: ["rotation_rate", "koz_radius"], min_length=1)
     couples: list[tuple[str, str]] | None = Field(
@@ -44,7 +52,8 @@ class LearnSettings(StrictModel):
     method: Literal["auto", "adam"] = "auto"
     max_iterations: int = Field(100, ge=1, le=100_000)
     tolerance: float = Field(1e-6, gt=0.0)
-    learning_rates: dict[str, float] | None = Field(None, description="adam only; keys rotation_rate, koz_radius, initial_state.")
+    learning_rates: dict[str, float] | None = Field(None, description="adam only; keys rotation_rate, koz_radius, initial_state.",
+                                                    json_schema_extra=_learning_rates_schema)
 
     @model_validator(mode="after")
     def _check_learning_rates(self) -> "LearnSettings":

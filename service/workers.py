@@ -221,7 +221,10 @@ class WorkerPool:
         with self._lock:
             workers = list(self._workers.values())
         alive = sum(worker.ready and worker.process.is_alive() for worker in workers)
-        replacing = sum(worker.after_retirement and not worker.ready for worker in workers) + sum(list(self._vacant.values()))
+        # A retirement in progress: exited cleanly (not yet seen by the supervisor), a vacant slot, or the successor starting.
+        replacing = sum(list(self._vacant.values())) + sum(
+            (worker.after_retirement and not worker.ready) or (not worker.process.is_alive() and worker.process.exitcode == 0)
+            for worker in workers)
         return PoolHealth(configured=self.settings.workers, alive=alive, replacing_retired=replacing)
 
     # --- the supervisor thread ------------------------------------------------------------------

@@ -65,10 +65,9 @@ _SUBMIT_RESPONSES = {
 }
 
 
-def _body_schema(model: type, summary: str, example: dict) -> dict:
-    return {"requestBody": {"required": True, "content": {"application/json": {
-        "schema": {"$ref": f"#/components/schemas/{model.__name__}"},
-        "examples": {"paper": {"summary": summary, "value": example}}}}}}
+def _body_schema(model: type, description: str, example: dict) -> dict:
+    return {"requestBody": {"required": True, "description": description, "content": {"application/json": {
+        "schema": {"$ref": f"#/components/schemas/{model.__name__}"}, "example": example}}}}
 
 
 def _accept(kind: JobKind, submission: Submission, options: dict, key: str | None, client: str,
@@ -99,7 +98,8 @@ def _accept(kind: JobKind, submission: Submission, options: dict, key: str | Non
 
 @router.post("/solve", status_code=202, response_model=Job, operation_id="submit_solve",
              summary="Queue a forward solve of a scenario", responses=_SUBMIT_RESPONSES,
-             openapi_extra=_body_schema(Scenario, "The paper's two-robot crossing", PAPER_SCENARIO))
+             openapi_extra=_body_schema(Scenario, "The scenario; the example is the paper's two-robot crossing.",
+                                        PAPER_SCENARIO))
 def submit_solve(submission: ScenarioBody, client: ClientDep, settings: SettingsDep, store: StoreDep, pool: PoolDep,
                  metrics: MetricsDep, response: Response, idempotency_key: IdempotencyKeyDep = None,
                  soft: Annotated[bool, Query(description="If infeasible, return the least-violating plan.")] = False) -> Job:
@@ -108,8 +108,8 @@ def submit_solve(submission: ScenarioBody, client: ClientDep, settings: Settings
 
 @router.post("/learn", status_code=202, response_model=Job, operation_id="submit_learn",
              summary="Queue learning hyperplane parameters from observed trajectories", responses=_SUBMIT_RESPONSES,
-             openapi_extra=_body_schema(LearnRequest, "Learn the paper's (omega, rho) from its observed crossing",
-                                        PAPER_LEARN_REQUEST))
+             openapi_extra=_body_schema(LearnRequest, "Observed trajectories and what to learn; the example learns "
+                                        "the paper's (omega, rho) from its observed crossing.", PAPER_LEARN_REQUEST))
 def submit_learn(submission: LearnBody, client: ClientDep, settings: SettingsDep, store: StoreDep, pool: PoolDep,
                  metrics: MetricsDep, response: Response, idempotency_key: IdempotencyKeyDep = None) -> Job:
     return _accept("learn", submission, {}, idempotency_key, client, settings, store, pool, metrics, response)
