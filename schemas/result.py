@@ -12,6 +12,7 @@ class RobotTrajectory(BaseModel):
     positions_m: list[list[float]] = Field(description="K+1 rows of dims.")
     velocities_m_s: list[list[float]] = Field(description="K+1 rows of dims.")
     thrust_n: list[list[float]] = Field(description="K rows of dims.")
+    goal_miss_m: float | None = Field(None, description="Distance from the last position (k=K) to the goal, in metres.")
 
 
 class HyperplaneReport(BaseModel):

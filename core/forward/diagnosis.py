@@ -8,6 +8,8 @@ from core.forward.acceptance import ACCEPTANCE_TOLERANCE
 from core.model.game import GameParameters, GameShape
 from schemas import Scenario, Violation
 
+# A robot that ends farther than this from its goal is named in the result's message.
+GOAL_MISS_TOLERANCE_M = 1.0
 # What the message names; `violations` in the result lists every row.
 WORST_COUPLES_NAMED = 3
 CAUSES_NAMED = 3
@@ -125,3 +127,41 @@ def _ranges(steps: list[int]) -> str:
         if k is not None:
             start = previous = k
     return ",".join(spans)
+
+
+def goal_misses(scenario: Scenario, params: GameParameters, misses_m: np.ndarray) -> str:
+    """A sentence naming the robots that end more than GOAL_MISS_TOLERANCE_M from their goals, and why.
+
+    For each, a proven lower bound on its miss: with d the direction from where it would coast to
+    its goal, no thrust within the limits moves its last position along d by more than
+    sum_j |d'(A^(K-1-j) B)_pos|_1 u_max, so the miss is at least the coasting distance minus that.
+    A bound above the tolerance means the horizon is too short for the thrust (thrust-limited);
+    otherwise the weights (or the hyperplanes) traded arrival for thrust.
+    """
+    missing = [i for i in np.argsort(-misses_m) if misses_m[i] > GOAL_MISS_TOLERANCE_M]
+    if not missing:
+        return ""
+    steps, dims = scenario.steps, scenario.dims
+    a = params.state_matrix
+    powers = [np.eye(a.shape[0])]
+    for _ in range(steps):
+        powers.append(a @ powers[-1])
+    parts = []
+    for i in missing[:WORST_COUPLES_NAMED]:
+        robot = scenario.robots[i]
+        coast = (powers[steps] @ params.initial_states[i])[:dims]
+        gap = params.goals[i] - coast
+        distance = float(np.linalg.norm(gap))
+        direction = gap / distance if distance > 0 else np.zeros(dims)
+        reach = sum(float(np.abs(direction @ (powers[steps - 1 - j] @ params.input_matrices[i])[:dims]).sum())
+                    for j in range(steps)) * float(params.max_thrust[i])
+        bound = distance - reach
+        horizon_s = steps * scenario.dt_s
+        if bound > GOAL_MISS_TOLERANCE_M:
+            why = (f"thrust-limited: with {robot.max_thrust_n:g} N on {robot.mass_kg:g} kg no plan gets it closer than "
+                   f"{bound:.3g} m in {horizon_s:g} s")
+        else:
+            why = "reachable within the thrust limits, so the cost weights or the hyperplanes held it back"
+        parts.append(f"{robot.id} ends {misses_m[i]:.3g} m from its goal ({why})")
+    more = f"; and {len(missing) - WORST_COUPLES_NAMED} more robot(s)" if len(missing) > WORST_COUPLES_NAMED else ""
+    return " Goals missed by more than {:g} m: {}{}.".format(GOAL_MISS_TOLERANCE_M, "; ".join(parts), more)

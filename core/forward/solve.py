@@ -10,7 +10,7 @@ import numpy as np
 
 from core.errors import SolverFaultError
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE, hyperplane_margins
-from core.forward.diagnosis import infeasibility_message, likely_causes, violations_from_slacks
+from core.forward.diagnosis import goal_misses, infeasibility_message, likely_causes, violations_from_slacks
 from core.forward.pipeline import Equilibrium, solve_game, unpack
 from core.forward.solvers.shape_solvers import solvers_for
 from core.forward.template import build_template
@@ -124,19 +124,22 @@ def _solved_result(scenario: Scenario, eq: Equilibrium, path: SolverPath, notes:
         ))
     # Built without re-validation: the rows come straight from float arrays of the right shapes, and
     # validating ~6(K+1) floats per robot costs ~17 us each (4% of the paper's solve for two robots).
+    misses = np.linalg.norm(eq.states[:, -1, :d] - eq.params.goals, axis=1)
     robots = [
         RobotTrajectory.model_construct(
             id=robot.id,
             positions_m=eq.states[i, :, :d].tolist(),
             velocities_m_s=eq.states[i, :, d:].tolist(),
             thrust_n=eq.controls[i].tolist(),
+            goal_miss_m=float(misses[i]),
         )
         for i, robot in enumerate(scenario.robots)
     ]
     n_active = sum(len(p.active_steps) for p in planes)
     return SolveResult(
         status="solved",
-        message=f"Equilibrium found by {path}; {n_active} hyperplane row(s) active.",
+        message=f"Equilibrium found by {path}; {n_active} hyperplane row(s) active."
+                + goal_misses(scenario, eq.params, misses),
         times_s=_times(scenario),
         robots=robots,
         hyperplanes=planes,

@@ -104,3 +104,26 @@ def test_running_cost_matches_ipopt():
     assert result.status == "solved"
     objective, _, success = solve_with_opti(Scenario.model_validate(scenario), ipopt_options={"tol": 1e-12})
     assert success and result.diagnostics.objective == pytest.approx(objective, rel=OBJECTIVE_RTOL)
+
+
+def test_goal_miss_is_the_distance_from_the_last_position_to_the_goal():
+    for scenario in (paper_scenario(), reference_scenario(6)):
+        result = core.solve(scenario)
+        for robot, spec in zip(result.robots, scenario["robots"]):
+            expected = float(np.linalg.norm(np.subtract(robot.positions_m[-1], spec["goal_m"])))
+            assert robot.goal_miss_m == pytest.approx(expected, abs=1e-9)
+
+
+def test_the_reference_six_robot_game_reports_its_thrust_limited_misses():
+    import re
+
+    paper = core.solve(paper_scenario())
+    assert max(robot.goal_miss_m for robot in paper.robots) < 1e-3 and "Goals missed" not in paper.message
+    result = core.solve(reference_scenario(6))  # 1 N on 100 kg cannot cover 200 m in 150 s
+    assert result.status == "solved" and "Goals missed by more than 1 m" in result.message
+    misses = {robot.id: robot.goal_miss_m for robot in result.robots}
+    named = re.findall(r"(r\d) ends ([\d.]+) m from its goal \(thrust-limited: .*? closer than ([\d.]+) m", result.message)
+    assert len(named) == 3 and "and 3 more robot(s)" in result.message
+    for robot_id, ends, bound in named:
+        assert float(ends) == pytest.approx(misses[robot_id], rel=5e-3)
+        assert 1.0 < float(bound) <= misses[robot_id], "a lower bound on the miss, and above the tolerance"
