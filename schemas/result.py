@@ -41,7 +41,10 @@ SolverPath = Literal["riccati-ipm", "piqp", "piqp-unscaled", "highs-phase1", "ip
 class Diagnostics(BaseModel):
     objective: float | None = None
     kkt_residual: float | None = Field(None, description="Per-robot KKT residual, computed independently of the solver.")
-    min_separation_m: float | None = Field(None, description="Smallest planar distance between any two robots over k=0..K (coupled or not).")
+    min_separation_m: float | None = Field(None, description=(
+        "Smallest distance between any two robots over k=0..K (coupled or not), in metres: in 3D the true distance."))
+    min_planar_separation_m: float | None = Field(None, description=(
+        "3D only: the smallest distance in the x-y plane, the plane the keep-out zones (cylinders along z) bind, in metres."))
     solver: SolverPath | None = Field(description="The path that answered; null when none did (status 'failed').")
     notes: list[str] = Field(default_factory=list, description="What each earlier path answered, in the order tried.")
     iterations: int | None = None

@@ -94,13 +94,22 @@ def _times(scenario: Scenario) -> list[float]:
     return [k * scenario.dt_s for k in range(scenario.steps + 1)]
 
 
-def min_separation_m(states: np.ndarray) -> float | None:
-    """Smallest planar distance between any two robots over k=0..K."""
+def min_separation_m(states: np.ndarray, dims: int) -> float | None:
+    """Smallest distance between any two robots over k=0..K: in 3D the true distance, planar in 2D."""
+    return _min_distance(states, dims)
+
+
+def min_planar_separation_m(states: np.ndarray) -> float | None:
+    """Smallest distance between any two robots in the x-y plane, the plane the keep-out zones bind."""
+    return _min_distance(states, 2)
+
+
+def _min_distance(states: np.ndarray, axes: int) -> float | None:
     n = states.shape[0]
     if n < 2:
         return None
     first, second = _pairs(n)
-    offsets = states[first, :, :2] - states[second, :, :2]
+    offsets = states[first, :, :axes] - states[second, :, :axes]
     return float(np.sqrt((offsets * offsets).sum(axis=2).min()))
 
 
@@ -146,7 +155,8 @@ def _solved_result(scenario: Scenario, eq: Equilibrium, path: SolverPath, notes:
         diagnostics=Diagnostics(
             objective=eq.solution.objective,
             kkt_residual=eq.kkt.residual,
-            min_separation_m=min_separation_m(eq.states),
+            min_separation_m=min_separation_m(eq.states, d),
+            min_planar_separation_m=min_planar_separation_m(eq.states) if d == 3 else None,
             solver=path,
             notes=notes,
             iterations=eq.solution.iterations,

@@ -127,3 +127,14 @@ def test_the_reference_six_robot_game_reports_its_thrust_limited_misses():
     for robot_id, ends, bound in named:
         assert float(ends) == pytest.approx(misses[robot_id], rel=5e-3)
         assert 1.0 < float(bound) <= misses[robot_id], "a lower bound on the miss, and above the tolerance"
+
+
+def test_min_separation_is_the_true_distance_in_3d_and_the_planar_one_has_its_own_name():
+    scenario = example("3d_2robot")
+    result = core.solve(scenario)
+    first, second = (np.array(robot.positions_m) for robot in result.robots)
+    assert result.diagnostics.min_separation_m == pytest.approx(np.linalg.norm(first - second, axis=1).min(), abs=1e-9)
+    planar = np.linalg.norm(first[:, :2] - second[:, :2], axis=1).min()
+    assert result.diagnostics.min_planar_separation_m == pytest.approx(planar, abs=1e-9)
+    assert result.diagnostics.min_planar_separation_m < result.diagnostics.min_separation_m
+    assert core.solve(paper_scenario()).diagnostics.min_planar_separation_m is None
