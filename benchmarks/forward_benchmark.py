@@ -21,12 +21,11 @@ import time
 import numpy as np
 
 import core
-from core.experiments.setups import paper_scenario, reference_scenario
-from core.forward.template import build_template
-from core.forward.solvers.shape_solvers import solvers_for
 from benchmarks.naive_opti import solve_with_opti
-from core.model.scenario import game_parameters, game_shape
-from core.model.scenario import as_scenario
+from core.experiments.setups import paper_scenario, reference_scenario
+from core.forward.solvers.shape_solvers import solvers_for
+from core.forward.template import build_template
+from core.model.scenario import as_scenario, game_parameters, game_shape
 
 SCALING_STEPS = (44, 300, 1000, 2000)
 SCALING_FLEETS = (2, 6, 20)

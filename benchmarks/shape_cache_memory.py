@@ -12,11 +12,11 @@ from __future__ import annotations
 import argparse
 
 import core
+from core.experiments.setups import reference_scenario
 from core.forward.shape_cache import SHAPE_CACHE
 from core.forward.solvers.shape_solvers import solvers_for
 from core.model.game import ParameterLayout
 from core.model.scenario import as_scenario, game_parameters, game_shape
-from core.experiments.setups import reference_scenario
 
 
 def resident_mb() -> float:

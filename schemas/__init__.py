@@ -11,7 +11,7 @@ from schemas.learn import (
     Observation,
     ObservedRobot,
 )
-from schemas.result import Diagnostics, HyperplaneReport, RobotTrajectory, SolverPath, SolveResult, Violation
+from schemas.result import Diagnostics, HyperplaneReport, RobotTrajectory, SolveResult, SolverPath, Violation
 from schemas.scenario import CostSpec, HyperplaneSpec, Orbit, RobotSpec, Scenario, ScenarioLimits
 
 __all__ = [

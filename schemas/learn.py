@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, JsonValue, field_validator, model_validator
 
 from schemas._errors import FieldErrors
 from schemas.result import SolveResult
 from schemas.scenario import Scenario, StrictModel
 
 LearnableParameter = Literal["rotation_rate", "koz_radius", "initial_state"]
+DEFAULT_PARAMETERS: tuple[LearnableParameter, ...] = ("rotation_rate", "koz_radius")
 LEARNABLE: tuple[str, ...] = ("rotation_rate", "koz_radius", "initial_state")
 
 
@@ -30,7 +31,7 @@ class Demonstration(StrictModel):
     observation: Observation
 
     @model_validator(mode="after")
-    def _check_observation_fits(self) -> "Demonstration":
+    def _check_observation_fits(self) -> Demonstration:
         check_observation(self.scenario, self.observation, ("observation",))
         return self
 
@@ -44,7 +45,7 @@ def _learning_rates_schema(schema: dict[str, Any]) -> None:
 
 
 class LearnSettings(StrictModel):
-    parameters: list[LearnableParameter] = Field(default_factory=lambda: ["rotation_rate", "koz_radius"], min_length=1)
+    parameters: list[LearnableParameter] = Field(default_factory=lambda: list(DEFAULT_PARAMETERS), min_length=1)
     couples: list[tuple[str, str]] | None = Field(
         None, description="(ego, obstacle) ids whose omega and rho are learned; default every couple. Others keep their values."
     )
@@ -56,7 +57,7 @@ class LearnSettings(StrictModel):
                                                     json_schema_extra=_learning_rates_schema)
 
     @model_validator(mode="after")
-    def _check_learning_rates(self) -> "LearnSettings":
+    def _check_learning_rates(self) -> LearnSettings:
         errors = FieldErrors("LearnSettings")
         for key, rate in (self.learning_rates or {}).items():
             if key not in LEARNABLE:
@@ -76,7 +77,7 @@ def _absent_not_null(schema: dict[str, Any]) -> None:
 
 
 # Which sources a request gives, as JSON Schema can state it (the model validator says the same in words).
-_ONE_SOURCE = [
+_ONE_SOURCE: list[JsonValue] = [
     {"required": ["scenario", "observation"], "not": {"required": ["demonstrations"]}},
     {"required": ["demonstrations"], "not": {"anyOf": [{"required": ["scenario"]}, {"required": ["observation"]}]}},
 ]
@@ -99,7 +100,7 @@ class LearnRequest(StrictModel):
         return value
 
     @model_validator(mode="after")
-    def _check_one_source(self) -> "LearnRequest":
+    def _check_one_source(self) -> LearnRequest:
         errors = FieldErrors("LearnRequest")
         single = self.scenario is not None or self.observation is not None
         if single and self.demonstrations:
@@ -146,7 +147,7 @@ def check_observation(scenario: Scenario, observation: Observation, prefix: tupl
     errors = FieldErrors("Observation")
     expected_times = [k * scenario.dt_s for k in range(scenario.steps + 1)]
     grid_ok = len(observation.times_s) == len(expected_times) and all(
-        abs(got - want) <= 1e-6 * max(1.0, abs(want)) for got, want in zip(observation.times_s, expected_times)
+        abs(got - want) <= 1e-6 * max(1.0, abs(want)) for got, want in zip(observation.times_s, expected_times, strict=True)
     )
     if not grid_ok:
         errors.add(

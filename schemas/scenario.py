@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
+from pydantic.json_schema import JsonDict
 
 from schemas._errors import FieldErrors
 
@@ -50,7 +51,7 @@ class CostSpec(StrictModel):
 
 # Vectors have dims components; the scenario's validator checks that, and says so in the JSON schema
 # (Scenario's allOf below) rather than by min/max_length here, so that the error names dims.
-_VECTOR = {"minItems": 2, "maxItems": 3}
+_VECTOR: JsonDict = {"minItems": 2, "maxItems": 3}
 
 
 class RobotSpec(StrictModel):
@@ -90,7 +91,7 @@ class Scenario(StrictModel):
     hyperplanes: list[HyperplaneSpec] = Field(default_factory=list)
 
     @model_validator(mode="after")
-    def _check_consistency(self, info: ValidationInfo) -> "Scenario":
+    def _check_consistency(self, info: ValidationInfo) -> Scenario:
         limits = _limits(info)
         errors = FieldErrors("Scenario")
         if self.steps > limits.max_steps:

@@ -11,16 +11,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from core.forward.acceptance import ACCEPTANCE_TOLERANCE, KKTReport, kkt_report
 from core.errors import SolverFaultError
+from core.forward.acceptance import ACCEPTANCE_TOLERANCE, KKTReport, kkt_report
 from core.forward.certificate import PhaseOneResult, phase_one
 from core.forward.solution import QPSolution
 from core.forward.solvers.shape_solvers import solvers_for
-
 from core.model.game import GameParameters, GameShape, ParameterLayout
 from core.model.indices import indices_for
 from schemas import SolverPath
-
 
 
 @dataclass

@@ -20,7 +20,6 @@ import numpy as np
 from core.model.game import GameParameters, GameShape
 from core.model.indices import indices_for
 
-
 THRUST_SHARE = 0.25
 
 

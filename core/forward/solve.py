@@ -15,7 +15,7 @@ from core.forward.pipeline import Equilibrium, solve_game, unpack
 from core.forward.solvers.shape_solvers import solvers_for
 from core.forward.template import build_template
 from core.model.scenario import as_scenario, game_parameters, game_shape
-from schemas import Diagnostics, HyperplaneReport, RobotTrajectory, Scenario, SolverPath, SolveResult
+from schemas import Diagnostics, HyperplaneReport, RobotTrajectory, Scenario, SolveResult, SolverPath
 
 # Above this ratio of goal to thrust curvature, double precision cannot resolve the thrust
 # gradients next to the goal gradients (the paper's ratio is 4e8; 4e11 still solved, 4e12 did not).
@@ -71,7 +71,8 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
     path: SolverPath = "piqp-soft" if plan.solver == "piqp-soft" else "ipopt-soft"
     result = _solved_result(scenario, softened, path, outcome.notes, started)
     result.status = "infeasible"
-    result.message = message + f" Returning the least-violating plan (total violation {slacks.sum():.4g} m, phase-1 minimum {certificate.total_violation_m:.4g} m)."
+    result.message = message + (f" Returning the least-violating plan (total violation {slacks.sum():.4g} m, "
+                                f"phase-1 minimum {certificate.total_violation_m:.4g} m).")
     result.violations = violations_from_slacks(scenario, shape, slacks)
     # The per-robot KKT system of the hard game does not hold for a plan that violates it.
     result.diagnostics.kkt_residual = None
@@ -80,7 +81,7 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
 
 def _conditioning_hint(scenario: Scenario) -> str:
     """Name the likely cause when goal and thrust weights differ by so much that no solver can resolve both."""
-    travel_m = max(max(abs(a - b) for a, b in zip(r.position_m, r.goal_m)) for r in scenario.robots)
+    travel_m = max(max(abs(a - b) for a, b in zip(r.position_m, r.goal_m, strict=True)) for r in scenario.robots)
     goal = scenario.cost.goal_weight * max(travel_m, 1.0) ** 2
     thrust = min(r.control_weight * r.max_thrust_n**2 for r in scenario.robots)
     ratio = goal / thrust

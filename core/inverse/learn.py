@@ -20,16 +20,17 @@ s^2 = ||r||^2 / (m - n), and the 95% interval is theta +- 1.96 sqrt(diag cov).
 from __future__ import annotations
 
 import time
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 
-from core.inverse.global_phase import scan_start
 from core.errors import ForwardSolveError, InvalidModelError
-from core.inverse.problem import Evaluation, InverseProblem
+from core.forward.solve import solve
+from core.inverse.global_phase import scan_start
 from core.inverse.optimizers import ADAM_GRADIENT_TOLERANCE, ADAM_LEARNING_RATES, Trace, adam, levenberg_marquardt
 from core.inverse.posterior import valley_posterior
-from core.forward.solve import solve
+from core.inverse.problem import Evaluation, InverseProblem
 from schemas import LearnDiagnostics, LearnedHyperplane, LearnRequest, LearnResult
 
 NORMAL_QUANTILE_95 = 1.959963984540054
@@ -233,7 +234,7 @@ def undetermined(problem: InverseProblem, evaluation: Evaluation) -> np.ndarray:
         # A plane parameter all of whose couples are unbound (no row binds with a nonzero multiplier)
         # moves the equilibrium at most one way: its column may be nonzero, yet it is not determined.
         touched: dict[int, bool] = {}
-        for demo, unbound in zip(problem.demos, evaluation.unbound_couples):
+        for demo, unbound in zip(problem.demos, evaluation.unbound_couples, strict=True):
             for of in (demo.omega_of, demo.rho_of):
                 for c, t in of.items():
                     touched[t] = touched.get(t, True) and c in unbound
@@ -241,7 +242,7 @@ def undetermined(problem: InverseProblem, evaluation: Evaluation) -> np.ndarray:
             weak[t] |= free
     keep = np.flatnonzero(~weak)
     _, singular, vt = np.linalg.svd(scaled[:, keep], full_matrices=False)
-    for value, vector in zip(singular, vt):
+    for value, vector in zip(singular, vt, strict=True):
         if value <= UNDETERMINED_RELATIVE * singular[0]:
             weak[keep[np.abs(vector) > NULL_DIRECTION_SHARE]] = True
     return weak
@@ -331,7 +332,7 @@ def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, starte
     if intervals is not None and best.jacobian is not None:
         intervals = np.array(intervals, dtype=float)
         intervals[undetermined(problem, best) | _one_sided(problem, best)] = np.nan
-        blind = [_describe(e) for e, row in zip(problem.entries, intervals) if not np.all(np.isfinite(row))]
+        blind = [_describe(e) for e, row in zip(problem.entries, intervals, strict=True) if not np.all(np.isfinite(row))]
         if blind:
             message += (f"; no interval for {', '.join(blind)}: the data do not determine "
                         f"{'it' if len(blind) == 1 else 'them'} (e.g. a couple whose plane never binds)")
@@ -370,7 +371,7 @@ def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, starte
                 initial_state[key] = {"position_m": x0[i, :dims].tolist(), "velocity_m_s": x0[i, dims:].tolist()}
 
     positions = np.concatenate([
-        (states - demo.observed)[demo.positions_mask()] for demo, states in zip(problem.demos, best.states)
+        (states - demo.observed)[demo.positions_mask()] for demo, states in zip(problem.demos, best.states, strict=True)
     ])
     fit_rms = float(np.sqrt(np.mean(positions**2))) if positions.size else None
     trajectory = solve(problem.scenario_at(0, theta))

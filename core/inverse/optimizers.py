@@ -6,8 +6,8 @@ ever steps from an unsolved forward problem: a failed trial is a rejected step (
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Callable
 
 import numpy as np
 

@@ -17,10 +17,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from core.errors import ForwardSolveError
-from core.model.game import GameParameters, GameShape, ParameterLayout
-
-from core.model.scenario import game_parameters, game_shape
 from core.inverse.sensitivity import solve_with_sensitivity, solved_equilibrium
+from core.model.game import GameParameters, GameShape, ParameterLayout
+from core.model.scenario import game_parameters, game_shape
 from schemas import Demonstration, LearnSettings, Scenario
 
 # rho is kept positive: the schema requires it, and rho <= 0 makes the hyperplane meaningless.
@@ -63,7 +62,7 @@ class DemoModel:
         pairs = [(s["rotation_rate"].start + c, t) for c, t in self.omega_of.items()]
         pairs += [(s["koz_radius"].start + c, t) for c, t in self.rho_of.items()]
         pairs += [(s["initial_state"].start + f, t) for f, t in self.initial_state_of.items()]
-        cols, thetas = zip(*pairs) if pairs else ((), ())
+        cols, thetas = zip(*pairs, strict=True) if pairs else ((), ())
         return np.array(cols, dtype=int), np.array(thetas, dtype=int)
 
     def params_at(self, theta: np.ndarray) -> GameParameters:

@@ -18,9 +18,10 @@ hyperplane row (lower bound) has lam <= 0 and a thrust bound's multiplier has th
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
-from functools import cached_property, lru_cache
-from typing import Callable, Literal
+from functools import cached_property
+from typing import Literal
 
 import casadi as ca
 import numpy as np
@@ -28,13 +29,13 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from core.errors import ForwardSolveError, SolverFaultError
-from core.model.game import GameParameters, GameShape
-from core.forward.shape_cache import SENSITIVITY_BYTES_PER_ENTRY, SHAPE_CACHE, qp_size
-from core.forward.template import QPTemplate, build_template
-from core.model.indices import indices_for
-from core.forward.solution import QPSolution
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE
 from core.forward.pipeline import Equilibrium, solve_game, states_from_z
+from core.forward.shape_cache import SENSITIVITY_BYTES_PER_ENTRY, SHAPE_CACHE, qp_size
+from core.forward.solution import QPSolution
+from core.forward.template import QPTemplate, build_template
+from core.model.game import GameParameters, GameShape
+from core.model.indices import indices_for
 
 # Complementarity is judged on normalized quantities: a gap over the problem's length (or thrust)
 # scale, a multiplier over the largest multiplier / cost-gradient entry. A row binds when its
@@ -89,14 +90,20 @@ class SensitivityTemplate:
 
     def __init__(self, template: QPTemplate) -> None:
         self.template = template
+        # Per instance, so dropping the instance from the shape cache frees its functions too.
+        self._jacobians: dict[tuple[int, ...], ca.Function] = {}
 
-    @lru_cache(maxsize=16)
     def parameter_jacobians(self, columns: tuple[int, ...]) -> ca.Function:
         """(z, p, lam_g) -> (d grad_z L / dp_cols, dc/dp_cols, d ubx/dp_cols), sparse.
 
         H and dc/dz come from ``qp_data``; only these mixed derivatives need the multipliers. lam_x
         enters grad_z L linearly with a constant coefficient, so it drops out of d/dp.
         """
+        if columns not in self._jacobians:
+            self._jacobians[columns] = self._build_jacobians(columns)
+        return self._jacobians[columns]
+
+    def _build_jacobians(self, columns: tuple[int, ...]) -> ca.Function:
         t = self.template
         lam_g = ca.SX.sym("lam_g", t.constraints.shape[0])
         selected = t.p[list(columns)]
@@ -134,7 +141,7 @@ class _QPNumbers:
     n_dynamics_rows: int
 
     @staticmethod
-    def of(template: QPTemplate, p: np.ndarray) -> "_QPNumbers":
+    def of(template: QPTemplate, p: np.ndarray) -> _QPNumbers:
         h, g, a, lba, _, lbx, ubx, _ = template.qp_data(p)
         g, lba, lbx, ubx = (np.asarray(v).ravel() for v in (g, lba, lbx, ubx))
         return _QPNumbers(_scipy(h), g, _scipy(a).tocsr(), lba, lbx, ubx, template.n_dynamics_rows)
@@ -161,7 +168,7 @@ class _Scales:
     multiplier: float  # largest |grad f|, |lambda| entry
 
     @staticmethod
-    def of(qp: _QPNumbers, z: np.ndarray, lam_a: np.ndarray, lam_x: np.ndarray) -> "_Scales":
+    def of(qp: _QPNumbers, z: np.ndarray, lam_a: np.ndarray, lam_x: np.ndarray) -> _Scales:
         boxed = np.isfinite(qp.ubx)
         grad_f = qp.h @ z + qp.g
         multiplier = max(float(np.abs(grad_f).max(initial=0.0)), float(np.abs(lam_a).max(initial=0.0)),
@@ -264,11 +271,11 @@ def _corrections(qp: _QPNumbers, s: _ActiveSolve) -> tuple[np.ndarray, np.ndarra
     margins = qp.hyperplane_margins(s.z)
     violated = set(np.flatnonzero(margins < -tol * scales.length).tolist()) - active
     wrong_sign = {r for r in active if s.lam_a[d + r] > tol * scales.multiplier}  # mu = -lam < 0
-    boxes = dict(zip(s.boxes.tolist(), s.sides.tolist()))
+    boxes = dict(zip(s.boxes.tolist(), s.sides.tolist(), strict=True))
     box_wrong = {i for i, side in boxes.items() if s.lam_x[i] * side < -tol * scales.multiplier}
     boxed = np.flatnonzero(np.isfinite(qp.ubx))
     gap, side = _box_gaps(qp, s.z, boxed)
-    box_violated = {int(i): float(sd) for i, g, sd in zip(boxed, gap, side) if g < -tol * scales.thrust and int(i) not in boxes}
+    box_violated = {int(i): float(sd) for i, g, sd in zip(boxed, gap, side, strict=True) if g < -tol * scales.thrust and int(i) not in boxes}
     settled = not (violated or wrong_sign or box_wrong or box_violated)
     rows = np.array(sorted((active - wrong_sign) | violated), dtype=int)
     for i in box_wrong:

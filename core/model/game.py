@@ -82,7 +82,7 @@ class ParameterLayout:
     size: int
 
     @staticmethod
-    def for_shape(shape: GameShape) -> "ParameterLayout":
+    def for_shape(shape: GameShape) -> ParameterLayout:
         n, nx, d, c = shape.n_robots, shape.state_dim, shape.dims, shape.n_couples
         sizes = {
             "initial_state": n * nx,

@@ -8,14 +8,14 @@ import pytest
 from pydantic import ValidationError
 
 import core
-import core.inverse.problem
 import core.inverse.learn
+import core.inverse.problem
 from core.errors import ForwardSolveError, InvalidModelError
 from core.forward.pipeline import solve_game
+from core.inverse.optimizers import levenberg_marquardt
 from core.inverse.problem import Evaluation, InverseProblem
 from core.inverse.sensitivity import DEGENERACY_LEVEL
 from core.model.scenario import as_scenario, game_parameters, game_shape
-from core.inverse.optimizers import levenberg_marquardt
 from schemas import LearnRequest
 from tests.builders import observation_of, paper_scenario, reference_scenario, with_hyperplanes
 
@@ -240,7 +240,7 @@ DISTINCT_RATES = (0.01, 0.02, 0.012)  # per couple (r1,r2), (r1,r3), (r2,r3)
 
 def _distinct_rates_truth() -> dict:
     truth = reference_scenario(3)
-    for plane, rate in zip(truth["hyperplanes"], DISTINCT_RATES):
+    for plane, rate in zip(truth["hyperplanes"], DISTINCT_RATES, strict=True):
         plane["rotation_rate_rad_s"] = rate
     return truth
 

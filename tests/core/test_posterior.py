@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.special import ndtri
 
-from core.inverse.problem import Evaluation
 from core.inverse.posterior import valley_posterior
+from core.inverse.problem import Evaluation
 
 # The slices are a quadrature of the posterior along its long axis: mean and spread to ~1%.
 QUADRATURE_RTOL = 2e-2

@@ -7,13 +7,12 @@ import numpy as np
 import pytest
 
 from core.errors import ForwardSolveError
+from core.forward.acceptance import hyperplane_margins
+from core.forward.pipeline import solve_game
 from core.forward.solution import QPStatus
 from core.forward.template import build_template
-from core.forward.acceptance import hyperplane_margins
-from core.model.scenario import game_parameters, game_shape
 from core.inverse.sensitivity import equilibrium_sensitivity, solve_with_sensitivity
-from core.forward.pipeline import solve_game
-from core.model.scenario import as_scenario
+from core.model.scenario import as_scenario, game_parameters, game_shape
 from tests.builders import modified, paper_scenario, reference_scenario
 
 # Central differences of the active-set solution (no solver noise) on an unchanged active set.

@@ -35,7 +35,7 @@ def test_paper_scenario_keeps_out_of_the_zone(paper_result):
 
 
 def test_paper_scenario_reaches_both_goals(paper_result):
-    for robot, spec in zip(paper_result.robots, paper_scenario()["robots"]):
+    for robot, spec in zip(paper_result.robots, paper_scenario()["robots"], strict=True):
         assert np.linalg.norm(np.array(robot.positions_m[-1]) - spec["goal_m"]) <= GOAL_TOLERANCE_M
 
 
@@ -68,10 +68,10 @@ def test_3d_cross_track_motion_is_decoupled_from_the_plane():
         for r in scenario["robots"]
     ]
     flat = core.solve(planar)
-    for robot3, robot2 in zip(result.robots, flat.robots):
+    for robot3, robot2 in zip(result.robots, flat.robots, strict=True):
         np.testing.assert_allclose(np.array(robot3.positions_m)[:, :2], robot2.positions_m, atol=1e-5)
     # The cross-track axis is a separate oscillator driven only by its own thrust: its goal is reached too.
-    for robot, spec in zip(result.robots, scenario["robots"]):
+    for robot, spec in zip(result.robots, scenario["robots"], strict=True):
         assert abs(robot.positions_m[-1][2] - spec["goal_m"][2]) <= GOAL_TOLERANCE_M
     assert result.diagnostics.kkt_residual <= KKT_TOLERANCE
 
@@ -92,7 +92,7 @@ def test_no_hyperplanes_means_straight_to_goal():
     result = core.solve(scenario)
     assert result.status == "solved" and result.hyperplanes == []
     assert result.diagnostics.kkt_residual <= KKT_TOLERANCE
-    for robot, spec in zip(result.robots, scenario["robots"]):
+    for robot, spec in zip(result.robots, scenario["robots"], strict=True):
         assert np.linalg.norm(np.array(robot.positions_m[-1]) - spec["goal_m"]) <= GOAL_TOLERANCE_M
     # Unhindered, each robot's plan is cheaper than the paper's, where r1 must go around r2.
     assert result.diagnostics.objective < core.solve(paper_scenario()).diagnostics.objective
@@ -109,7 +109,7 @@ def test_running_cost_matches_ipopt():
 def test_goal_miss_is_the_distance_from_the_last_position_to_the_goal():
     for scenario in (paper_scenario(), reference_scenario(6)):
         result = core.solve(scenario)
-        for robot, spec in zip(result.robots, scenario["robots"]):
+        for robot, spec in zip(result.robots, scenario["robots"], strict=True):
             expected = float(np.linalg.norm(np.subtract(robot.positions_m[-1], spec["goal_m"])))
             assert robot.goal_miss_m == pytest.approx(expected, abs=1e-9)
 

@@ -3,11 +3,11 @@
 import pytest
 
 import core
+from benchmarks.naive_opti import solve_with_opti
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE
 from core.forward.solution import QPStatus
 from core.forward.solvers import shape_solvers
 from core.forward.template import build_template
-from benchmarks.naive_opti import solve_with_opti
 from core.model.scenario import game_shape
 from schemas import Scenario
 from tests.builders import modified, paper_scenario
@@ -135,10 +135,9 @@ def test_the_pipeline_raises_a_solver_fault_when_no_path_answers():
 
 
 def test_kkt_check_catches_a_multiplier_on_a_row_far_from_its_bound():
-    from core.model.scenario import game_parameters
-    from core.forward.pipeline import solve_game
-    from core.model.scenario import as_scenario
     from core.forward.acceptance import kkt_report
+    from core.forward.pipeline import solve_game
+    from core.model.scenario import as_scenario, game_parameters
 
     scenario = as_scenario(paper_scenario())
     shape, params = game_shape(scenario), game_parameters(scenario)

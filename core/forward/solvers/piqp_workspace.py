@@ -23,9 +23,9 @@ import numpy as np
 import piqp
 import scipy.sparse as sp
 
-from core.forward.template import QPTemplate
-from core.forward.solution import QPSolution, QPStatus
 from core.forward.scaling import Scales
+from core.forward.solution import QPSolution, QPStatus
+from core.forward.template import QPTemplate
 
 # Tight tolerances: on the scaled QP they cost no extra time and keep the independent KKT residual
 # near 1e-8 on the paper and velocity-sweep cases; at 1e-10 the paper's already rises to ~3e-7, too
@@ -61,7 +61,7 @@ class _Block:
 class _ThreadState:
     """One thread's buffers, matrices and PIQP solver (PIQP workspaces are not shareable across threads)."""
 
-    def __init__(self, workspace: "PiqpWorkspace") -> None:
+    def __init__(self, workspace: PiqpWorkspace) -> None:
         self.arg = np.zeros(workspace.n_in)
         self.res = np.zeros(workspace.n_out)
         self.buffer, self.trigger = workspace.function.buffer()

@@ -15,13 +15,15 @@ from functools import cached_property
 import casadi as ca
 import numpy as np
 
-from core.model.game import GameParameters, GameShape
-from core.forward.shape_cache import SHAPE_CACHE, SOLVER_BYTES_PER_ENTRY, qp_size
-from core.forward.template import QPTemplate, new_template
-from core.forward.solvers.piqp_workspace import MAX_ITER as PIQP_MAX_ITERATIONS, EPS as PIQP_TOLERANCE, PiqpWorkspace
-from core.forward.solution import QPSolution, QPStatus
-from core.forward.solvers.riccati_ipm import solve_riccati
 from core.forward.scaling import Scales, problem_scales
+from core.forward.shape_cache import SHAPE_CACHE, SOLVER_BYTES_PER_ENTRY, qp_size
+from core.forward.solution import QPSolution, QPStatus
+from core.forward.solvers.piqp_workspace import EPS as PIQP_TOLERANCE
+from core.forward.solvers.piqp_workspace import MAX_ITER as PIQP_MAX_ITERATIONS
+from core.forward.solvers.piqp_workspace import PiqpWorkspace
+from core.forward.solvers.riccati_ipm import solve_riccati
+from core.forward.template import QPTemplate, new_template
+from core.model.game import GameParameters, GameShape
 
 # PIQP: measured fastest of the CasADi conic plugins on these problems (benchmarks/). The game's
 # fast path calls it directly through a persistent workspace (piqp_workspace.py, where its
