@@ -1,13 +1,17 @@
 """Typed dependencies of the routes: settings, store, pool, the API key check, job lookup, request bodies.
 
 Dependencies that do not block are ``async``: FastAPI runs every sync dependency in its thread pool,
-and a hop per lookup costs more than the lookup itself. Validating a body is CPU work, so it is a
-sync dependency: it runs in the thread pool, not on the event loop.
+and a hop per lookup costs more than the lookup itself. Resolving a dependency has a cost of its own
+(~20-40 us each), which the submissions, the hot path, feel: a submission is one dependency
+(``SolveSubmission``/``LearnSubmission``: media type, body, validation, cost, client) plus ``Services``.
+Validating a body is CPU work: a small one (the usual scenario) on the event loop, where it costs less
+than the hop to a thread; a large one in the thread pool, so that it cannot stall the probes.
 """
 
 from __future__ import annotations
 
 import asyncio
+import functools
 import hashlib
 import json
 import secrets
@@ -16,6 +20,7 @@ from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, Header, Path, Request
 from pydantic import BaseModel, ValidationError
+from starlette.concurrency import run_in_threadpool
 
 from schemas import Job, LearnRequest, Scenario
 from service.cost import estimate
@@ -50,6 +55,25 @@ async def get_recorder(request: Request) -> Recorder:
     return request.app.state.recorder
 
 
+@dataclass(frozen=True)
+class Services:
+    """Everything of the app a route may use, in one dependency."""
+
+    settings: Settings
+    store: JobStore
+    pool: WorkerPool
+    metrics: Metrics
+
+
+async def get_services(request: Request) -> Services:
+    state = request.app.state
+    services = getattr(state, "services", None)
+    if services is None:
+        services = state.services = Services(state.settings, state.store, state.pool, state.metrics)
+    return services
+
+
+ServicesDep = Annotated[Services, Depends(get_services)]
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 StoreDep = Annotated[JobStore, Depends(get_store)]
 PoolDep = Annotated[WorkerPool, Depends(get_pool)]
@@ -57,15 +81,18 @@ MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 RecorderDep = Annotated[Recorder, Depends(get_recorder)]
 
 
-async def require_api_key(
-    settings: SettingsDep,
-    authorization: Annotated[str | None, Header(include_in_schema=False)] = None,
-    x_api_key: Annotated[str | None, Header(include_in_schema=False)] = None,
-) -> None:
-    """With ``KEEPOUT_API_KEY`` set, accept ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``."""
+async def require_api_key(request: Request) -> None:
+    """With ``KEEPOUT_API_KEY`` set, accept ``Authorization: Bearer <key>`` or ``X-API-Key: <key>``.
+
+    The headers are read from the request, not declared: the OpenAPI document states them as
+    securitySchemes, and each declared parameter costs every request its resolution.
+    """
+    settings: Settings = request.app.state.settings
     if settings.api_key is None:
         return
     expected = settings.api_key.get_secret_value().encode()
+    authorization = request.headers.get("authorization")
+    x_api_key = request.headers.get("x-api-key")
     offered = [x_api_key] if x_api_key is not None else []
     if authorization and authorization.lower().startswith("bearer "):
         offered.append(authorization[7:].strip())
@@ -75,18 +102,19 @@ async def require_api_key(
                            headers={"WWW-Authenticate": 'Bearer realm="keepout"'})
 
 
-async def client_identity(request: Request, settings: SettingsDep) -> str:
+def client_identity(request: Request, settings: Settings) -> str:
     """Who a job counts against for max_active_jobs_per_client: the API key (by digest), else the address.
 
     With one configured key every holder of it is one client, so the limit bounds the whole service.
     """
     if settings.api_key is not None:
-        digest = hashlib.sha256(settings.api_key.get_secret_value().encode()).hexdigest()[:16]
-        return f"key:{digest}"
+        return _key_identity(settings.api_key.get_secret_value())
     return f"addr:{request.client.host if request.client else 'unknown'}"
 
 
-ClientDep = Annotated[str, Depends(client_identity)]
+@functools.lru_cache(maxsize=8)
+def _key_identity(key: str) -> str:
+    return "key:" + hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
 JobIdDep = Annotated[str, Path(description="The job id returned by POST /v1/solve or /v1/learn.")]
@@ -125,11 +153,12 @@ IdempotencyKeyDep = Annotated[
 
 @dataclass(frozen=True)
 class Submission:
-    """A validated request body: its canonical JSON (what is stored, and what idempotency compares)
-    and its cost estimate (service.cost)."""
+    """A validated request body: its canonical JSON (what is stored, and what idempotency compares),
+    its cost estimate (service.cost) and the client it counts against."""
 
     canonical: str
     cost: int
+    client: str = "unknown"
 
     def fingerprint(self, kind: str, options: dict[str, Any]) -> str:
         text = f"{kind}\n{json.dumps(options, sort_keys=True)}\n{self.canonical}"
@@ -158,17 +187,18 @@ async def _read_limited(request: Request, limit: int, timeout_s: float) -> bytes
     return bytes(body)
 
 
-async def raw_body(request: Request, settings: SettingsDep) -> bytes:
+async def raw_body(request: Request, settings: Settings) -> bytes:
     # JSON only: a text/plain POST is a "simple" cross-origin request that any web page can send.
     if not _is_json(request.headers.get("content-type")):
         raise UnsupportedMediaType("send the body with 'Content-Type: application/json'")
     return await _read_limited(request, settings.max_body_bytes, settings.body_timeout_s)
 
 
-RawBodyDep = Annotated[bytes, Depends(raw_body)]
+# Bodies up to this are validated on the event loop (the paper's scenario is ~700 bytes, ~0.1 ms).
+INLINE_VALIDATION_BYTES = 16 * 1024
 
 
-def _submission(raw: bytes, settings: Settings, model: type[_Model]) -> Submission:
+def _validated(raw: bytes, settings: Settings, model: type[_Model]) -> tuple[str, int]:
     try:
         # Validated here rather than by FastAPI so that the configured limits reach the model as context.
         # From the bytes: pydantic's parser refuses invalid JSON and deep nesting as a ValidationError.
@@ -176,16 +206,26 @@ def _submission(raw: bytes, settings: Settings, model: type[_Model]) -> Submissi
     except ValidationError as error:
         raise invalid_request(error) from error
     # Without nulls: a learn request's sources may be left out but not sent as null.
-    return Submission(canonical=validated.model_dump_json(exclude_none=True), cost=estimate(validated))
+    return validated.model_dump_json(exclude_none=True), estimate(validated)
 
 
-def scenario_body(raw: RawBodyDep, settings: SettingsDep) -> Submission:
-    return _submission(raw, settings, Scenario)
+async def _submission(request: Request, model: type[_Model]) -> Submission:
+    settings: Settings = request.app.state.settings
+    raw = await raw_body(request, settings)
+    if len(raw) <= INLINE_VALIDATION_BYTES:
+        canonical, cost = _validated(raw, settings, model)
+    else:
+        canonical, cost = await run_in_threadpool(_validated, raw, settings, model)
+    return Submission(canonical=canonical, cost=cost, client=client_identity(request, settings))
 
 
-def learn_body(raw: RawBodyDep, settings: SettingsDep) -> Submission:
-    return _submission(raw, settings, LearnRequest)
+async def solve_submission(request: Request) -> Submission:
+    return await _submission(request, Scenario)
 
 
-ScenarioBody = Annotated[Submission, Depends(scenario_body)]
-LearnBody = Annotated[Submission, Depends(learn_body)]
+async def learn_submission(request: Request) -> Submission:
+    return await _submission(request, LearnRequest)
+
+
+SolveSubmission = Annotated[Submission, Depends(solve_submission)]
+LearnSubmission = Annotated[Submission, Depends(learn_submission)]

@@ -236,6 +236,13 @@ class JobStore:
         TooManyActiveJobs (a retry of an accepted job is still answered). Concurrent submissions
         share one transaction, so one commit (one fsync under FULL) serves many.
         """
+        return self.submit_future(kind, request, options, idempotency_key=idempotency_key, fingerprint=fingerprint,
+                                  cost=cost, client=client, max_active=max_active).result()
+
+    def submit_future(self, kind: JobKind, request: str, options: dict[str, Any], *,
+                      idempotency_key: str | None = None, fingerprint: str | None = None,
+                      cost: int = 0, client: str | None = None, max_active: int = 0) -> Future:
+        """``submit`` without waiting: a future of its (job, created), set once the batch has committed."""
         return self._committer.submit(_Submission(kind, request, options, idempotency_key, fingerprint,
                                                   cost, client, max_active))
 
@@ -361,7 +368,19 @@ class JobStore:
     def finish(self, claim: str, status: JobStatus, message: str, *, result: str | None = None,
                problem: dict[str, Any] | None = None) -> bool:
         """Record the end of a run; False when the job is no longer this run's (cancelled meanwhile)."""
-        cursor = self._connection().execute(
+        return self._finish(self._connection(), claim, status, message, result, problem)
+
+    def finish_and_claim(self, claim: str, status: JobStatus, message: str, *, worker: str, lanes: Lanes | None,
+                         result: str | None = None, problem: dict[str, Any] | None = None) -> tuple[bool, ClaimedJob | None]:
+        """``finish`` this run and ``claim`` the worker's next job in one transaction: one commit per job, not two."""
+        with self._transaction() as db:
+            stored = self._finish(db, claim, status, message, result, problem)
+            return stored, self._claim(db, worker, lanes)
+
+    @staticmethod
+    def _finish(db: sqlite3.Connection, claim: str, status: JobStatus, message: str, result: str | None,
+                problem: dict[str, Any] | None) -> bool:
+        cursor = db.execute(
             "UPDATE jobs SET status = ?, progress = 1, message = ?, finished_at = ?, result = ?, problem = ? "
             "WHERE claim = ? AND status = 'running'",
             (status, message, time.time(), result, None if problem is None else json.dumps(problem), claim),
@@ -458,7 +477,7 @@ class _GroupCommitter:
         self._thread: threading.Thread | None = None
         self._start_lock = threading.Lock()
 
-    def submit(self, item: _Submission) -> tuple[Job, bool]:
+    def submit(self, item: _Submission) -> Future:
         if self._thread is None:
             with self._start_lock:
                 if self._thread is None:
@@ -466,7 +485,7 @@ class _GroupCommitter:
                     self._thread.start()
         future: Future = Future()
         self._pending.put((item, future))
-        return future.result()
+        return future
 
     def _run(self) -> None:
         while True:

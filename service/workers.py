@@ -497,27 +497,35 @@ def worker_main(name: str, config: WorkerConfig, conn: Connection, wake: Any, pa
     store = JobStore(config.database_path, synchronous="NORMAL")
     storage = _Throttled(_log)
     conn.send(("ready",))
-    jobs_run = 0
+    jobs_run, job, retiring = 0, None, None
+
+    def claim_next() -> str | None:
+        """Asked once the run is done, before it is stored: claim the next job in the same commit, unless retiring."""
+        nonlocal retiring
+        retiring = retirement_reason(config, jobs_run + 1, rss_bytes())
+        return name if retiring is None else None
+
     while os.getppid() == parent_pid:
-        try:
-            job = store.claim(name, config.lanes) if store.has_queued() else None
-        except sqlite3.Error as error:  # e.g. the disk is full: claiming is a write
-            storage.trouble("claiming a job", error)
-            time.sleep(_STORAGE_RETRY_MAX_S)
-            continue
-        storage.cleared("claiming jobs")
         if job is None:
-            wake.acquire(timeout=_IDLE_POLL_S)
-            continue
+            try:
+                job = store.claim(name, config.lanes) if store.has_queued() else None
+            except sqlite3.Error as error:  # e.g. the disk is full: claiming is a write
+                storage.trouble("claiming a job", error)
+                time.sleep(_STORAGE_RETRY_MAX_S)
+                continue
+            storage.cleared("claiming jobs")
+            if job is None:
+                wake.acquire(timeout=_IDLE_POLL_S)
+                continue
         conn.send(("started", job.claim, job.id, job.kind, job.cost, job.created_at))
-        outcome = run_job(job, store, config, on_stall=lambda claim=job.claim: conn.send(("stalled", claim)))
+        outcome = run_job(job, store, config, on_stall=lambda claim=job.claim: conn.send(("stalled", claim)),
+                          claim_next=claim_next)
         jobs_run += 1
-        rss = rss_bytes()
-        conn.send(("finished", job.claim, job.id, job.kind, outcome.status, outcome.solve_s, outcome.run_s, rss))
-        reason = retirement_reason(config, jobs_run, rss)
-        if reason is not None:
-            conn.send(("retiring", reason))
+        conn.send(("finished", job.claim, job.id, job.kind, outcome.status, outcome.solve_s, outcome.run_s, rss_bytes()))
+        if retiring is not None:
+            conn.send(("retiring", retiring))
             return
+        job = outcome.next_job
 
 
 @dataclass(frozen=True)
@@ -525,6 +533,7 @@ class Outcome:
     status: str
     solve_s: float | None
     run_s: float
+    next_job: ClaimedJob | None = None  # claimed in the commit that stored this run (see claim_next)
 
 
 def _parsed(job: ClaimedJob, context: dict[str, Any]) -> Scenario | LearnRequest:
@@ -536,12 +545,14 @@ def _parsed(job: ClaimedJob, context: dict[str, Any]) -> Scenario | LearnRequest
     return LearnRequest.model_validate(request, context=context)
 
 
-def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *,
-            on_stall: Callable[[], None] | None = None) -> Outcome:
+def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *, on_stall: Callable[[], None] | None = None,
+            claim_next: Callable[[], str | None] | None = None) -> Outcome:
     """Run one claimed job to its end and record it; every exception becomes a failed job with its problem.
 
-    If the store cannot take the outcome (a full disk), ``on_stall`` is called once and storing is
-    retried until it can: the result is not thrown away, and the job stays running meanwhile.
+    ``claim_next``, called once the run is done, names the worker whose next job is claimed in the
+    same commit that stores this one (None: claim nothing). If the store cannot take the outcome (a
+    full disk), ``on_stall`` is called once and storing is retried until it can: the result is not
+    thrown away, and the job stays running meanwhile.
     """
     import core
 
@@ -572,17 +583,24 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *,
         _log.warning("job %s failed", job.id, exc_info=True)
         problem = failure(exc, job_id=job.id)
         status, message = "failed", failure_message(problem)
-    stored = _store_outcome(store, job, status, message, result_json, problem, on_stall)
-    return Outcome(status=status if stored else "cancelled", solve_s=solve_s, run_s=time.perf_counter() - started)
+    worker = claim_next() if claim_next is not None else None
+    stored, next_job = _store_outcome(store, job, status, message, result_json, problem, on_stall, worker, config.lanes)
+    return Outcome(status=status if stored else "cancelled", solve_s=solve_s, run_s=time.perf_counter() - started,
+                   next_job=next_job)
 
 
 def _store_outcome(store: JobStore, job: ClaimedJob, status: str, message: str, result: str | None,
-                   problem: dict[str, Any] | None, on_stall: Callable[[], None] | None) -> bool:
+                   problem: dict[str, Any] | None, on_stall: Callable[[], None] | None,
+                   worker: str | None, lanes: Lanes | None) -> tuple[bool, ClaimedJob | None]:
     delay_s = _STORAGE_RETRY_FIRST_S
     storage = _Throttled(_log)
     while True:
         try:
-            stored = store.finish(job.claim, status, message, result=result, problem=problem)
+            if worker is None:
+                stored, next_job = store.finish(job.claim, status, message, result=result, problem=problem), None
+            else:
+                stored, next_job = store.finish_and_claim(job.claim, status, message, worker=worker, lanes=lanes,
+                                                          result=result, problem=problem)
         except sqlite3.Error as error:
             if on_stall is not None:
                 on_stall()
@@ -592,7 +610,7 @@ def _store_outcome(store: JobStore, job: ClaimedJob, status: str, message: str, 
             delay_s = min(2 * delay_s, _STORAGE_RETRY_MAX_S)
             continue
         storage.cleared(f"storing the outcome of job {job.id}")
-        return stored
+        return stored, next_job
 
 
 class _ProgressReporter:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from typing import Annotated
 
 from fastapi import APIRouter, Depends, Query, Response
@@ -9,18 +10,17 @@ from fastapi.responses import FileResponse
 
 from schemas import Job, JobKind, JobPage, JobStatus, LearnRequest, LearnResult, Scenario, SolveResult
 from service.deps import (
-    ClientDep,
     IdempotencyKeyDep,
     JobDep,
     JobIdDep,
-    LearnBody,
-    MetricsDep,
+    LearnSubmission,
     OutcomeDep,
     PoolDep,
     RecorderDep,
     RecordingDep,
-    ScenarioBody,
+    ServicesDep,
     SettingsDep,
+    SolveSubmission,
     StoreDep,
     Submission,
     found,
@@ -42,7 +42,6 @@ from service.problems import (
 from service.examples import PAPER_LEARN_REQUEST, PAPER_SCENARIO
 from service.logs import job_event
 from service.recorder import RecordingFailed, recording_path
-from service.settings import Settings
 from service.store import ACTIVE, CURSOR_PATTERN, IdempotencyMismatch, InvalidCursor, TooManyActiveJobs
 
 router = APIRouter(prefix="/v1", tags=["jobs"], dependencies=[Depends(require_api_key)])
@@ -70,12 +69,13 @@ def _body_schema(model: type, description: str, example: dict) -> dict:
         "schema": {"$ref": f"#/components/schemas/{model.__name__}"}, "example": example}}}}
 
 
-def _accept(kind: JobKind, submission: Submission, options: dict, key: str | None, client: str,
-            settings: Settings, store: StoreDep, pool: PoolDep, metrics: MetricsDep, response: Response) -> Job:
+async def _accept(kind: JobKind, submission: Submission, options: dict, key: str | None, services: ServicesDep) -> Response:
+    store, metrics = services.store, services.metrics
     try:
-        job, created = store.submit(kind, submission.canonical, options, idempotency_key=key,
-                                    fingerprint=submission.fingerprint(kind, options), cost=submission.cost,
-                                    client=client, max_active=settings.max_active_jobs_per_client)
+        # The group commit's future, awaited: the event loop serves others while the batch commits.
+        job, created = await asyncio.wrap_future(store.submit_future(
+            kind, submission.canonical, options, idempotency_key=key, fingerprint=submission.fingerprint(kind, options),
+            cost=submission.cost, client=submission.client, max_active=services.settings.max_active_jobs_per_client))
     except IdempotencyMismatch as mismatch:
         raise IdempotencyKeyReused(
             "this Idempotency-Key was first used with another request body; use a new key for a new request"
@@ -86,33 +86,33 @@ def _accept(kind: JobKind, submission: Submission, options: dict, key: str | Non
             f"this client already has {refusal.active} queued or running job(s), the limit "
             f"(KEEPOUT_MAX_ACTIVE_JOBS_PER_CLIENT = {refusal.limit}); retry once some have finished",
             headers={"Retry-After": str(RETRY_AFTER_S)}) from refusal
+    headers = {"Location": job.links.self}
     if created:
         metrics.submitted.labels(kind=kind).inc()
-        pool.notify()
-        job_event("queued", job.id, kind=kind, cost=submission.cost, client=client)
+        services.pool.notify()
+        job_event("queued", job.id, kind=kind, cost=submission.cost, client=submission.client)
     else:
-        response.headers["Idempotent-Replayed"] = "true"
-    response.headers["Location"] = job.links.self
-    return job
+        headers["Idempotent-Replayed"] = "true"
+    # The store built this Job: serialised as it is, not validated again against the response model.
+    return Response(job.model_dump_json(), status_code=202, headers=headers, media_type="application/json")
 
 
 @router.post("/solve", status_code=202, response_model=Job, operation_id="submit_solve",
              summary="Queue a forward solve of a scenario", responses=_SUBMIT_RESPONSES,
              openapi_extra=_body_schema(Scenario, "The scenario; the example is the paper's two-robot crossing.",
                                         PAPER_SCENARIO))
-def submit_solve(submission: ScenarioBody, client: ClientDep, settings: SettingsDep, store: StoreDep, pool: PoolDep,
-                 metrics: MetricsDep, response: Response, idempotency_key: IdempotencyKeyDep = None,
-                 soft: Annotated[bool, Query(description="If infeasible, return the least-violating plan.")] = False) -> Job:
-    return _accept("solve", submission, {"soft": soft}, idempotency_key, client, settings, store, pool, metrics, response)
+async def submit_solve(submission: SolveSubmission, services: ServicesDep, idempotency_key: IdempotencyKeyDep = None,
+                       soft: Annotated[bool, Query(description="If infeasible, return the least-violating plan.")] = False) -> Response:
+    return await _accept("solve", submission, {"soft": soft}, idempotency_key, services)
 
 
 @router.post("/learn", status_code=202, response_model=Job, operation_id="submit_learn",
              summary="Queue learning hyperplane parameters from observed trajectories", responses=_SUBMIT_RESPONSES,
              openapi_extra=_body_schema(LearnRequest, "Observed trajectories and what to learn; the example learns "
                                         "the paper's (omega, rho) from its observed crossing.", PAPER_LEARN_REQUEST))
-def submit_learn(submission: LearnBody, client: ClientDep, settings: SettingsDep, store: StoreDep, pool: PoolDep,
-                 metrics: MetricsDep, response: Response, idempotency_key: IdempotencyKeyDep = None) -> Job:
-    return _accept("learn", submission, {}, idempotency_key, client, settings, store, pool, metrics, response)
+async def submit_learn(submission: LearnSubmission, services: ServicesDep,
+                       idempotency_key: IdempotencyKeyDep = None) -> Response:
+    return await _accept("learn", submission, {}, idempotency_key, services)
 
 
 @router.get("/jobs", response_model=JobPage, operation_id="list_jobs", summary="A page of jobs, newest first")
