@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import errno
 import logging
+import re
 import sqlite3
 from typing import Any, Iterable
 
@@ -264,21 +265,22 @@ async def handle(request: Request, exc: Exception) -> JSONResponse:
         # Do not leak internals to clients; the log has the traceback.
         problem.detail = "unexpected error; see the server log"
     headers = getattr(exc, "headers", None)
-    if isinstance(exc, StarletteHTTPException) and exc.status_code == 405:
-        headers = {**(headers or {}), "Allow": _allowed_methods(request)}
+    if isinstance(exc, StarletteHTTPException) and exc.status_code == 405 and (allowed := _allowed_methods(request)):
+        headers = {**(headers or {}), "Allow": allowed}
     return problem_response(problem, headers)
 
 
 def _allowed_methods(request: Request) -> str:
-    """Every method some route serves at this path: the router's own 405 names only its first match's."""
-    from starlette.routing import Match
-
-    methods: set[str] = set()
-    for route in request.app.router.routes:
-        match, _ = route.matches(request.scope)
-        if match != Match.NONE:  # FULL or PARTIAL: the path is this route's, whatever the method
-            methods |= set(getattr(route, "methods", None) or ())
-    return ", ".join(sorted(methods))
+    """The methods the OpenAPI document gives this path: the router's own 405 names only its first match's."""
+    table = getattr(request.app.state, "allowed_methods", None)
+    if table is None:
+        table = request.app.state.allowed_methods = [
+            (re.compile("^" + re.sub(r"\\{[^/]+\\}", "[^/]+", re.escape(path)) + "$"), sorted(m.upper() for m in methods))
+            for path, methods in request.app.openapi()["paths"].items()]
+    for pattern, methods in table:
+        if pattern.match(request.url.path):
+            return ", ".join(methods)
+    return ""
 
 
 def install(app: FastAPI) -> None:

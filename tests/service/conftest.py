@@ -1,4 +1,4 @@
-"""One shared server for the API tests (API key required, small limits), started once per session."""
+"""One shared server for the API tests (API key required, small limits, logging at info), started once per session."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ SHARED_ENV = {
     "KEEPOUT_MAX_BODY_BYTES": "200000",
     "KEEPOUT_MAX_ROBOT_STEPS": "5000",
     "KEEPOUT_BODY_TIMEOUT_S": "2",
+    "KEEPOUT_LOG_LEVEL": "info",  # test_openapi reads the job and request lines
 }
 
 

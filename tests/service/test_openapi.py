@@ -1,0 +1,101 @@
+"""The OpenAPI document states what the service does: security, examples it accepts, the constraints it
+enforces, and the methods each path allows. And the log says what happened to each job and request."""
+
+from __future__ import annotations
+
+import re
+
+from schemas import LearnRequest, Scenario
+from tests.builders import modified, paper_scenario
+from tests.service.scenarios import slow_scenario
+from tests.service.server import submit, wait_for
+
+PROTECTED = re.compile(r"^/v1/|^/metrics$")
+
+
+def _operations(document: dict):
+    for path, operations in document["paths"].items():
+        for method, operation in operations.items():
+            yield path, method, operation
+
+
+def test_security_schemes_cover_exactly_the_operations_that_need_the_key(client, anonymous):
+    document = client.get("/openapi.json").json()
+    schemes = document["components"]["securitySchemes"]
+    assert schemes["bearer"] == {**schemes["bearer"], "type": "http", "scheme": "bearer"}
+    assert schemes["apiKey"] == {**schemes["apiKey"], "type": "apiKey", "in": "header", "name": "X-API-Key"}
+    for path, method, operation in _operations(document):
+        if PROTECTED.match(path):
+            assert operation["security"] == [{"bearer": []}, {"apiKey": []}], (path, method)
+        else:
+            assert "security" not in operation, (path, method)
+            assert anonymous.request(method.upper(), path).status_code != 401, (path, method)
+    # Each scheme alone is enough, as the document's list of alternatives says.
+    assert anonymous.get("/v1/jobs", headers={"X-API-Key": "test-key-0123456789"}).status_code == 200
+
+
+def test_every_request_body_has_an_example_the_service_accepts_and_runs(client):
+    document = client.get("/openapi.json").json()
+    bodies = {operation["operationId"]: operation["requestBody"]["content"]["application/json"]
+              for _, _, operation in _operations(document) if "requestBody" in operation}
+    assert set(bodies) == {"submit_solve", "submit_learn"}
+    solve, learn = bodies["submit_solve"]["example"], bodies["submit_learn"]["example"]
+    Scenario.model_validate(solve)
+    LearnRequest.model_validate(learn)
+    robots = {robot["id"]: (robot["position_m"], robot["goal_m"]) for robot in solve["robots"]}
+    assert robots == {"r1": ([0.0, 100.0], [0.0, -100.0]), "r2": ([-100.0, 0.0], [100.0, 0.0])}, "the paper's crossing"
+    assert (solve["dt_s"], solve["steps"]) == (5.0, 44)
+    for path, body in (("/v1/solve", solve), ("/v1/learn", learn)):
+        job = wait_for(client, submit(client, path, body)["id"], timeout=60.0)
+        assert job["status"] == "succeeded", job
+    (plane,) = client.get(job["links"]["result"]).json()["hyperplanes"]
+    assert abs(plane["rotation_rate_rad_s"] - 0.015) < 1e-4 and abs(plane["koz_radius_m"] - 30.0) < 0.1
+
+
+def test_the_schema_states_the_constraints_the_service_enforces(client):
+    document = client.get("/openapi.json").json()
+    schemas = document["components"]["schemas"]
+    position = schemas["RobotSpec"]["properties"]["position_m"]
+    assert (position["minItems"], position["maxItems"]) == (2, 3)
+    assert {"if": {"properties": {"dims": {"const": 2}}, "required": ["dims"]}}.items() <= schemas["Scenario"]["allOf"][0].items()
+    learn = schemas["LearnRequest"]
+    assert learn["properties"]["scenario"] == {"$ref": "#/components/schemas/Scenario"}, "not nullable"
+    assert [branch["required"] for branch in learn["oneOf"]] == [["scenario", "observation"], ["demonstrations"]]
+    (cursor,) = [p for p in document["paths"]["/v1/jobs"]["get"]["parameters"] if p["name"] == "cursor"]
+    assert cursor["schema"]["type"] == "string" and "anyOf" not in cursor["schema"]
+    pattern = re.compile(cursor["schema"]["pattern"])
+    # What the schema refuses, the service refuses; what it hands out, the schema admits.
+    body = paper_scenario()
+    body["robots"][0]["position_m"] = []
+    assert client.post("/v1/solve", json=body).status_code == 422
+    assert client.post("/v1/learn", json={"scenario": None, "observation": None}).status_code == 422
+    assert client.get("/v1/jobs", params={"cursor": ""}).status_code == 422
+    for _ in range(2):
+        submit(client, "/v1/solve", modified(paper_scenario(), name="for-a-cursor"))
+    handed_out = client.get("/v1/jobs", params={"limit": 1}).json()["next_cursor"]
+    assert pattern.fullmatch(handed_out) and client.get("/v1/jobs", params={"cursor": handed_out}).status_code == 200
+
+
+def test_options_and_unknown_methods_name_every_method_of_the_path(client):
+    some_job = "/v1/jobs/00000000-0000-0000-0000-000000000000"
+    for method in ("OPTIONS", "PUT", "PATCH"):
+        response = client.request(method, some_job)
+        assert response.status_code == 405, method
+        allowed = {name.strip() for name in response.headers["allow"].split(",")}
+        assert {"GET", "DELETE"} <= allowed and allowed <= {"GET", "HEAD", "DELETE"}, allowed
+    assert {name.strip() for name in client.request("OPTIONS", "/v1/solve").headers["allow"].split(",")} == {"POST"}
+
+
+def test_one_log_line_per_job_transition_and_per_request(server, client):
+    job = wait_for(client, submit(client, "/v1/solve", paper_scenario())["id"])
+    cancelled = submit(client, "/v1/solve", slow_scenario(1996))["id"]  # seconds of work: still active when cancelled
+    client.delete(f"/v1/jobs/{cancelled}")
+    log = server.log_path.read_text()
+    events = {event: line for line in log.splitlines() for event in re.findall(r"event=(\w+) job=" + job["id"], line)}
+    assert set(events) == {"queued", "running", "succeeded"}, events
+    assert "kind=solve" in events["queued"] and "cost=88" in events["queued"]
+    assert re.search(r"wait_s=\d", events["running"]) and re.search(r"run_s=\d.* worker=", events["succeeded"])
+    assert re.search(r"event=cancelled job=" + cancelled + r" kind=solve was=(queued|running)", log)
+    requests = [line for line in log.splitlines() if "INFO keepout.http request " in line and f"job={job['id']}" in line]
+    assert any("method=POST path=/v1/solve status=202" in line for line in requests), requests
+    assert any(f"method=GET path=/v1/jobs/{job['id']} status=200 duration_ms=" in line for line in requests), requests
