@@ -53,8 +53,9 @@ def _solve_summary(result: Any) -> str:
     d = result.diagnostics
     lines = [f"status: {result.status}", f"message: {result.message}"]
     if result.status == "solved" or result.robots:
+        separation = d.min_separation_m if d.min_separation_m is None else round(d.min_separation_m, 3)
         lines.append(
-            f"objective {d.objective:.6g} | KKT residual {d.kkt_residual:.1e} | min separation {d.min_separation_m if d.min_separation_m is None else round(d.min_separation_m, 3)} m"
+            f"objective {d.objective:.6g} | KKT residual {d.kkt_residual:.1e} | min separation {separation} m"
             f" | solver {d.solver} | {d.solve_ms:.1f} ms"
         )
         for robot in result.robots:

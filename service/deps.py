@@ -25,8 +25,8 @@ from starlette.concurrency import run_in_threadpool
 from schemas import Job, LearnRequest, Scenario
 from service.cost import estimate
 from service.metrics import Metrics
-from service.recorder import Recorder
 from service.problems import BodyTimeout, NotFound, PayloadTooLarge, Unauthorized, UnsupportedMediaType, invalid_request
+from service.recorder import Recorder
 from service.settings import Settings
 from service.store import JobStore, StoredOutcome, StoredRecording
 from service.workers import WorkerPool
@@ -206,6 +206,7 @@ def _validated(raw: bytes, settings: Settings, model: type[_Model]) -> tuple[str
     except ValidationError as error:
         raise invalid_request(error) from error
     # Without nulls: a learn request's sources may be left out but not sent as null.
+    assert isinstance(validated, (Scenario, LearnRequest))
     return validated.model_dump_json(exclude_none=True), estimate(validated)
 
 

@@ -24,7 +24,7 @@ class DataDirectoryLock:
         self.path = self.data_dir / LOCK_FILE_NAME
         self._fd: int | None = None
 
-    def acquire(self) -> "DataDirectoryLock":
+    def acquire(self) -> DataDirectoryLock:
         """Take the lock, or raise DataDirectoryInUse naming the directory (never waits)."""
         self.data_dir.mkdir(parents=True, exist_ok=True)
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)  # not inherited by worker processes

@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
-from typing import AsyncIterator
 
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
@@ -15,8 +15,9 @@ from schemas import LearnRequest, Problem, Scenario
 from service.api.routes import health, jobs, metrics
 from service.logs import RequestLog
 from service.metrics import Metrics
+from service.problems import EVERY_OPERATION, documented
+from service.problems import install as install_problem_handler
 from service.recorder import Recorder
-from service.problems import EVERY_OPERATION, documented, install as install_problem_handler
 from service.settings import Settings, get_settings
 from service.store import JobStore
 from service.version import package_version
@@ -62,7 +63,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(RequestLog)  # outermost: also logs what the host check and CORS refuse
     for module in (jobs, health, metrics):
         app.include_router(module.router)
-    app.openapi = lambda: _openapi(app)
+    app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]  # FastAPI's documented way to extend it
     return app
 
 

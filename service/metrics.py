@@ -2,7 +2,8 @@
 
 from __future__ import annotations
 
-from typing import Iterator, get_args
+from collections.abc import Iterator
+from typing import get_args
 
 from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from prometheus_client.core import GaugeMetricFamily

@@ -10,7 +10,8 @@ import errno
 import logging
 import re
 import sqlite3
-from typing import Any, Iterable
+from collections.abc import Iterable
+from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -221,7 +222,7 @@ def problem_for(exc: BaseException, *, instance: str | None = None) -> Problem:
                        instance=instance, errors=exc.errors)
     if isinstance(exc, (RequestValidationError, ValidationError)):
         # A hostile body can hold hundreds of thousands of bad values: list the first few, count them all.
-        every = exc.errors()
+        every: list[dict[str, Any]] = list(exc.errors())  # type: ignore[arg-type]  # ErrorDetails are dicts
         errors = validation_errors(every[:MAX_LISTED_ERRORS])
         shown = "; ".join(f"{e['field']}: {_clip(e['detail'])}" for e in errors[:5])
         more = f" (the first {len(errors)} are listed)" if len(every) > len(errors) else ""

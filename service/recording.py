@@ -24,6 +24,7 @@ import json
 import os
 import sys
 from pathlib import Path
+from typing import Any
 
 import rerun as rr
 import rerun.blueprint as rrb
@@ -84,7 +85,7 @@ class _recording:
 
 def _blueprint(dims: int, *, learn: bool) -> rrb.Blueprint:
     scene = rrb.Spatial3DView(origin="world", name="Scene") if dims == 3 else rrb.Spatial2DView(origin="world", name="Scene")
-    side = [rrb.TextDocumentView(origin="summary", name="Summary")]
+    side: list[Any] = [rrb.TextDocumentView(origin="summary", name="Summary")]
     if learn:
         side.insert(0, rrb.TimeSeriesView(origin="plots", name="Loss"))
     return rrb.Blueprint(rrb.Horizontal(scene, rrb.Vertical(*side), column_shares=[3, 1]), collapse_panels=True)

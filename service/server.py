@@ -5,6 +5,7 @@ from __future__ import annotations
 import signal
 import sys
 from pathlib import Path
+from typing import Any
 
 import uvicorn
 from pydantic import ValidationError
@@ -19,7 +20,7 @@ from service.settings import Settings
 def run(*, host: str | None = None, port: int | None = None, data_dir: str | Path | None = None,
         workers: int | None = None) -> int:
     """Serve until stopped; every argument left None comes from the ``KEEPOUT_*`` settings. Returns an exit code."""
-    overrides = {name: value for name, value in (("host", host), ("port", port), ("data_dir", data_dir), ("workers", workers))
+    overrides: dict[str, Any] = {name: value for name, value in (("host", host), ("port", port), ("data_dir", data_dir), ("workers", workers))
                  if value is not None}
     try:
         settings = Settings(**overrides)

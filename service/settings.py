@@ -88,7 +88,7 @@ class Settings(BaseSettings):
         return value.expanduser().resolve()
 
     @model_validator(mode="after")
-    def _limits_consistent(self) -> "Settings":
+    def _limits_consistent(self) -> Settings:
         if self.max_robot_steps < self.max_steps:
             raise ValueError(f"max_robot_steps ({self.max_robot_steps}) must be at least max_steps ({self.max_steps})")
         # The shape cache alone may fill shape_cache_mb: a lower ceiling would recycle workers after every job.

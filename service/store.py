@@ -16,7 +16,7 @@ import time
 import uuid
 from concurrent.futures import Future
 from dataclasses import dataclass
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any, Literal
 
@@ -139,7 +139,7 @@ class Cancelled:
 
 
 def _datetime(value: float | None) -> datetime | None:
-    return None if value is None else datetime.fromtimestamp(value, tz=timezone.utc)
+    return None if value is None else datetime.fromtimestamp(value, tz=UTC)
 
 
 def _job(row: tuple) -> Job:
@@ -247,13 +247,13 @@ class JobStore:
                                                   cost, client, max_active))
 
     @classmethod
-    def _insert(cls, db: sqlite3.Connection, item: "_Submission") -> tuple[Job, bool]:
+    def _insert(cls, db: sqlite3.Connection, item: _Submission) -> tuple[Job, bool]:
         if item.key is not None:
             row = db.execute("SELECT fingerprint, job_id FROM idempotency WHERE key = ?", (item.key,)).fetchone()
             if row is not None:
                 if row[0] != item.fingerprint:
                     raise IdempotencyMismatch(item.key, row[1])
-                return cls._get(db, row[1]), False
+                return cls._job_in(db, row[1]), False
         if item.max_active and item.client is not None:
             # In the batch's transaction: submissions batched together count each other.
             active = db.execute("SELECT COUNT(*) FROM jobs WHERE client = ? AND status IN ('queued', 'running')",
@@ -269,10 +269,17 @@ class JobStore:
         if item.key is not None:
             db.execute("INSERT INTO idempotency (key, fingerprint, job_id, created_at) VALUES (?, ?, ?, ?)",
                        (item.key, item.fingerprint, job_id, now))
-        return cls._get(db, job_id), True
+        return cls._job_in(db, job_id), True
 
     def get(self, job_id: str) -> Job | None:
         return self._get(self._connection(), job_id)
+
+    @classmethod
+    def _job_in(cls, db: sqlite3.Connection, job_id: str) -> Job:
+        """A job this transaction has just written or found: it exists."""
+        job = cls._get(db, job_id)
+        assert job is not None, job_id
+        return job
 
     @staticmethod
     def _get(db: sqlite3.Connection, job_id: str) -> Job | None:
@@ -282,7 +289,8 @@ class JobStore:
     def page(self, *, status: JobStatus | None = None, kind: JobKind | None = None,
              limit: int = 50, cursor: str | None = None) -> JobPage:
         """Newest first. ``cursor`` is the ``next_cursor`` of the previous page (InvalidCursor if forged)."""
-        where, args = [], []
+        where: list[str] = []
+        args: list[object] = []
         if status is not None:
             where.append("status = ?")
             args.append(status)
@@ -319,7 +327,7 @@ class JobStore:
                     "UPDATE jobs SET status = 'cancelled', finished_at = ?, message = 'cancelled by request' WHERE id = ?",
                     (time.time(), job_id),
                 )
-            return Cancelled(job=self._get(db, job_id), previous=row[0], claim=row[1])
+            return Cancelled(job=self._job_in(db, job_id), previous=row[0], claim=row[1])
 
     def delete(self, job_id: str) -> bool:
         """Remove a finished job with its result and idempotency keys; False if there was none."""
@@ -427,9 +435,9 @@ class JobStore:
         of the whole server. Such a run counts as an attempt: a job that takes the server down with it
         runs again until ``max_attempts``, then fails with ``problem``. Returns (re-queued, failed).
         """
-        if boot is None:
-            where, args = "1", ()
-        else:
+        where: str = "1"
+        args: tuple[str, ...] = ()
+        if boot is not None:
             where, args = "(claim IS NULL OR claim NOT LIKE ? ESCAPE '\\')", (_like_prefix(boot),)
         with self._transaction() as db:
             requeued = _requeue(db, f"attempts < ? AND {where}", (max_attempts, *args), "re-queued after a restart")

@@ -25,6 +25,7 @@ two messages it may already be on its next job.
 from __future__ import annotations
 
 import ctypes
+import functools
 import itertools
 import json
 import logging
@@ -36,13 +37,14 @@ import sqlite3
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from core.errors import ForwardSolveError, SolverFaultError
-from schemas import LearnRequest, Scenario, ScenarioLimits
+from schemas import JobStatus, LearnRequest, Scenario, ScenarioLimits
 from service.logs import job_event
 from service.metrics import Metrics
 from service.problems import JobTimedOut, WorkerCrashed, failure, failure_message
@@ -76,7 +78,7 @@ class WorkerConfig:
     max_rss_mb: float = 0.0
 
     @classmethod
-    def of(cls, settings: Settings) -> "WorkerConfig":
+    def of(cls, settings: Settings) -> WorkerConfig:
         return cls(database_path=settings.database_path, limits=settings.limits, log_level=settings.log_level,
                    shape_cache_mb=settings.shape_cache_mb,
                    lanes=Lanes(big_cost=settings.big_job_cost, big_slots=settings.big_lane_workers),
@@ -130,7 +132,9 @@ class _Throttled:
     """Logs a recurring trouble once per _STORAGE_LOG_INTERVAL_S, and once more when it clears."""
 
     def __init__(self, logger: logging.Logger) -> None:
-        self.logger, self._since, self._last = logger, None, 0.0
+        self.logger = logger
+        self._since: float | None = None
+        self._last = 0.0
 
     def trouble(self, what: str, error: BaseException) -> None:
         now = time.monotonic()
@@ -518,7 +522,7 @@ def worker_main(name: str, config: WorkerConfig, conn: Connection, wake: Any, pa
                 wake.acquire(timeout=_IDLE_POLL_S)
                 continue
         conn.send(("started", job.claim, job.id, job.kind, job.cost, job.created_at))
-        outcome = run_job(job, store, config, on_stall=lambda claim=job.claim: conn.send(("stalled", claim)),
+        outcome = run_job(job, store, config, on_stall=functools.partial(conn.send, ("stalled", job.claim)),
                           claim_next=claim_next)
         jobs_run += 1
         conn.send(("finished", job.claim, job.id, job.kind, outcome.status, outcome.solve_s, outcome.run_s, rss_bytes()))
@@ -557,6 +561,7 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *, on_stall:
     import core
 
     started = time.perf_counter()
+    status: JobStatus
     solve_s: float | None = None
     result_json: str | None = None
     problem: dict[str, Any] | None = None
@@ -589,7 +594,7 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *, on_stall:
                    next_job=next_job)
 
 
-def _store_outcome(store: JobStore, job: ClaimedJob, status: str, message: str, result: str | None,
+def _store_outcome(store: JobStore, job: ClaimedJob, status: JobStatus, message: str, result: str | None,
                    problem: dict[str, Any] | None, on_stall: Callable[[], None] | None,
                    worker: str | None, lanes: Lanes | None) -> tuple[bool, ClaimedJob | None]:
     delay_s = _STORAGE_RETRY_FIRST_S

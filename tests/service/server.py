@@ -48,7 +48,7 @@ class Server:
     def base_url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def start(self) -> "Server":
+    def start(self) -> Server:
         self.port = free_port()
         env = {**os.environ, "KEEPOUT_LOG_LEVEL": "warning", **self.env}
         log = self.log_path.open("ab")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import base64
 import json
 
-from tests.builders import paper_scenario, modified
+from tests.builders import modified, paper_scenario
 from tests.service.scenarios import slow_scenario
 from tests.service.server import submit, wait_for
 

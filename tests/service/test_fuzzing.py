@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from tests.service.server import API_KEY, ROOT, Server
+from tests.service.server import API_KEY, Server
 
 # Examples per operation and phase: ~1,500 requests, about a minute on two cores.
 MAX_EXAMPLES = 12

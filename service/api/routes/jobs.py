@@ -26,7 +26,10 @@ from service.deps import (
     found,
     require_api_key,
 )
+from service.examples import PAPER_LEARN_REQUEST, PAPER_SCENARIO
+from service.logs import job_event
 from service.problems import (
+    RETRY_AFTER_S,
     IdempotencyKeyReused,
     JobAlreadyFinished,
     JobCancelled,
@@ -34,13 +37,10 @@ from service.problems import (
     JobNotFinished,
     NotFound,
     RecordingUnavailable,
-    RETRY_AFTER_S,
     TooManyJobs,
     documented,
     invalid_parameter,
 )
-from service.examples import PAPER_LEARN_REQUEST, PAPER_SCENARIO
-from service.logs import job_event
 from service.recorder import RecordingFailed, recording_path
 from service.store import ACTIVE, CURSOR_PATTERN, IdempotencyMismatch, InvalidCursor, TooManyActiveJobs
 
@@ -137,7 +137,7 @@ def get_job_result(outcome: OutcomeDep) -> Response:
     job = outcome.job
     if job.status == "succeeded":
         return Response(outcome.result, media_type="application/json")
-    if job.status == "failed":
+    if job.status == "failed" and outcome.problem is not None:
         raise JobFailed(outcome.problem)
     if job.status == "cancelled":
         raise JobCancelled(f"job {job.id} was cancelled; it has no result")
