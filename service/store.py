@@ -503,23 +503,30 @@ class _GroupCommitter:
                     batch.append(self._pending.get_nowait())
                 except queue.Empty:
                     break
-            outcomes: list[tuple[Future, tuple[Job, bool] | BaseException]] = []
-            try:
-                with self.store._transaction() as db:
-                    for item, future in batch:
-                        try:
-                            outcomes.append((future, self.store._insert(db, item)))
-                        except (IdempotencyMismatch, TooManyActiveJobs) as refusal:  # writes nothing for this one
-                            outcomes.append((future, refusal))
-            except Exception as error:  # the transaction rolled back: nobody's job was queued
-                for _, future in batch:
-                    future.set_exception(error)
-                continue
-            for future, outcome in outcomes:
-                if isinstance(outcome, BaseException):
-                    future.set_exception(outcome)
-                else:
-                    future.set_result(outcome)
+            # A submission whose request went away (its future cancelled) is not written; once running,
+            # a future can no longer be cancelled, so setting its outcome below cannot fail.
+            batch = [(item, future) for item, future in batch if future.set_running_or_notify_cancel()]
+            if batch:
+                self._commit(batch)
+
+    def _commit(self, batch: list[tuple[_Submission, Future]]) -> None:
+        outcomes: list[tuple[Future, tuple[Job, bool] | BaseException]] = []
+        try:
+            with self.store._transaction() as db:
+                for item, future in batch:
+                    try:
+                        outcomes.append((future, self.store._insert(db, item)))
+                    except (IdempotencyMismatch, TooManyActiveJobs) as refusal:  # writes nothing for this one
+                        outcomes.append((future, refusal))
+        except Exception as error:  # the transaction rolled back: nobody's job was queued
+            for _, future in batch:
+                future.set_exception(error)
+            return
+        for future, outcome in outcomes:
+            if isinstance(outcome, BaseException):
+                future.set_exception(outcome)
+            else:
+                future.set_result(outcome)
 
 
 class _Transaction:

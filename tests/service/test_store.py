@@ -5,10 +5,19 @@ from __future__ import annotations
 import sqlite3
 import threading
 import time
+from concurrent.futures import Future
 
 import pytest
 
-from service.store import IdempotencyMismatch, JobStore, Lanes, TooManyActiveJobs, decode_cursor, encode_cursor
+from service.store import (
+    IdempotencyMismatch,
+    JobStore,
+    Lanes,
+    TooManyActiveJobs,
+    _Submission,
+    decode_cursor,
+    encode_cursor,
+)
 
 
 @pytest.fixture
@@ -166,3 +175,12 @@ def test_restarts_count_attempts_so_a_job_that_kills_the_server_is_failed(store)
     store.claim("boot-2")  # attempt 2, and it dies again
     assert store.requeue_interrupted(max_attempts=2, problem=crash) == (0, 1)
     assert store.get(job_id).status == "failed" and store.get(job_id).message == "twice"
+
+
+def test_a_submission_whose_request_went_away_is_not_written_and_the_writer_goes_on(store):
+    gone: Future = Future()
+    assert gone.cancel(), "still pending: a disconnected client's submission is withdrawn"
+    store._committer._pending.put((_Submission("solve", "{}", {}, None, None), gone))  # ahead of the next one
+    kept, created = store.submit("solve", "{}", {})
+    assert created and [job.id for job in store.page().data] == [kept.id]
+    assert store.submit("solve", "{}", {})[1], "the writer thread is still serving"
