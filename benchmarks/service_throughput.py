@@ -249,8 +249,12 @@ def main() -> int:
                                        f"{cores * total / sum(cpu.values()):.0f} jobs/s on {cores} core(s)"),
     ]
     for index, pid in enumerate(workers):
+        # Least-squares slope of the RSS read after each load, against the jobs run by then (shared by the workers).
+        done = [args.jobs * n / args.workers for n in range(len(rss[pid]))]
+        slope = statistics.linear_regression(done, rss[pid]).slope if len(done) > 1 else 0.0
         rows.append((f"worker {index} RSS: after warm-up -> after the loads ({total + 50 * args.workers} jobs in all)",
-                     " -> ".join(f"{mb:.0f}" for mb in (rss[pid][0], rss[pid][-1])) + " MB"))
+                     " -> ".join(f"{mb:.0f}" for mb in (rss[pid][0], rss[pid][-1]))
+                     + f" MB, slope {1e3 * slope:+.2f} MB per 1,000 of its jobs"))
     rows.append(("workers replaced during the loads", f"{len(replaced) // 2}"))
     rows.append(("first download of a recording (rendered then)", ", ".join(f"{s:.2f}" for s in renders_s) + " s"))
     width = max(len(name) for name, _ in rows)
