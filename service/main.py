@@ -74,6 +74,16 @@ _SECURITY_SCHEMES = {
 }
 
 
+def _state_configured_limits(schemas: dict, settings: Settings) -> None:
+    """The size limits this server enforces (KEEPOUT_MAX_STEPS, KEEPOUT_MAX_ROBOTS), in its own document.
+
+    robots x steps <= KEEPOUT_MAX_ROBOT_STEPS joins two fields: JSON Schema cannot state it.
+    """
+    properties = schemas["Scenario"]["properties"]
+    properties["steps"]["maximum"] = settings.max_steps
+    properties["robots"]["maxItems"] = settings.max_robots
+
+
 def _query_parameters_are_never_null(document: dict) -> None:
     """An optional query parameter is absent or a string: FastAPI's ``anyOf [..., null]`` for ``X | None``
     would invite ``?cursor=`` (null sent as empty), which the parameter's own type refuses."""
@@ -107,6 +117,7 @@ def _openapi(app: FastAPI) -> dict:
         # Every operation documents our 422 (a problem listing each field path), so FastAPI's own is unused.
         for name in ("HTTPValidationError", "ValidationError"):
             schemas.pop(name, None)
+        _state_configured_limits(schemas, app.state.settings)
         _query_parameters_are_never_null(document)
         if app.state.settings.api_key is not None:
             _declare_security(document)

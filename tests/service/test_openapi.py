@@ -55,6 +55,9 @@ def test_every_request_body_has_an_example_the_service_accepts_and_runs(client):
 def test_the_schema_states_the_constraints_the_service_enforces(client):
     document = client.get("/openapi.json").json()
     schemas = document["components"]["schemas"]
+    scenario = schemas["Scenario"]["properties"]
+    assert (scenario["steps"]["maximum"], scenario["robots"]["maxItems"]) == (2000, 64), "the server's own limits"
+    assert client.post("/v1/solve", json=modified(paper_scenario(), steps=2001)).status_code == 422
     position = schemas["RobotSpec"]["properties"]["position_m"]
     assert (position["minItems"], position["maxItems"]) == (2, 3)
     assert {"if": {"properties": {"dims": {"const": 2}}, "required": ["dims"]}}.items() <= schemas["Scenario"]["allOf"][0].items()
