@@ -20,6 +20,9 @@ from tests.builders import paper_scenario
 from tests.service.scenarios import slow_scenario
 from tests.service.server import Server, metric, submit, wait_for
 
+# A long check: .ci/run runs it after the everyday suite (pytest -m reliability).
+pytestmark = pytest.mark.reliability
+
 VOLUME_SIZE = "12m"
 EVENT_TIMEOUT_S = 120.0
 MAX_SUBMITS_WHILE_FULL = 300

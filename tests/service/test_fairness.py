@@ -9,6 +9,8 @@ from __future__ import annotations
 import math
 import time
 
+import pytest
+
 from tests.builders import paper_scenario
 from tests.service.server import Server, submit, wait_for
 
@@ -27,6 +29,7 @@ def maximal_scenario(name: str) -> dict:
     return {"name": name, "dims": 2, "dt_s": 0.5, "steps": 2000, "robots": robots, "hyperplanes": [plane]}
 
 
+@pytest.mark.reliability
 def test_a_small_job_finishes_while_two_maximal_jobs_run_and_a_third_waits_for_the_big_lane(tmp_path):
     # Three workers: the big lane holds two of them, the third stays free for small jobs.
     server = Server(data_dir=tmp_path / "data", workers=3, env={"KEEPOUT_RECORDINGS": "false"}).start()

@@ -5,8 +5,13 @@ from __future__ import annotations
 import re
 import time
 
+import pytest
+
 from tests.builders import paper_scenario
 from tests.service.server import Server, wait_for
+
+# A long check: .ci/run runs it after the everyday suite (pytest -m reliability).
+pytestmark = pytest.mark.reliability
 
 # Compiling both kernels takes ~40 s on these two cores; the bound only stops a hung test.
 COMPILE_TIMEOUT_S = 300.0

@@ -18,6 +18,9 @@ import pytest
 
 from tests.service.server import API_KEY, Server
 
+# A long check: .ci/run runs it after the everyday suite (pytest -m reliability).
+pytestmark = pytest.mark.reliability
+
 # Examples per operation and phase: ~1,500 requests, about a minute on two cores.
 MAX_EXAMPLES = 12
 RUN_TIMEOUT_S = 300.0

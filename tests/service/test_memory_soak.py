@@ -11,9 +11,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from tests.builders import paper_scenario
 from tests.service.server import Server, submit, wait_for
+
+# A long check: .ci/run runs it after the everyday suite (pytest -m reliability).
+pytestmark = pytest.mark.reliability
 
 JOBS = 1000
 WARM_UP_JOBS = 200
