@@ -2,14 +2,12 @@
 
 import numpy as np
 import pytest
-
-from core.forward.template import build_template
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE, kkt_report
-from core.forward.solvers.shape_solvers import solvers_for
-from core.model.scenario import game_parameters, game_shape
 from core.forward.pipeline import unpack
 from core.forward.solution import QPStatus
-from core.model.scenario import as_scenario
+from core.forward.solvers.shape_solvers import solvers_for
+from core.forward.template import build_template
+from core.model.scenario import as_scenario, game_parameters, game_shape
 from tests.builders import example, modified, paper_scenario, reference_scenario
 
 

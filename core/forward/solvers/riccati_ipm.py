@@ -16,12 +16,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from numba import njit
-
-from core.model.game import GameParameters, GameShape
+from core.forward.scaling import physical_scales
 from core.forward.solution import QPSolution, QPStatus
 from core.forward.solvers.riccati_kernel import MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
-from core.forward.scaling import physical_scales
+from core.model.game import GameParameters, GameShape
+from numba import njit
+
 from core.forward.solvers import kernels
 
 # Feasibility and complementarity on the scaled problem (numbers of order one, complementarity
