@@ -2,6 +2,7 @@
 
 import numpy as np
 import pytest
+
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE, kkt_report
 from core.forward.pipeline import unpack
 from core.forward.solution import QPStatus
