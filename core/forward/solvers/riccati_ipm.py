@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from core.forward.scaling import physical_scales
-from core.forward.solution import QPSolution, QPStatus
-from core.forward.solvers import kernels
-from core.forward.solvers.riccati_kernel import MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
 from core.model.game import GameParameters, GameShape
+from core.forward.solution import QPSolution, QPStatus
+from core.forward.solvers.riccati_kernel import MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
+from core.forward.scaling import physical_scales
+from core.forward.solvers import kernels
 
 # Feasibility and complementarity on the scaled problem (numbers of order one, complementarity
 # relative to the multipliers' scale), and stationarity relative to its terms. Complementarity
@@ -31,9 +31,10 @@ from core.model.game import GameParameters, GameShape
 # floor near 1e-9 on the paper, where the goal and thrust curvatures differ by 4e8.
 TOLERANCE = 1e-10
 DUAL_TOLERANCE = 1e-9
-# The reference set-up takes 30 iterations, the paper 17; infeasible games run to this limit
-# before PIQP and the phase-1 certificate take over.
-MAX_ITER = 50
+# The paper takes 16 iterations (18 at K = 2000), the reference 6-robot game 20, the reference layout
+# at dt 5 s 30 at K = 100 and 52 at K = 1000, 20 robots x 190 couples 38; infeasible games run to
+# this limit before the phase-1 certificate and PIQP take over.
+MAX_ITER = 80
 _STATUS = {SOLVED: QPStatus.SOLVED, MAX_ITERATIONS: QPStatus.MAX_ITERATIONS, NUMERICAL_FAILURE: QPStatus.NUMERICAL_FAILURE}
 
 _jit = njit(cache=True, nogil=True, error_model="numpy")
@@ -55,19 +56,18 @@ def _solve_compiled(shape: GameShape, params: GameParameters) -> QPSolution:
     start = time.perf_counter()
     scales = physical_scales(shape, params)
     couples = np.array(shape.couples, dtype=np.int64).reshape(-1, 2)
-    # Contiguous float arrays always, so one compiled signature serves every call. A^-1 is taken here:
-    # numba's own linear algebra costs ~0.25 s to set up on a process's first call.
+    # Contiguous float arrays always, so one compiled signature serves every call.
     arrays = [np.ascontiguousarray(a, dtype=float) for a in (
-        params.state_matrix, np.linalg.inv(params.state_matrix), params.input_matrices, params.initial_states,
+        params.state_matrix, params.input_matrices, params.initial_states,
         params.goals, params.goal_weight, params.control_weight, params.max_thrust)]
     problem = _stage_problem(
         *arrays, couples, np.ascontiguousarray(params.rotation_rate, dtype=float),
         np.ascontiguousarray(params.koz_radius, dtype=float), float(params.dt_s),
         shape.steps, shape.goal_cost == "running", scales.travel_m, scales.speed_m_s, scales.cost,
     )
-    a_scaled, a_scaled_inverse, b_scaled, drift, x0, q_diag, r_diag, normals, offsets, u_max, state_scale, control_scale = problem
+    a_scaled, b_scaled, drift, x0, q_diag, r_diag, normals, offsets, u_max, state_scale, control_scale = problem
     kernel = solve_planar if shape.dims == 2 else solve_spatial
-    *answer, iterations, status = kernel(a_scaled, a_scaled_inverse, b_scaled, drift, x0, q_diag, r_diag, couples,
+    *answer, iterations, status = kernel(a_scaled, b_scaled, drift, x0, q_diag, r_diag, couples,
                                          normals, offsets, u_max, TOLERANCE, DUAL_TOLERANCE, MAX_ITER)
     z, lam_a, lam_x, objective = _template_layout(*answer, state_scale, control_scale, q_diag, r_diag, scales.cost)
     return QPSolution(
@@ -78,7 +78,7 @@ def _solve_compiled(shape: GameShape, params: GameParameters) -> QPSolution:
 
 
 @_jit
-def _stage_problem(state_matrix, state_matrix_inverse, input_matrices, initial_states, goals, goal_weight,
+def _stage_problem(state_matrix, input_matrices, initial_states, goals, goal_weight,
                    control_weight, max_thrust, couples, rotation_rate, koz_radius, dt_s, steps, running, travel_m,
                    speed_m_s, cost_scale):
     """The kernel's data in scaled units: x = Sx x~ (positions by travel, velocities by speed),
@@ -88,11 +88,10 @@ def _stage_problem(state_matrix, state_matrix_inverse, input_matrices, initial_s
     robot_scale = np.empty(nxr)
     robot_scale[:d] = travel_m
     robot_scale[d:] = speed_m_s
-    a_scaled, a_scaled_inverse = np.empty((nxr, nxr)), np.empty((nxr, nxr))
+    a_scaled = np.empty((nxr, nxr))
     for i in range(nxr):
-        for j in range(nxr):  # S^-1 A S, and its inverse S^-1 A^-1 S
+        for j in range(nxr):  # S^-1 A S
             a_scaled[i, j] = state_matrix[i, j] * robot_scale[j] / robot_scale[i]
-            a_scaled_inverse[i, j] = state_matrix_inverse[i, j] * robot_scale[j] / robot_scale[i]
     b_scaled = np.empty((n_robots, nxr, d))
     state_scale, control_scale = np.empty(n_x), np.empty(n_u)
     drift, x0 = np.zeros(n_x), np.zeros(n_x)
@@ -133,7 +132,7 @@ def _stage_problem(state_matrix, state_matrix_inverse, input_matrices, initial_s
             normals[k, c, 0], normals[k, c, 1] = nx_k, ny_k
             goal_offset = nx_k * (goals[ego, 0] - goals[obstacle, 0]) + ny_k * (goals[ego, 1] - goals[obstacle, 1])
             offsets[k, c] = (koz_radius[c] - goal_offset) / travel_m
-    return (a_scaled, a_scaled_inverse, b_scaled, drift, x0, q_diag, r_diag, normals, offsets, np.ones(n_u),
+    return (a_scaled, b_scaled, drift, x0, q_diag, r_diag, normals, offsets, np.ones(n_u),
             state_scale, control_scale)
 
 

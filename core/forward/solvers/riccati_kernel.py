@@ -15,22 +15,22 @@ inequality, Newton on the perturbed KKT conditions, then ds = G dz + r_i and
 dlam = -(r_c + lam*ds)/s leave an equality-constrained LQ problem with Hessian H + G' diag(lam/s) G,
 whose costates are the dynamics multipliers' step.
 
-Two choices make it fast:
-- It iterates in drift-free coordinates w_k = A^-k x_k, where the dynamics read
-  w_{k+1} = w_k + A^-(k+1) (B u_k + drift). With the identity as transition the sweep needs no
-  products with A at all (less than half the arithmetic). Newton's method is invariant under this
-  linear change of variables, so the iterates are those of the x-coordinates; the answer is mapped
-  back before it is returned.
-- It is compiled with numba, in explicit loops whose block sizes (the robot's state and control
-  dimensions) are compile-time constants, so they unroll: the matrices have a few dozen entries,
-  where a BLAS call's overhead would cost more than the arithmetic.
+It iterates in the states themselves, where the problem's data are exactly the game's: the state
+Hessian is diagonal and a hyperplane row touches two robots' positions only. (Drift-free coordinates
+w_k = A^-k x_k save the products with A in the sweep, but their data, A^k' Q A^k, n' A^k and
+A^-(k+1) B, carry rounding that grows with k; the costates are small differences of large forces,
+so on long horizons that rounding, amplified ~1e9, left stationarity in the controls 1e-5 from
+the independent check however long the iterations ran.)
+
+It is compiled with numba, in explicit loops whose block sizes (the robot's state and control
+dimensions) are compile-time constants, so they unroll: the matrices have a few dozen entries,
+where a BLAS call's overhead would cost more than the arithmetic.
 
 Layout: ``_solve`` is the method in prose, one call per step: ``_start``; then in every iteration
 ``_costates`` and ``_residuals`` (the convergence test), ``_barrier_weights``, ``_factorize``,
 ``_direction`` for the predictor and, after ``_centring_target``, for the corrector, ``_step_length``
-and ``_take_step``; last ``_to_state_coordinates``. The steps share two containers of arrays:
-``StageData``, the problem in w-coordinates (read only), and ``Workspace``, everything the iterations
-write (allocated once, before the first iteration).
+and ``_take_step``. The steps share two containers of arrays: ``StageData``, the problem (read
+only), and ``Workspace``, everything the iterations write (allocated once, before the first iteration).
 """
 
 from __future__ import annotations
@@ -44,11 +44,28 @@ from numba import literally, njit
 # fast final convergence, but never 1, which would put a slack or multiplier exactly on zero.
 STEP_TO_BOUNDARY, LAST_STEP_TO_BOUNDARY = 0.995, 1.0 - 1e-8
 SOLVED, MAX_ITERATIONS, NUMERICAL_FAILURE = 0, 1, 2
-# Stationarity within this factor of its tolerance counts as converged once it is within
-# ROUNDING_FLOOR of the magnitudes it is summed from (K steps of double-precision sums); so does
-# an iterate within this factor of every tolerance whose next Newton step is no longer finite or
-# is blocked below BLOCKED_STEP by the boundary (rounding, not progress, then decides the step).
-STALL_FACTOR, ROUNDING_FLOOR, BLOCKED_STEP = 100.0, 1e-12, 0.1
+# Stationarity in u is the small difference of large forces (goal pulls and hyperplane pushes ~1e9
+# times the thrust gradients on long horizons), so double precision evaluates it only to a floor.
+# Once everything else has converged it is evaluated in twice the working precision, and it counts
+# as converged when within FLOOR_FACTOR of the error a double-precision evaluation makes of it: the
+# precision to which any check in double precision can see it.
+FLOOR_FACTOR = 10.0
+# An iterate within STALL_FACTOR of every tolerance whose next Newton step is no longer finite or is
+# blocked below BLOCKED_STEP by the boundary counts as solved (rounding, not progress, then decides
+# the step); the independent KKT check has the last word.
+STALL_FACTOR, BLOCKED_STEP = 100.0, 0.1
+# Each kind of complementarity (hyperplane rows, thrust bounds) is driven towards its own target no
+# lower than TARGET_FLOOR times its tolerance: further down, the barrier terms ~lam^2/(s*lam) only
+# cost precision in the value Hessians (rounding in P - g'g grows with them) and gain nothing.
+TARGET_FLOOR = 0.1
+# Once converged, up to SHARPENING_ITERATIONS more iterations aim complementarity at SHARP times its
+# tolerance (targets floored SHARP lower): a row binding with a zero multiplier then shows margin and
+# multiplier (each ~sqrt of their product) ~1e-7 of their scales, below core/inverse/sensitivity.py's
+# DEGENERACY_LEVEL. Where the directions lose accuracy first (long horizons), the converged iterate stands.
+SHARP, SHARPENING_ITERATIONS = 1e-4, 4
+# A corrector whose error in stationarity exceeds REFINEMENT_THRESHOLD times the residual it corrects is
+# refined on the same factorization, at most MAX_REFINEMENTS times.
+MAX_REFINEMENTS, REFINEMENT_THRESHOLD = 2, 1e-3
 # Slacks of the hyperplane rows start at least this far from zero (scaled metres, rows of order
 # one): positive, so no step is blocked at the start, but small, because the rows that bind have
 # zero slack at the solution and a start far from it costs iterations (a floor of 1.0 takes about
@@ -66,25 +83,30 @@ _internal = njit(cache=True, nogil=True, error_model="numpy", no_cpython_wrapper
 # them such leaves, as they run twice an iteration.
 _inlined = njit(cache=True, nogil=True, error_model="numpy", no_cpython_wrapper=True, inline="always")
 
-# The stage data in w-coordinates: A^k and A^-k (K+1, nxr, nxr); b_hat (K, N, nxr, d) = A^-(k+1) B_i;
-# d_hat (K, N*nxr) = A^-(k+1) drift; q_hat (K+1, N, nxr, nxr) = A^k' diag(q_k) A^k per robot;
-# rows (K+1, C, nxr) the couples' rows on a robot's w-block; and the data used as given.
-StageData = namedtuple("StageData", (
-    "powers", "inverse_powers", "b_hat", "d_hat", "q_hat", "rows", "couples", "offsets", "r_diag", "u_max"))
+# The stage data: A (nxr, nxr) of one robot, B (N, nxr, d) per robot, drift (N*nxr,), the state
+# Hessian's diagonal q (K+1, N*nxr), the couples (C, 2), their unit normals (K+1, C, 2) on the
+# positions (components 0 and 1 of a robot's block) and offsets (K+1, C), r (N*d,) and u_max (N*d,).
+StageData = namedtuple("StageData", ("a", "b", "drift", "q_diag", "couples", "normals", "offsets", "r_diag", "u_max"))
 
 # Shapes: states (K+1, N*nxr), controls and box rows (K, N*d), hyperplane rows (K+1, C) (row 0, x_0's,
-# is unused), y and y_size (K+2, N*nxr) (y_{K+1} = 0 closes the backward recursion).
+# is unused), y (K+2, N*nxr) (y_{K+1} = 0 closes the backward recursion) and its double-double twin
+# y_high + y_low (_exact_stationarity).
 Workspace = namedtuple("Workspace", (
     # the iterate: states, controls, costates (and the magnitudes they are summed from), slacks, multipliers
-    "w", "u", "y", "y_size", "s_h", "lam_h", "s_lo", "lam_lo", "s_hi", "lam_hi",
+    "x", "u", "y", "y_high", "y_low", "s_h", "lam_h", "s_lo", "lam_lo", "s_hi", "lam_hi",
     # residuals of stationarity in u and of the inequality rows; barrier weights lam/s
     "r_u", "r_h", "r_lo", "r_hi", "sigma_h", "sigma_lo", "sigma_hi",
-    # the factorization: value Hessians P_k, gains, Cholesky factors of H_uu, and its scratch
-    "value_hessians", "gains", "factors", "bp", "huu", "floors",
+    # the factorization: per step L^-1 B'P_{k+1} and the Cholesky factor L of H_uu; the value
+    # Hessian being swept and its scratch, B'P and H_uu
+    "gains", "factors", "hessian", "scratch", "bp", "huu", "floors",
     # the right-hand side: complementarity residuals c and the reduced gradients; the sweep's vectors
-    "c_h", "c_lo", "c_hi", "q_rhs", "r_rhs", "linear", "feedforward",
+    "c_h", "c_lo", "c_hi", "q_rhs", "r_rhs", "linear", "feedforward", "predicted",
     # the direction
-    "dw", "du", "ds_h", "dl_h", "ds_lo", "dl_lo", "ds_hi", "dl_hi"))
+    "dx", "du", "ds_h", "dl_h", "ds_lo", "dl_lo", "ds_hi", "dl_hi", "dy", "cx", "cu",
+    # per robot: its thrust terms' scale, and stationarity and complementarity of its bounds
+    "robot_scale", "robot_dual", "robot_gap",
+    # the converged iterate, kept while sharpening
+    "kept_x", "kept_u", "kept_h", "kept_lo", "kept_hi"))
 
 
 # --- small dense pieces ----------------------------------------------------------------------------
@@ -123,127 +145,82 @@ def _max_step(values, steps, alpha):
 
 
 @_internal
-def _row_value(rows, couples, k, c, w, nxr):
-    """n'(p_ego - p_obs) at step k from w: the row acts on ego's block and, negated, on the obstacle's."""
+def _row_value(normals, couples, k, c, x, nxr):
+    """n'(p_ego - p_obs) at step k: the row acts on ego's positions and, negated, on the obstacle's."""
     ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
-    acc = 0.0
-    for j in range(nxr):
-        acc += rows[k, c, j] * (w[k, ego + j] - w[k, obstacle + j])
-    return acc
+    return (normals[k, c, 0] * (x[k, ego] - x[k, obstacle])
+            + normals[k, c, 1] * (x[k, ego + 1] - x[k, obstacle + 1]))
 
 
 @_internal
-def _rollout_step(b_hat, w, u, k, nxr, d):
-    """w[k+1] = w[k] + B_k u[k] (drift-free coordinates)."""
-    for r in range(b_hat.shape[1]):
+def _transition(a, x, k, out, nxr):
+    """out = A x[k], robot by robot."""
+    for o in range(0, x.shape[1], nxr):
         for i in range(nxr):
-            acc = w[k, r * nxr + i]
+            acc = 0.0
+            for j in range(nxr):
+                acc += a[i, j] * x[k, o + j]
+            out[o + i] = acc
+
+
+@_internal
+def _rollout(data, x, u, k, nxr, d):
+    """x[k+1] = A x[k] + B u[k] + drift: the starting point's states, the rollout of its controls."""
+    a, b, drift = data.a, data.b, data.drift
+    for r in range(b.shape[0]):
+        o = r * nxr
+        for i in range(nxr):
+            acc = drift[o + i]
+            for j in range(nxr):
+                acc += a[i, j] * x[k, o + j]
             for j in range(d):
-                acc += b_hat[k, r, i, j] * u[k, r * d + j]
-            w[k + 1, r * nxr + i] = acc
+                acc += b[r, i, j] * u[k, r * d + j]
+            x[k + 1, o + i] = acc
 
 
-@_internal
-def _rollout(b_hat, d_hat, w, u, k, nxr, d):
-    """w[k+1] = w[k] + B_k u[k] + d_k: the iterate's states, always the rollout of its controls."""
-    _rollout_step(b_hat, w, u, k, nxr, d)
-    for i in range(w.shape[1]):
-        w[k + 1, i] += d_hat[k, i]
-
-
-# --- the stage data and the workspace --------------------------------------------------------------
+# --- the workspace ---------------------------------------------------------------------------------
 
 @_internal
-def _stage_data(a_robot, a_inverse, b_robots, drift, q_diag, r_diag, couples, normals, offsets, u_max, nxr, d):
-    """Powers of A, and B, drift, the state Hessian and the hyperplane rows in w-coordinates."""
-    steps = q_diag.shape[0] - 1
-    n_robots = b_robots.shape[0]
-    n_c = couples.shape[0]
-    powers = np.zeros((steps + 1, nxr, nxr))
-    inverse_powers = np.zeros((steps + 1, nxr, nxr))
-    for i in range(nxr):
-        powers[0, i, i] = 1.0
-        inverse_powers[0, i, i] = 1.0
-    for k in range(steps):
-        for i in range(nxr):
-            for j in range(nxr):
-                acc, acc_inv = 0.0, 0.0
-                for m in range(nxr):
-                    acc += a_robot[i, m] * powers[k, m, j]
-                    acc_inv += inverse_powers[k, i, m] * a_inverse[m, j]
-                powers[k + 1, i, j] = acc
-                inverse_powers[k + 1, i, j] = acc_inv
-    # b_hat_k = A^-(k+1) B_i per robot, d_hat_k = A^-(k+1) drift.
-    b_hat = np.zeros((steps, n_robots, nxr, d))
-    d_hat = np.zeros((steps, n_robots * nxr))
-    for k in range(steps):
-        inv = inverse_powers[k + 1]
-        for r in range(n_robots):
-            for i in range(nxr):
-                acc = 0.0
-                for m in range(nxr):
-                    acc += inv[i, m] * drift[r * nxr + m]
-                d_hat[k, r * nxr + i] = acc
-                for j in range(d):
-                    acc = 0.0
-                    for m in range(nxr):
-                        acc += inv[i, m] * b_robots[r, m, j]
-                    b_hat[k, r, i, j] = acc
-    # Q_hat_k = Phi_k' diag(q_k) Phi_k per robot block.
-    q_hat = np.zeros((steps + 1, n_robots, nxr, nxr))
-    for k in range(1, steps + 1):
-        phi = powers[k]
-        for r in range(n_robots):
-            for i in range(nxr):
-                for j in range(nxr):
-                    acc = 0.0
-                    for m in range(nxr):
-                        acc += phi[m, i] * q_diag[k, r * nxr + m] * phi[m, j]
-                    q_hat[k, r, i, j] = acc
-    # Row of couple c at step k on w: n'(Phi_k[0:2] w_ego) - n'(Phi_k[0:2] w_obs).
-    rows = np.zeros((steps + 1, n_c, nxr))
-    for k in range(1, steps + 1):
-        for c in range(n_c):
-            for j in range(nxr):
-                rows[k, c, j] = normals[k, c, 0] * powers[k, 0, j] + normals[k, c, 1] * powers[k, 1, j]
-    return StageData(powers, inverse_powers, b_hat, d_hat, q_hat, rows, couples, offsets, r_diag, u_max)
-
-
-@_internal
-def _allocate(steps, n_x, n_u, n_c):
+def _allocate(steps, n_x, n_u, n_c, n_robots):
     """Every array the iterations write, zeroed (y_{K+1} = 0 and row 0 of ds_h stay so)."""
     states, controls, rows = (steps + 1, n_x), (steps, n_u), (steps + 1, n_c)
     return Workspace(
-        w=np.zeros(states), u=np.zeros(controls), y=np.zeros((steps + 2, n_x)), y_size=np.zeros((steps + 2, n_x)),
+        x=np.zeros(states), u=np.zeros(controls), y=np.zeros((steps + 2, n_x)),
+        y_high=np.zeros((steps + 2, n_x)), y_low=np.zeros((steps + 2, n_x)),
         s_h=np.zeros(rows), lam_h=np.zeros(rows), s_lo=np.zeros(controls), lam_lo=np.zeros(controls),
         s_hi=np.zeros(controls), lam_hi=np.zeros(controls),
         r_u=np.zeros(controls), r_h=np.zeros(rows), r_lo=np.zeros(controls), r_hi=np.zeros(controls),
         sigma_h=np.zeros(rows), sigma_lo=np.zeros(controls), sigma_hi=np.zeros(controls),
-        value_hessians=np.zeros((steps + 1, n_x, n_x)), gains=np.zeros((steps, n_u, n_x)),
-        factors=np.zeros((steps, n_u, n_u)), bp=np.zeros((n_u, n_x)), huu=np.zeros((n_u, n_u)), floors=np.zeros(n_u),
+        gains=np.zeros((steps, n_u, n_x)), factors=np.zeros((steps, n_u, n_u)),
+        hessian=np.zeros((n_x, n_x)), scratch=np.zeros((n_x, n_x)), bp=np.zeros((n_u, n_x)),
+        huu=np.zeros((n_u, n_u)), floors=np.zeros(n_u),
         c_h=np.zeros(rows), c_lo=np.zeros(controls), c_hi=np.zeros(controls), q_rhs=np.zeros(states),
-        r_rhs=np.zeros(controls), linear=np.zeros(states), feedforward=np.zeros(controls),
-        dw=np.zeros(states), du=np.zeros(controls), ds_h=np.zeros(rows), dl_h=np.zeros(rows),
-        ds_lo=np.zeros(controls), dl_lo=np.zeros(controls), ds_hi=np.zeros(controls), dl_hi=np.zeros(controls))
+        r_rhs=np.zeros(controls), linear=np.zeros(n_x), feedforward=np.zeros(controls), predicted=np.zeros(n_x),
+        dx=np.zeros(states), du=np.zeros(controls), ds_h=np.zeros(rows), dl_h=np.zeros(rows),
+        ds_lo=np.zeros(controls), dl_lo=np.zeros(controls), ds_hi=np.zeros(controls), dl_hi=np.zeros(controls),
+        dy=np.zeros((steps + 2, n_x)), cx=np.zeros(states), cu=np.zeros(controls),
+        robot_scale=np.zeros(n_robots), robot_dual=np.zeros(n_robots), robot_gap=np.zeros(n_robots),
+        kept_x=np.zeros(states), kept_u=np.zeros(controls), kept_h=np.zeros(rows), kept_lo=np.zeros(controls),
+        kept_hi=np.zeros(controls))
 
 
 # --- the steps of an iteration ---------------------------------------------------------------------
 
 @_internal
 def _start(data, ws, x0, nxr, d):
-    """The starting point: u = 0 and its rollout, box slacks exact, row slacks max(G w - h, INITIAL_ROW_SLACK),
+    """The starting point: u = 0 and its rollout, box slacks exact, row slacks max(G x - h, INITIAL_ROW_SLACK),
     every multiplier 1."""
-    b_hat, d_hat, rows, couples = data.b_hat, data.d_hat, data.rows, data.couples
-    offsets, u_max = data.offsets, data.u_max
-    w, u, s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.w, ws.u, ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
-    steps, n_x, n_u, n_c = u.shape[0], w.shape[1], u.shape[1], s_h.shape[1]
+    normals, couples, offsets, u_max = data.normals, data.couples, data.offsets, data.u_max
+    x, u, s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.x, ws.u, ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
+    steps, n_x, n_u, n_c = u.shape[0], x.shape[1], u.shape[1], s_h.shape[1]
     # Loops rather than slice assignments, which numba compiles into much more code (seconds of compile time).
     for i in range(n_x):
-        w[0, i] = x0[i]
+        x[0, i] = x0[i]
     for k in range(steps):
         for i in range(n_u):
             u[k, i] = 0.0
-        _rollout(b_hat, d_hat, w, u, k, nxr, d)
+        _rollout(data, x, u, k, nxr, d)
+    for k in range(steps):
         for i in range(n_u):
             s_lo[k, i] = u[k, i] + u_max[i]
             s_hi[k, i] = u_max[i] - u[k, i]
@@ -251,97 +228,179 @@ def _start(data, ws, x0, nxr, d):
     for k in range(steps + 1):
         for c in range(n_c):
             # Row 0 stands for x_0, which has no rows: never used, it stays at s = lam = 1.
-            s_h[k, c] = max(_row_value(rows, couples, k, c, w, nxr) - offsets[k, c], INITIAL_ROW_SLACK) if k else 1.0
+            s_h[k, c] = max(_row_value(normals, couples, k, c, x, nxr) - offsets[k, c], INITIAL_ROW_SLACK) if k else 1.0
             lam_h[k, c] = 1.0
 
 
 @_internal
 def _costates(data, ws, nxr):
-    """Costates from stationarity in w, backwards: y_k = y_{k+1} - Q_k w_k + D_k' lam_k, with y_size_k
-    the same recursion on magnitudes. Returns scale_w, the largest term |Q_k w_k| or |D_k' lam_k|.
-
-    Stationarity in u is judged against y_size, the size of its rounding error, rather than against
-    the (much smaller) net thrust gradient.
-    """
-    q_hat, rows, couples = data.q_hat, data.rows, data.couples
-    w, y, y_size, lam_h = ws.w, ws.y, ws.y_size, ws.lam_h
-    steps, n_robots, n_c = w.shape[0] - 1, q_hat.shape[1], couples.shape[0]
-    scale_w = 0.0
+    """Costates from stationarity in x, backwards: y_k = A' y_{k+1} - Q_k x_k + D_k' lam_k. Returns scale_x,
+    the largest term |Q_k x_k| or |D_k' lam_k|."""
+    a, q_diag, normals, couples = data.a, data.q_diag, data.normals, data.couples
+    x, y, lam_h = ws.x, ws.y, ws.lam_h
+    steps, n_x, n_c = x.shape[0] - 1, x.shape[1], couples.shape[0]
+    scale_x = 0.0
     for k in range(steps, 0, -1):
-        for r in range(n_robots):
-            o = r * nxr
+        for o in range(0, n_x, nxr):
             for i in range(nxr):
-                term, size = 0.0, 0.0
-                for j in range(nxr):
-                    product = q_hat[k, r, i, j] * w[k, o + j]
-                    term += product
-                    size += abs(product)
-                y[k, o + i] = y[k + 1, o + i] - term
-                y_size[k, o + i] = y_size[k + 1, o + i] + size
-                scale_w = max(scale_w, abs(term))
+                acc = 0.0
+                for m in range(nxr):
+                    acc += a[m, i] * y[k + 1, o + m]
+                term = q_diag[k, o + i] * x[k, o + i]
+                y[k, o + i] = acc - term
+                scale_x = max(scale_x, abs(term))
         for c in range(n_c):
             ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
-            for j in range(nxr):
-                force = rows[k, c, j] * lam_h[k, c]
+            for j in range(2):
+                force = normals[k, c, j] * lam_h[k, c]
                 y[k, ego + j] += force
                 y[k, obstacle + j] -= force
-                y_size[k, ego + j] += abs(force)
-                y_size[k, obstacle + j] += abs(force)
-                scale_w = max(scale_w, abs(force))
-    return scale_w
+                scale_x = max(scale_x, abs(force))
+    return scale_x
+
+
+@_inlined
+def _two_sum(a, b):
+    """a + b = total + error exactly (Knuth)."""
+    total = a + b
+    virtual = total - a
+    return total, (a - (total - virtual)) + (b - virtual)
+
+
+@_inlined
+def _two_product(a, b):
+    """a * b = product + error exactly (Dekker's splitting; no fused multiply-add needed)."""
+    product = a * b
+    t = 134217729.0 * a
+    a_high = t - (t - a)
+    a_low = a - a_high
+    t = 134217729.0 * b
+    b_high = t - (t - b)
+    b_low = b - b_high
+    return product, ((a_high * b_high - product) + a_high * b_low + a_low * b_high) + a_low * b_low
 
 
 @_internal
-def _residuals(data, ws, scale_w, tolerance, nxr, d):
-    """Residuals of the rest of the KKT conditions: r_u = R u_k - B_k' y_{k+1} - lam_lo + lam_hi, r_h = G w - h - s_h,
-    r_lo = u + u_max - s_lo, r_hi = u_max - u - s_hi; and the mean complementarity mu = s'lam / m.
+def _exact_stationarity(data, ws, nxr, d):
+    """Stationarity in u evaluated in twice the working precision (the costates as double-double
+    numbers, every sum and product with its rounding error carried along: Ogita, Rump & Oishi's Dot2).
 
-    Returns (finite, mu, worst, relative_dual, at_rounding_floor): whether the residuals are finite;
-    mu; the largest of primal/tolerance and each kind's max s*lam / (tolerance * its scale);
-    max |r_u| relative to its terms; and whether max |r_u| is within ROUNDING_FLOOR of the sums of
-    magnitudes it is made of.
+    Writes it into r_u and returns (max |r_u| relative to its robot's thrust terms, whether every
+    robot's max |r_u| is within FLOOR_FACTOR of max |r_u - r_u as _residuals computed it|): the
+    residual itself, and whether it is down to the rounding error of evaluating it in double
+    precision, which is also the precision to which any check in double precision (the independent
+    KKT check) can see it.
     """
-    b_hat, rows, couples = data.b_hat, data.rows, data.couples
-    offsets, r_diag, u_max = data.offsets, data.r_diag, data.u_max
-    w, u, y, y_size = ws.w, ws.u, ws.y, ws.y_size
-    s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
-    r_u, r_h, r_lo, r_hi = ws.r_u, ws.r_h, ws.r_lo, ws.r_hi
-    steps, n_u, n_c, n_robots = u.shape[0], u.shape[1], couples.shape[0], b_hat.shape[1]
-    n_inequalities = steps * n_c + 2 * steps * n_u
-    primal, gap, complementarity_h = 0.0, 0.0, 0.0
+    a, b, q_diag, normals, couples, r_diag = data.a, data.b, data.q_diag, data.normals, data.couples, data.r_diag
+    x, u, lam_h, lam_lo, lam_hi, r_u = ws.x, ws.u, ws.lam_h, ws.lam_lo, ws.lam_hi, ws.r_u
+    high, low = ws.y_high, ws.y_low
+    steps, n_x, n_c, n_robots = x.shape[0] - 1, x.shape[1], couples.shape[0], b.shape[0]
     for k in range(steps, 0, -1):
+        for o in range(0, n_x, nxr):
+            for i in range(nxr):
+                total, error = 0.0, 0.0
+                for m in range(nxr):
+                    product, product_error = _two_product(a[m, i], high[k + 1, o + m])
+                    total, sum_error = _two_sum(total, product)
+                    error += sum_error + product_error + a[m, i] * low[k + 1, o + m]
+                product, product_error = _two_product(q_diag[k, o + i], x[k, o + i])
+                total, sum_error = _two_sum(total, -product)
+                high[k, o + i], low[k, o + i] = total, error + sum_error - product_error
         for c in range(n_c):
-            r_h[k, c] = _row_value(rows, couples, k, c, w, nxr) - offsets[k, c] - s_h[k, c]
-            primal = max(primal, abs(r_h[k, c]))
-            product = s_h[k, c] * lam_h[k, c]
-            gap += product
-            complementarity_h = max(complementarity_h, product)
-    dual_u, scale_u, size_u, complementarity_u = 0.0, 0.0, 0.0, 0.0
+            ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
+            for j in range(2):
+                force, force_error = _two_product(normals[k, c, j], lam_h[k, c])
+                total, sum_error = _two_sum(high[k, ego + j], force)
+                high[k, ego + j], low[k, ego + j] = total, low[k, ego + j] + sum_error + force_error
+                total, sum_error = _two_sum(high[k, obstacle + j], -force)
+                high[k, obstacle + j], low[k, obstacle + j] = total, low[k, obstacle + j] + sum_error - force_error
+    residual, rounding = ws.robot_dual, ws.robot_gap
+    for r in range(n_robots):
+        residual[r], rounding[r] = 0.0, 0.0
     for k in range(steps):
         for r in range(n_robots):
             for i in range(d):
-                pushed, pushed_size = 0.0, 0.0
+                j = r * d + i
+                total, error = _two_product(r_diag[j], u[k, j])
                 for m in range(nxr):
-                    pushed -= b_hat[k, r, m, i] * y[k + 1, r * nxr + m]
-                    pushed_size += abs(b_hat[k, r, m, i]) * y_size[k + 1, r * nxr + m]
+                    product, product_error = _two_product(b[r, m, i], high[k + 1, r * nxr + m])
+                    total, sum_error = _two_sum(total, -product)
+                    error += sum_error - product_error - b[r, m, i] * low[k + 1, r * nxr + m]
+                total, sum_error = _two_sum(total, -lam_lo[k, j])
+                error += sum_error
+                total, sum_error = _two_sum(total, lam_hi[k, j])
+                exact = total + (error + sum_error)
+                residual[r] = max(residual[r], abs(exact))
+                rounding[r] = max(rounding[r], abs(exact - r_u[k, j]))
+                r_u[k, j] = exact
+    # Per robot, relative to its thrust terms (_residuals' robot_scale).
+    relative, at_floor = 0.0, True
+    for r in range(n_robots):
+        relative = max(relative, residual[r] / ws.robot_scale[r])
+        at_floor = at_floor and residual[r] <= FLOOR_FACTOR * rounding[r]
+    return relative, at_floor
+
+
+@_internal
+def _residuals(data, ws, scale_x, tolerance, complementarity_tolerance, nxr, d):
+    """Residuals of the rest of the KKT conditions: r_u = R u_k - B' y_{k+1} - lam_lo + lam_hi, r_h = G x - h - s_h,
+    r_lo = u + u_max - s_lo, r_hi = u_max - u - s_hi; and the mean complementarity of each kind of row.
+
+    Returns (finite, mu_h, mu_u, worst, relative_dual, scale_x, scale_u): whether the residuals are
+    finite; the mean s*lam of the hyperplane rows and of the thrust bounds; the largest of
+    primal/tolerance and each kind's max s*lam / (tolerance * its scale); max |r_u| relative to its
+    terms; and the scales: the largest force on the states (scale_x, from _costates) and the
+    largest term of stationarity in u (scale_u).
+    """
+    b, normals, couples = data.b, data.normals, data.couples
+    offsets, r_diag, u_max = data.offsets, data.r_diag, data.u_max
+    x, u, y = ws.x, ws.u, ws.y
+    s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
+    r_u, r_h, r_lo, r_hi = ws.r_u, ws.r_h, ws.r_lo, ws.r_hi
+    steps, n_u, n_c, n_robots = u.shape[0], u.shape[1], couples.shape[0], b.shape[0]
+    primal, gap_h, gap_u, complementarity_h = 0.0, 0.0, 0.0, 0.0
+    for k in range(steps, 0, -1):
+        for c in range(n_c):
+            r_h[k, c] = _row_value(normals, couples, k, c, x, nxr) - offsets[k, c] - s_h[k, c]
+            primal = max(primal, abs(r_h[k, c]))
+            product = s_h[k, c] * lam_h[k, c]
+            gap_h += product
+            complementarity_h = max(complementarity_h, product)
+    robot_scale, robot_dual, robot_gap = ws.robot_scale, ws.robot_dual, ws.robot_gap
+    for r in range(n_robots):
+        robot_scale[r], robot_dual[r], robot_gap[r] = 0.0, 0.0, 0.0
+    for k in range(steps):
+        for r in range(n_robots):
+            for i in range(d):
+                pushed = 0.0
+                for m in range(nxr):
+                    pushed -= b[r, m, i] * y[k + 1, r * nxr + m]
                 j = r * d + i
                 term = r_diag[j] * u[k, j]
                 r_u[k, j] = term + pushed - lam_lo[k, j] + lam_hi[k, j]
-                scale_u = max(scale_u, abs(term), abs(pushed))
-                size_u = max(size_u, pushed_size)
-                dual_u = max(dual_u, abs(r_u[k, j]))
-        for i in range(n_u):
-            r_lo[k, i] = u[k, i] + u_max[i] - s_lo[k, i]
-            r_hi[k, i] = u_max[i] - u[k, i] - s_hi[k, i]
-            primal = max(primal, abs(r_lo[k, i]), abs(r_hi[k, i]))
-            lo, hi = s_lo[k, i] * lam_lo[k, i], s_hi[k, i] * lam_hi[k, i]
-            gap += lo + hi
-            complementarity_u = max(complementarity_u, lo, hi)
-    mu = gap / n_inequalities
-    finite = np.isfinite(dual_u) and np.isfinite(primal) and np.isfinite(mu)
-    worst = max(primal / tolerance, complementarity_h / (tolerance * scale_w),
-                complementarity_u / (tolerance * scale_u))
-    return finite, mu, worst, dual_u / scale_u, dual_u <= ROUNDING_FLOOR * size_u
+                robot_scale[r] = max(robot_scale[r], abs(term), abs(pushed), abs(lam_hi[k, j] - lam_lo[k, j]))
+                robot_dual[r] = max(robot_dual[r], abs(r_u[k, j]))
+                r_lo[k, j] = u[k, j] + u_max[j] - s_lo[k, j]
+                r_hi[k, j] = u_max[j] - u[k, j] - s_hi[k, j]
+                primal = max(primal, abs(r_lo[k, j]), abs(r_hi[k, j]))
+                lo, hi = s_lo[k, j] * lam_lo[k, j], s_hi[k, j] * lam_hi[k, j]
+                gap_u += lo + hi
+                robot_gap[r] = max(robot_gap[r], lo, hi)
+    # Stationarity in u and the bounds' complementarity relative to each robot's own thrust terms,
+    # as the independent check judges them (one robot's thrusts may be far smaller than another's).
+    relative_dual, complementarity_u, scale_u, dual_u = 0.0, 0.0, np.inf, 0.0
+    for r in range(n_robots):
+        robot_scale[r] = max(robot_scale[r], 1e-300)
+        relative_dual = max(relative_dual, robot_dual[r] / robot_scale[r])
+        complementarity_u = max(complementarity_u, robot_gap[r] / robot_scale[r])
+        scale_u = min(scale_u, robot_scale[r])
+        dual_u = max(dual_u, robot_dual[r])
+    scale_x = max(scale_x, 1e-300)
+    mu_h, mu_u = gap_h / max(steps * n_c, 1), gap_u / (2 * steps * n_u)
+    finite = np.isfinite(dual_u) and np.isfinite(primal) and np.isfinite(mu_h) and np.isfinite(mu_u)
+    worst = max(primal / tolerance, complementarity_h / (complementarity_tolerance * scale_x),
+                complementarity_u / complementarity_tolerance)
+    return finite, mu_h, mu_u, worst, relative_dual, scale_x, scale_u
 
 
 @_internal
@@ -360,22 +419,24 @@ def _barrier_weights(ws):
 
 @_internal
 def _factorize(data, ws, nxr, d):
-    """Backward sweep for the matrices: value Hessians P_k, feedback gains K_k, Cholesky factors of H_uu.
+    """Backward sweep for the matrices: per step the Cholesky factor L of H_uu and g = L^-1 B'P_{k+1}.
 
-    With the identity as transition: H_uu = R + B'PB, H_ux = B'P, P_k = Q_k + P - P B H_uu^-1 B' P.
-    Every innermost loop runs along a row of length n_x, so it vectorizes; arrays are indexed in
-    place rather than through row views, whose reference counting would cost more than the loops.
+    With M = P_{k+1}: H_uu = R + B'MB, H_ux = B'MA and P_k = Q_k + A'(M - g'g)A, the textbook
+    recursion with H_ux' H_uu^-1 H_ux = A'g'gA. Only the running P is kept (the right-hand-side
+    sweeps need g and L alone), and only its lower triangle is computed. Every innermost loop runs
+    along a row, so it vectorizes; arrays are indexed in place rather than through row views, whose
+    reference counting would cost more than the loops.
     """
-    b_hat, q_hat, r_diag, couples, rows = data.b_hat, data.q_hat, data.r_diag, data.couples, data.rows
+    a, b, q_diag, r_diag, couples, normals = data.a, data.b, data.q_diag, data.r_diag, data.couples, data.normals
     sigma_h, sigma_lo, sigma_hi = ws.sigma_h, ws.sigma_lo, ws.sigma_hi
-    value_hessians, gains, factors, bp, huu, floors = ws.value_hessians, ws.gains, ws.factors, ws.bp, ws.huu, ws.floors
-    steps = q_hat.shape[0] - 1
-    n_robots = q_hat.shape[1]
+    gains, factors, p, t, bp, huu, floors = ws.gains, ws.factors, ws.hessian, ws.scratch, ws.bp, ws.huu, ws.floors
+    steps = q_diag.shape[0] - 1
+    n_robots = b.shape[0]
     n_x, n_u = n_robots * nxr, n_robots * d
     for i in range(n_x):
         for c in range(n_x):
-            value_hessians[steps, i, c] = 0.0
-    _add_stage_hessian(value_hessians, steps, q_hat, couples, rows, sigma_h, nxr)
+            p[i, c] = 0.0
+    _add_stage_hessian(p, steps, q_diag, couples, normals, sigma_h, nxr)
     for k in range(steps - 1, -1, -1):
         # bp = B'P (n_u, n_x): row r*d+j is sum_m b[r, m, j] P[r*nxr + m, :] (P symmetric).
         for r in range(n_robots):
@@ -384,16 +445,16 @@ def _factorize(data, ws, nxr, d):
                 for c in range(n_x):
                     bp[i, c] = 0.0
                 for m in range(nxr):
-                    coefficient = b_hat[k, r, m, j]
+                    coefficient = b[r, m, j]
                     for c in range(n_x):
-                        bp[i, c] += coefficient * value_hessians[k + 1, r * nxr + m, c]
+                        bp[i, c] += coefficient * p[r * nxr + m, c]
         # huu = B'PB + R + box barrier terms.
         for i in range(n_u):
             for r in range(n_robots):
                 for j in range(d):
                     acc = 0.0
                     for m in range(nxr):
-                        acc += bp[i, r * nxr + m] * b_hat[k, r, m, j]
+                        acc += bp[i, r * nxr + m] * b[r, m, j]
                     huu[i, r * d + j] = acc
             floors[i] = r_diag[i] + sigma_lo[k, i] + sigma_hi[k, i]
             huu[i, i] += floors[i]
@@ -409,65 +470,100 @@ def _factorize(data, ws, nxr, d):
             scale = factors[k, i, i]
             for c in range(n_x):
                 gains[k, i, c] *= scale
-        if k >= 1:
+        if k == 0:
+            break
+        # M - g'g, lower triangle, mirrored.
+        for m in range(n_u):
             for i in range(n_x):
-                for c in range(n_x):
-                    value_hessians[k, i, c] = value_hessians[k + 1, i, c]
-            for m in range(n_u):  # P - g'g
-                for i in range(n_x):
-                    coefficient = gains[k, m, i]
-                    for c in range(n_x):
-                        value_hessians[k, i, c] -= coefficient * gains[k, m, c]
-            _add_stage_hessian(value_hessians, k, q_hat, couples, rows, sigma_h, nxr)
-        # gains[k] <- -L'^-1 gains[k] = -H_uu^-1 B'P, row by row from the last.
-        for i in range(n_u - 1, -1, -1):
-            for j in range(i + 1, n_u):
-                coefficient = factors[k, j, i]
-                for c in range(n_x):
-                    gains[k, i, c] += coefficient * gains[k, j, c]  # rows j > i are already negated
-            scale = -factors[k, i, i]
-            for c in range(n_x):
-                gains[k, i, c] *= scale
+                coefficient = gains[k, m, i]
+                for c in range(i + 1):
+                    p[i, c] -= coefficient * gains[k, m, c]
+        for i in range(n_x):
+            for c in range(i):
+                p[c, i] = p[i, c]
+        # t = (M - g'g) A, block column by block column (A is block diagonal).
+        for i in range(n_x):
+            for o in range(0, n_x, nxr):
+                for j in range(nxr):
+                    acc = 0.0
+                    for m in range(nxr):
+                        acc += p[i, o + m] * a[m, j]
+                    t[i, o + j] = acc
+        # P_k = A' t (lower triangle, mirrored) + the stage's own Hessian.
+        for o in range(0, n_x, nxr):
+            for i in range(nxr):
+                row = o + i
+                for c in range(row + 1):
+                    p[row, c] = 0.0
+                for m in range(nxr):
+                    coefficient = a[m, i]
+                    for c in range(row + 1):
+                        p[row, c] += coefficient * t[o + m, c]
+        for i in range(n_x):
+            for c in range(i):
+                p[c, i] = p[i, c]
+        _add_stage_hessian(p, k, q_diag, couples, normals, sigma_h, nxr)
 
 
 @_internal
-def _add_stage_hessian(p, k, q_hat, couples, rows, sigma_h, nxr):
-    """p[k] += blockdiag(Q_hat_k) + sum_c sigma_c a_c a_c', a_c the couple's row (ego block +, obstacle block -)."""
-    for r in range(q_hat.shape[1]):
-        o = r * nxr
-        for i in range(nxr):
-            for j in range(nxr):
-                p[k, o + i, o + j] += q_hat[k, r, i, j]
+def _add_stage_hessian(p, k, q_diag, couples, normals, sigma_h, nxr):
+    """p += diag(q_k) + sum_c sigma_c a_c a_c', a_c the couple's row (ego positions +n, obstacle's -n)."""
+    for i in range(p.shape[0]):
+        p[i, i] += q_diag[k, i]
     for c in range(couples.shape[0]):
         ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
-        for i in range(nxr):
-            for j in range(nxr):
-                value = sigma_h[k, c] * rows[k, c, i] * rows[k, c, j]
-                p[k, ego + i, ego + j] += value
-                p[k, obstacle + i, obstacle + j] += value
-                p[k, ego + i, obstacle + j] -= value
-                p[k, obstacle + i, ego + j] -= value
+        for i in range(2):
+            for j in range(2):
+                value = sigma_h[k, c] * normals[k, c, i] * normals[k, c, j]
+                p[ego + i, ego + j] += value
+                p[obstacle + i, obstacle + j] += value
+                p[ego + i, obstacle + j] -= value
+                p[obstacle + i, ego + j] -= value
 
 
 @_internal
-def _direction(data, ws, corrector, target, nxr, d):
-    """The Newton direction (dw, du, ds, dlam) towards s*lam = target on the stored factorization; for the
+def _direction(data, ws, corrector, target_h, target_u, nxr, d):
+    """The Newton direction (dx, du, ds, dlam) towards s*lam = target on the stored factorization; for the
     corrector, s*lam + ds_aff*dlam_aff = target (the affine step's second-order term, from ds, dl as they
-    stand). Returns whether du is finite."""
-    _newton_rhs(data, ws, corrector, target, nxr)
-    _solve_step(data, ws, nxr, d)
-    _inequality_steps(data, ws, nxr)
-    return np.isfinite(ws.du.sum())
+    stand). Returns whether du is finite, and whether the corrector's error in stationarity came below
+    REFINEMENT_THRESHOLD of the residual it corrects within MAX_REFINEMENTS refinements."""
+    _newton_rhs(data, ws, corrector, target_h, target_u, nxr)
+    dx, du = ws.dx, ws.du
+    accurate = True
+    for refinement in range(MAX_REFINEMENTS + 1):
+        # The first pass solves for the direction; each later one for the correction that the direction's
+        # own error in stationarity calls for (iterative refinement on the same factorization).
+        _solve_step(data, ws, dx, du, nxr, d)
+        if refinement:
+            for k in range(ws.du.shape[0]):
+                for i in range(ws.du.shape[1]):
+                    ws.du[k, i] += du[k, i]
+                for i in range(ws.dx.shape[1]):
+                    ws.dx[k + 1, i] += dx[k + 1, i]
+        _inequality_steps(data, ws, nxr)
+        if not corrector:
+            break
+        error, residual = _stationarity_error(data, ws, nxr, d)
+        if not error > REFINEMENT_THRESHOLD * residual:
+            break
+        if refinement == MAX_REFINEMENTS:
+            accurate = False
+            break
+        for k in range(ws.q_rhs.shape[0]):
+            for i in range(ws.q_rhs.shape[1]):
+                ws.q_rhs[k, i] = 0.0
+        dx, du = ws.cx, ws.cu
+    return np.isfinite(ws.du.sum()), accurate
 
 
 @_inlined
-def _newton_rhs(data, ws, corrector, target, nxr):
+def _newton_rhs(data, ws, corrector, target_h, target_u, nxr):
     """c = s*lam (+ ds*dlam) - target per row, and the reduced gradients q_rhs = D'(c_h/s_h + sigma_h r_h)
-    in w, r_rhs = r_u + (c_lo/s_lo + sigma_lo r_lo) - (c_hi/s_hi + sigma_hi r_hi) in u.
+    in x, r_rhs = r_u + (c_lo/s_lo + sigma_lo r_lo) - (c_hi/s_hi + sigma_hi r_hi) in u.
 
-    Stationarity in w holds by construction (r_w = 0), so only the rows enter q_rhs.
+    Stationarity in x holds by construction (r_x = 0), so only the rows enter q_rhs.
     """
-    rows, couples = data.rows, data.couples
+    normals, couples = data.normals, data.couples
     s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
     r_u, r_h, r_lo, r_hi = ws.r_u, ws.r_h, ws.r_lo, ws.r_hi
     sigma_h, sigma_lo, sigma_hi = ws.sigma_h, ws.sigma_lo, ws.sigma_hi
@@ -480,86 +576,103 @@ def _newton_rhs(data, ws, corrector, target, nxr):
             q_rhs[k, i] = 0.0
         for c in range(n_c):
             cross = ds_h[k, c] * dl_h[k, c] if corrector else 0.0
-            c_h[k, c] = s_h[k, c] * lam_h[k, c] + cross - target
+            c_h[k, c] = s_h[k, c] * lam_h[k, c] + cross - target_h
             weight = c_h[k, c] / s_h[k, c] + sigma_h[k, c] * r_h[k, c]
             ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
-            for j in range(nxr):
-                q_rhs[k, ego + j] += rows[k, c, j] * weight
-                q_rhs[k, obstacle + j] -= rows[k, c, j] * weight
+            for j in range(2):
+                q_rhs[k, ego + j] += normals[k, c, j] * weight
+                q_rhs[k, obstacle + j] -= normals[k, c, j] * weight
     for k in range(steps):
         for i in range(n_u):
             cross_lo = ds_lo[k, i] * dl_lo[k, i] if corrector else 0.0
             cross_hi = ds_hi[k, i] * dl_hi[k, i] if corrector else 0.0
-            c_lo[k, i] = s_lo[k, i] * lam_lo[k, i] + cross_lo - target
-            c_hi[k, i] = s_hi[k, i] * lam_hi[k, i] + cross_hi - target
+            c_lo[k, i] = s_lo[k, i] * lam_lo[k, i] + cross_lo - target_u
+            c_hi[k, i] = s_hi[k, i] * lam_hi[k, i] + cross_hi - target_u
             r_rhs[k, i] = (r_u[k, i] + c_lo[k, i] / s_lo[k, i] + sigma_lo[k, i] * r_lo[k, i]
                            - c_hi[k, i] / s_hi[k, i] - sigma_hi[k, i] * r_hi[k, i])
 
 
 @_inlined
-def _solve_step(data, ws, nxr, d):
-    """Right-hand-side sweep on the stored factorization, then the forward rollout (dw_0 = 0).
+def _solve_step(data, ws, dx, du, nxr, d):
+    """Right-hand-side sweep on the stored factorization, then the forward rollout (dx_0 = 0).
 
-    q_rhs[k], r_rhs[k] are the reduced gradients in w_k and u_k. The iterates always satisfy the
-    dynamics (states are the rollout of the controls), so the step has no dynamics defect.
+    q_rhs[k], r_rhs[k] are the reduced gradients in x_k and u_k; with the value function's gradient
+    p_{k+1}, h_u = r + B'p_{k+1} and v_k = L^-1 h_u, the control step is du_k = -L'^-1 (g_k A dx_k + v_k)
+    and p_k = q_k + A'(p_{k+1} - g_k' v_k). The iterates always satisfy the dynamics (states are the
+    rollout of the controls), so the step has no dynamics defect.
     """
-    b_hat = data.b_hat
+    a, b = data.a, data.b
     gains, factors, q_rhs, r_rhs = ws.gains, ws.factors, ws.q_rhs, ws.r_rhs
-    linear, feedforward, dw, du = ws.linear, ws.feedforward, ws.dw, ws.du
+    linear, feedforward, predicted = ws.linear, ws.feedforward, ws.predicted
     steps, n_x = q_rhs.shape[0] - 1, q_rhs.shape[1]
-    n_robots = b_hat.shape[1]
+    n_robots = b.shape[0]
     n_u = n_robots * d
     for c in range(n_x):
-        linear[steps, c] = q_rhs[steps, c]
+        linear[c] = q_rhs[steps, c]
     for k in range(steps - 1, -1, -1):
-        # h_u = r + B' p_{k+1}, kept in feedforward[k] until it is solved for below.
+        # v = L^-1 (r + B' p_{k+1}), kept in feedforward[k].
         for r in range(n_robots):
             for i in range(d):
                 acc = r_rhs[k, r * d + i]
                 for m in range(nxr):
-                    acc += b_hat[k, r, m, i] * linear[k + 1, r * nxr + m]
+                    acc += b[r, m, i] * linear[r * nxr + m]
                 feedforward[k, r * d + i] = acc
-        if k >= 1:  # p_k = q_k + p_{k+1} + K' h_u
-            for c in range(n_x):
-                linear[k, c] = q_rhs[k, c] + linear[k + 1, c]
-            for i in range(n_u):
-                coefficient = feedforward[k, i]
-                for c in range(n_x):
-                    linear[k, c] += coefficient * gains[k, i, c]
-        # feedforward[k] <- -H_uu^-1 h_u
         for i in range(n_u):
             acc = feedforward[k, i]
             for j in range(i):
                 acc -= factors[k, i, j] * feedforward[k, j]
             feedforward[k, i] = acc * factors[k, i, i]
-        for i in range(n_u - 1, -1, -1):  # rows j > i already hold -x_j
-            acc = feedforward[k, i]
-            for j in range(i + 1, n_u):
-                acc += factors[k, j, i] * feedforward[k, j]
-            feedforward[k, i] = -acc * factors[k, i, i]
+        if k >= 1:  # p_k = q_k + A'(p_{k+1} - g' v)
+            for i in range(n_u):
+                coefficient = feedforward[k, i]
+                for c in range(n_x):
+                    linear[c] -= coefficient * gains[k, i, c]
+            for o in range(0, n_x, nxr):
+                for i in range(nxr):
+                    acc = q_rhs[k, o + i]
+                    for m in range(nxr):
+                        acc += a[m, i] * linear[o + m]
+                    predicted[o + i] = acc
+            for c in range(n_x):
+                linear[c] = predicted[c]
     for c in range(n_x):
-        dw[0, c] = 0.0
+        dx[0, c] = 0.0
     for k in range(steps):
+        _transition(a, dx, k, predicted, nxr)
+        # du = -L'^-1 (g A dx_k + v), from the last row up.
         for i in range(n_u):
             acc = feedforward[k, i]
             for c in range(n_x):
-                acc += gains[k, i, c] * dw[k, c]
+                acc += gains[k, i, c] * predicted[c]
             du[k, i] = acc
-        _rollout_step(b_hat, dw, du, k, nxr, d)
+        for i in range(n_u - 1, -1, -1):
+            acc = du[k, i]
+            for j in range(i + 1, n_u):
+                acc -= factors[k, j, i] * du[k, j]
+            du[k, i] = acc * factors[k, i, i]
+        for i in range(n_u):
+            du[k, i] = -du[k, i]
+        for r in range(n_robots):
+            o = r * nxr
+            for i in range(nxr):
+                acc = predicted[o + i]
+                for j in range(d):
+                    acc += b[r, i, j] * du[k, r * d + j]
+                dx[k + 1, o + i] = acc
 
 
 @_inlined
 def _inequality_steps(data, ws, nxr):
-    """The slacks' and multipliers' steps from (dw, du): ds = G dz + r_i, dlam = -(c + lam*ds)/s."""
-    rows, couples = data.rows, data.couples
-    dw, du = ws.dw, ws.du
+    """The slacks' and multipliers' steps from (dx, du): ds = G dz + r_i, dlam = -(c + lam*ds)/s."""
+    normals, couples = data.normals, data.couples
+    dx, du = ws.dx, ws.du
     s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
     r_h, r_lo, r_hi, c_h, c_lo, c_hi = ws.r_h, ws.r_lo, ws.r_hi, ws.c_h, ws.c_lo, ws.c_hi
     ds_h, dl_h, ds_lo, dl_lo, ds_hi, dl_hi = ws.ds_h, ws.dl_h, ws.ds_lo, ws.dl_lo, ws.ds_hi, ws.dl_hi
     steps, n_u, n_c = du.shape[0], du.shape[1], couples.shape[0]
     for k in range(1, steps + 1):
         for c in range(n_c):
-            ds_h[k, c] = _row_value(rows, couples, k, c, dw, nxr) + r_h[k, c]
+            ds_h[k, c] = _row_value(normals, couples, k, c, dx, nxr) + r_h[k, c]
             dl_h[k, c] = -(c_h[k, c] + lam_h[k, c] * ds_h[k, c]) / s_h[k, c]
     for k in range(steps):
         for i in range(n_u):
@@ -567,6 +680,40 @@ def _inequality_steps(data, ws, nxr):
             ds_hi[k, i] = -du[k, i] + r_hi[k, i]
             dl_lo[k, i] = -(c_lo[k, i] + lam_lo[k, i] * ds_lo[k, i]) / s_lo[k, i]
             dl_hi[k, i] = -(c_hi[k, i] + lam_hi[k, i] * ds_hi[k, i]) / s_hi[k, i]
+
+
+@_internal
+def _stationarity_error(data, ws, nxr, d):
+    """e_u = r_u + R du - B'dy - dl_lo + dl_hi into r_rhs, dy from x-stationarity of the direction; returns max |e_u|."""
+    a, b, q_diag, normals, couples, r_diag = data.a, data.b, data.q_diag, data.normals, data.couples, data.r_diag
+    dx, du, dy, r_rhs = ws.dx, ws.du, ws.dy, ws.r_rhs
+    steps, n_x, n_c = dx.shape[0] - 1, dx.shape[1], couples.shape[0]
+    n_robots = b.shape[0]
+    for k in range(steps, 0, -1):
+        for o in range(0, n_x, nxr):
+            for i in range(nxr):
+                acc = 0.0
+                for m in range(nxr):
+                    acc += a[m, i] * dy[k + 1, o + m]
+                dy[k, o + i] = acc - q_diag[k, o + i] * dx[k, o + i]
+        for c in range(n_c):
+            ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
+            for j in range(2):
+                force = normals[k, c, j] * ws.dl_h[k, c]
+                dy[k, ego + j] += force
+                dy[k, obstacle + j] -= force
+    worst, residual = 0.0, 0.0
+    for k in range(steps):
+        for r in range(n_robots):
+            for i in range(d):
+                j = r * d + i
+                acc = ws.r_u[k, j] + r_diag[j] * du[k, j] - ws.dl_lo[k, j] + ws.dl_hi[k, j]
+                for m in range(nxr):
+                    acc -= b[r, m, i] * dy[k + 1, r * nxr + m]
+                r_rhs[k, j] = acc
+                worst = max(worst, abs(acc))
+                residual = max(residual, abs(ws.r_u[k, j]))
+    return worst, residual
 
 
 @_internal
@@ -581,30 +728,36 @@ def _step_length(ws):
 
 
 @_internal
-def _centring_target(ws, alpha, mu):
+def _centring_target(ws, alpha, mu_h, mu_u):
     """Mehrotra's target sigma*mu with sigma = (mu_aff / mu)^3, mu_aff the mean of (s + alpha ds)(lam + alpha dlam)
     after the affine step (ds, dlam) of length alpha."""
     s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
     ds_h, dl_h, ds_lo, dl_lo, ds_hi, dl_hi = ws.ds_h, ws.dl_h, ws.ds_lo, ws.dl_lo, ws.ds_hi, ws.dl_hi
     steps, n_u, n_c = s_lo.shape[0], s_lo.shape[1], s_h.shape[1]
-    n_inequalities = steps * n_c + 2 * steps * n_u
-    affine_gap = 0.0
+    gap_h, gap_u = 0.0, 0.0
     for k in range(1, steps + 1):
         for c in range(n_c):
-            affine_gap += (s_h[k, c] + alpha * ds_h[k, c]) * (lam_h[k, c] + alpha * dl_h[k, c])
+            gap_h += (s_h[k, c] + alpha * ds_h[k, c]) * (lam_h[k, c] + alpha * dl_h[k, c])
     for k in range(steps):
         for i in range(n_u):
-            affine_gap += (s_lo[k, i] + alpha * ds_lo[k, i]) * (lam_lo[k, i] + alpha * dl_lo[k, i])
-            affine_gap += (s_hi[k, i] + alpha * ds_hi[k, i]) * (lam_hi[k, i] + alpha * dl_hi[k, i])
-    return (affine_gap / n_inequalities / mu) ** 3 * mu
+            gap_u += (s_lo[k, i] + alpha * ds_lo[k, i]) * (lam_lo[k, i] + alpha * dl_lo[k, i])
+            gap_u += (s_hi[k, i] + alpha * ds_hi[k, i]) * (lam_hi[k, i] + alpha * dl_hi[k, i])
+    target_h = (gap_h / max(steps * n_c, 1) / mu_h) ** 3 * mu_h if mu_h > 0.0 else 0.0
+    target_u = (gap_u / (2 * steps * n_u) / mu_u) ** 3 * mu_u
+    return target_h, target_u
 
 
 @_internal
 def _take_step(data, ws, alpha, nxr, d):
-    """(u, s, lam) += alpha (du, ds, dlam), and w the rollout of the new controls (not w + alpha dw:
-    the same up to rounding, which the rollout keeps from accumulating)."""
-    b_hat, d_hat = data.b_hat, data.d_hat
-    w, u, du = ws.w, ws.u, ws.du
+    """(x, u, s, lam) += alpha (dx, du, ds, dlam).
+
+    x + alpha dx, not the rollout of the new controls: the two differ by rounding, ~K units in the
+    last place of the states, which the rollout would make anew every iteration and which, through
+    the costates, is ~1e-7 of the thrust gradients on long horizons; Newton's update instead moves
+    stationarity exactly as linearized. The dynamics then hold to rounding accumulated over the
+    iterations (~1e-15 of the states), far inside every tolerance.
+    """
+    x, u, dx, du = ws.x, ws.u, ws.dx, ws.du
     s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
     ds_h, dl_h, ds_lo, dl_lo, ds_hi, dl_hi = ws.ds_h, ws.dl_h, ws.ds_lo, ws.dl_lo, ws.ds_hi, ws.dl_hi
     steps, n_u, n_c = u.shape[0], u.shape[1], s_h.shape[1]
@@ -619,76 +772,99 @@ def _take_step(data, ws, alpha, nxr, d):
             lam_lo[k, i] += alpha * dl_lo[k, i]
             s_hi[k, i] += alpha * ds_hi[k, i]
             lam_hi[k, i] += alpha * dl_hi[k, i]
-        _rollout(b_hat, d_hat, w, u, k, nxr, d)
+        for i in range(x.shape[1]):
+            x[k + 1, i] += alpha * dx[k + 1, i]
 
 
 @_internal
-def _to_state_coordinates(data, ws, nxr):
-    """x_k = A^k w_k, and y_k = A^-k' y_hat_k (the w-row is A^-k times the x-row)."""
-    powers, inverse_powers = data.powers, data.inverse_powers
-    w, y = ws.w, ws.y
-    steps, n_x = w.shape[0] - 1, w.shape[1]
-    x = np.zeros((steps + 1, n_x))
-    y_x = np.zeros((steps + 1, n_x))
-    for k in range(steps + 1):
-        for r in range(data.b_hat.shape[1]):
-            o = r * nxr
-            for i in range(nxr):
-                acc, acc_y = 0.0, 0.0
-                for j in range(nxr):
-                    acc += powers[k, i, j] * w[k, o + j]
-                    acc_y += inverse_powers[k, j, i] * y[k, o + j]
-                x[k, o + i] = acc
-                y_x[k, o + i] = acc_y
-    return x, y_x
+def _keep(ws):
+    """The iterate's states, controls and multipliers into the kept_* arrays."""
+    for k in range(ws.u.shape[0]):
+        for i in range(ws.u.shape[1]):
+            ws.kept_u[k, i], ws.kept_lo[k, i], ws.kept_hi[k, i] = ws.u[k, i], ws.lam_lo[k, i], ws.lam_hi[k, i]
+    for k in range(ws.x.shape[0]):
+        for i in range(ws.x.shape[1]):
+            ws.kept_x[k, i] = ws.x[k, i]
+        for c in range(ws.lam_h.shape[1]):
+            ws.kept_h[k, c] = ws.lam_h[k, c]
+
+
+@_internal
+def _restore(ws):
+    """The kept iterate back (its costates are recomputed by the caller)."""
+    for k in range(ws.u.shape[0]):
+        for i in range(ws.u.shape[1]):
+            ws.u[k, i], ws.lam_lo[k, i], ws.lam_hi[k, i] = ws.kept_u[k, i], ws.kept_lo[k, i], ws.kept_hi[k, i]
+    for k in range(ws.x.shape[0]):
+        for i in range(ws.x.shape[1]):
+            ws.x[k, i] = ws.kept_x[k, i]
+        for c in range(ws.lam_h.shape[1]):
+            ws.lam_h[k, c] = ws.kept_h[k, c]
 
 
 # --- the method ------------------------------------------------------------------------------------
 
 @_internal
-def _solve(a_robot, a_inverse, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets,
+def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets,
            u_max, tolerance, dual_tolerance, max_iterations, nxr, d):
     """Mehrotra predictor-corrector on the stage-wise QP above.
 
-    Shapes: a_robot and a_inverse (nxr, nxr), b_robots (N, nxr, d), drift and x0 (N*nxr,), q_diag
-    (K+1, N*nxr) (row 0 unused), r_diag (N*d,), couples (C, 2) robot indices, normals (K+1, C, 2)
-    and offsets (K+1, C) (index 0 unused), u_max (N*d,). ``nxr`` and ``d`` are the robot's state
-    and control dimensions, compiled in as constants.
+    Shapes: a_robot (nxr, nxr), b_robots (N, nxr, d), drift and x0 (N*nxr,), q_diag (K+1, N*nxr)
+    (row 0 unused), r_diag (N*d,), couples (C, 2) robot indices, normals (K+1, C, 2) and offsets
+    (K+1, C) (index 0 unused), u_max (N*d,). ``nxr`` and ``d`` are the robot's state and control
+    dimensions, compiled in as constants.
 
-    The equality constraints never need a residual: the states are always the rollout of the
-    controls, and the dynamics multipliers y are always those that make stationarity in the states
-    hold (solved backwards from the last step). Both are exactly what the Newton update would give,
-    since these conditions are linear and hold at the start; computing them directly is cheaper and
-    keeps rounding from accumulating. What remains to converge is stationarity in the controls,
-    the inequality rows and complementarity.
+    The equality constraints never need a residual: the states start as the rollout of the controls
+    and move with them by Newton's steps, which keep the (linear) dynamics, and the dynamics
+    multipliers y are always those that make stationarity in the states hold (solved backwards from
+    the last step), exactly what the Newton update would give; computing them directly is cheaper.
+    What remains to converge is stationarity in the controls, the inequality rows and complementarity.
 
-    Returns x (K+1, N*nxr), u (K, N*d), the dynamics multipliers y (K+1, N*nxr) of the rows
-    x_k - A x_{k-1} - B u_{k-1} - drift = 0 (Lagrangian f + y'(row); index 0 unused), the
+    Each kind of complementarity (hyperplane rows, thrust bounds) has its own mean, centring target
+    and tolerance scale (the bounds' that of the smallest robot's thrust terms): the thrust bounds' multipliers are the size of thrust gradients, ~1e-7 of
+    the hyperplane multipliers on the paper, and one common target would drive the rows' barrier
+    terms that much further than their own tolerance needs, until rounding in the value Hessians
+    spoils the directions.
+
+    Returns x (K+1, N*nxr), u (K, N*d), the dynamics multipliers y (K+2, N*nxr) of the rows
+    x_k - A x_{k-1} - B u_{k-1} - drift = 0 (Lagrangian f + y'(row); indices 0 and K+1 unused), the
     hyperplane multipliers (K+1, C), the lower and upper box multipliers (K, N*d), the iteration
     count and a status code. Converged means: rows and boxes met to ``tolerance`` (scaled units),
     every s*lam to ``tolerance`` times the dual scale of its kind, and stationarity in u to
-    ``dual_tolerance`` relative to its terms (the costates sum forces of very different sizes, so
-    this residual has a higher rounding floor than the others).
+    ``dual_tolerance`` relative to its terms, or, evaluated exactly, to within FLOOR_FACTOR of the
+    error of evaluating it in double precision (the costates sum forces of very different sizes,
+    so this residual has a rounding floor that grows with the horizon).
     """
     literally(nxr)
     literally(d)
     steps, n_x = q_diag.shape[0] - 1, q_diag.shape[1]
-    data = _stage_data(a_robot, a_inverse, b_robots, drift, q_diag, r_diag, couples, normals, offsets, u_max, nxr, d)
-    ws = _allocate(steps, n_x, r_diag.shape[0], couples.shape[0])
+    data = StageData(a_robot, b_robots, drift, q_diag, couples, normals, offsets, r_diag, u_max)
+    ws = _allocate(steps, n_x, r_diag.shape[0], couples.shape[0], b_robots.shape[0])
     _start(data, ws, x0, nxr, d)
 
     status, iterations = MAX_ITERATIONS, max_iterations
+    exact, target_floor, sharpening, converged_at = False, TARGET_FLOOR, False, 0
     for iteration in range(max_iterations + 1):
-        scale_w = _costates(data, ws, nxr)
-        finite, mu, worst, relative_dual, at_rounding_floor = _residuals(data, ws, scale_w, tolerance, nxr, d)
+        scale_x = _costates(data, ws, nxr)
+        finite, mu_h, mu_u, worst, relative_dual, scale_x, scale_u = _residuals(
+            data, ws, scale_x, tolerance, tolerance * (SHARP if sharpening else 1.0), nxr, d)
         if not finite:
             status, iterations = NUMERICAL_FAILURE, iteration
             break
-        # Converged; or, within STALL_FACTOR of the tolerances, at the rounding floor of stationarity,
-        # where further iterations only grow the barrier terms until the factorization overflows.
-        if worst <= 1.0 and (relative_dual <= dual_tolerance or (
-                relative_dual <= STALL_FACTOR * dual_tolerance and at_rounding_floor)):
-            status, iterations = SOLVED, iteration
+        at_floor = False
+        if exact or (worst <= 1.0 and relative_dual > dual_tolerance):
+            # Only stationarity is left: judge it, and aim the next step at it, evaluated exactly.
+            exact = True
+            relative_dual, at_floor = _exact_stationarity(data, ws, nxr, d)
+        if worst <= 1.0 and (relative_dual <= dual_tolerance or at_floor):
+            if sharpening:
+                status, iterations = SOLVED, iteration
+                break
+            # Converged. Keep this iterate, and try a few more iterations towards SHARP complementarity.
+            status, iterations, converged_at = SOLVED, iteration, iteration
+            _keep(ws)
+            sharpening, target_floor = True, SHARP * TARGET_FLOOR
+        if sharpening and iteration - converged_at >= SHARPENING_ITERATIONS:
             break
         nearly_converged = max(worst, relative_dual / dual_tolerance) <= STALL_FACTOR
         if iteration == max_iterations:
@@ -697,32 +873,38 @@ def _solve(a_robot, a_inverse, b_robots, drift, x0, q_diag, r_diag, couples, nor
         _barrier_weights(ws)
         _factorize(data, ws, nxr, d)
         # Predictor (affine scaling, target mu = 0), then the corrector on the same factorization.
-        finite = _direction(data, ws, False, 0.0, nxr, d)
+        finite, _ = _direction(data, ws, False, 0.0, 0.0, nxr, d)
         if finite:
-            finite = _direction(data, ws, True, _centring_target(ws, _step_length(ws), mu), nxr, d)
+            target_h, target_u = _centring_target(ws, _step_length(ws), mu_h, mu_u)
+            finite, _ = _direction(data, ws, True, max(target_h, target_floor * tolerance * scale_x),
+                                   max(target_u, target_floor * tolerance * scale_u), nxr, d)
         alpha = _step_length(ws) if finite else 0.0
+        if sharpening and (not finite or alpha < BLOCKED_STEP):
+            break  # precision has run out: the converged iterate stands
         if not finite or (nearly_converged and alpha < BLOCKED_STEP):
             # The barrier terms (~1/mu) outgrew double precision (a non-finite or blocked step): keep
             # the current iterate, which counts as solved if it is within STALL_FACTOR of every tolerance.
             status, iterations = (SOLVED if nearly_converged else NUMERICAL_FAILURE), iteration
             break
-        alpha *= min(max(STEP_TO_BOUNDARY, 1.0 - mu), LAST_STEP_TO_BOUNDARY)
+        alpha *= min(max(STEP_TO_BOUNDARY, 1.0 - max(mu_h / scale_x, mu_u / scale_u)), LAST_STEP_TO_BOUNDARY)
         _take_step(data, ws, alpha, nxr, d)
+    if sharpening and iterations == converged_at:
+        _restore(ws)
+        _costates(data, ws, nxr)
 
-    x, y = _to_state_coordinates(data, ws, nxr)
-    return x, ws.u, y, ws.lam_h, ws.lam_lo, ws.lam_hi, iterations, status
+    return ws.x, ws.u, ws.y, ws.lam_h, ws.lam_lo, ws.lam_hi, iterations, status
 
 
 # Entry points with the robot's block sizes fixed at compile time (state [p, v] of 2*dims, thrust of dims).
 @_jit
-def solve_planar(a_robot, a_inverse, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
+def solve_planar(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
                  tolerance, dual_tolerance, max_iterations):
-    return _solve(a_robot, a_inverse, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
+    return _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
                   tolerance, dual_tolerance, max_iterations, 4, 2)
 
 
 @_jit
-def solve_spatial(a_robot, a_inverse, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
+def solve_spatial(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
                   tolerance, dual_tolerance, max_iterations):
-    return _solve(a_robot, a_inverse, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
+    return _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
                   tolerance, dual_tolerance, max_iterations, 6, 3)
