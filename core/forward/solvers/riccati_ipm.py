@@ -18,11 +18,11 @@ from pathlib import Path
 import numpy as np
 from numba import njit
 
-from core.model.game import GameParameters, GameShape
-from core.forward.solution import QPSolution, QPStatus
-from core.forward.solvers.riccati_kernel import MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
 from core.forward.scaling import physical_scales
+from core.forward.solution import QPSolution, QPStatus
 from core.forward.solvers import kernels
+from core.forward.solvers.riccati_kernel import MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
+from core.model.game import GameParameters, GameShape
 
 # Feasibility and complementarity on the scaled problem (numbers of order one, complementarity
 # relative to the multipliers' scale), and stationarity relative to its terms. Complementarity
