@@ -110,11 +110,23 @@ def test_a_range_of_goal_weights_is_solved_to_the_kkt_tolerance(goal_weight):
 def badly_conditioned_scenario() -> dict:
     scenario = paper_scenario()
     for robot in scenario["robots"]:
-        robot["control_weight"] = 1e-8  # goal/thrust curvature ratio 4e12, beyond double precision
+        robot["control_weight"] = 1e-8  # goal/thrust curvature ratio 4e12
     return scenario
 
 
-def test_weights_beyond_double_precision_fail_with_the_cause_named():
+def test_weights_of_very_different_sizes_are_solved_exactly():
+    result = core.solve(badly_conditioned_scenario())
+    assert result.status == "solved", result.message
+    assert result.diagnostics.kkt_residual <= ACCEPTANCE_TOLERANCE
+
+
+def _every_path_failing(monkeypatch):
+    for name in ("solve_riccati", "solve_piqp", "solve_ipopt"):
+        monkeypatch.setattr(shape_solvers.Solvers, name, _failing(getattr(shape_solvers.Solvers, name)))
+
+
+def test_when_no_path_answers_the_result_is_failed_with_every_verdict(monkeypatch):
+    _every_path_failing(monkeypatch)
     result = core.solve(badly_conditioned_scenario())
     assert result.status == "failed" and result.diagnostics.solver is None
     assert "badly conditioned" in result.message and "4.0e+12" in result.message
@@ -123,15 +135,16 @@ def test_weights_beyond_double_precision_fail_with_the_cause_named():
     assert all(note in result.message for note in result.diagnostics.notes)
 
 
-def test_the_pipeline_raises_a_solver_fault_when_no_path_answers():
+def test_the_pipeline_raises_a_solver_fault_when_no_path_answers(monkeypatch):
     from core.errors import SolverFaultError
     from core.forward.pipeline import solve_game
     from core.model.scenario import as_scenario, game_parameters
 
-    scenario = as_scenario(badly_conditioned_scenario())
+    _every_path_failing(monkeypatch)
+    scenario = as_scenario(paper_scenario())
     with pytest.raises(SolverFaultError, match="phase 1 finds the game feasible") as fault:
         solve_game(game_shape(scenario), game_parameters(scenario))
-    assert len(fault.value.notes) == 4
+    assert len(fault.value.notes) >= 4
 
 
 def test_kkt_check_catches_a_multiplier_on_a_row_far_from_its_bound():

@@ -29,11 +29,23 @@ def _stored_problem(store, job_id):
     return json.loads(stored.problem)
 
 
-def test_a_solve_no_path_can_answer_fails_the_job_as_a_solver_fault(setup):
+def test_a_solve_no_path_can_answer_fails_the_job_as_a_solver_fault(setup, monkeypatch):
+    from core.forward.solution import QPStatus
+    from core.forward.solvers import shape_solvers
+
+    def failing(method):
+        def stopped(*args, **kwargs):
+            solution = method(*args, **kwargs)
+            solution.status, solution.detail = QPStatus.MAX_ITERATIONS, ""
+            return solution
+        return stopped
+
+    for name in ("solve_riccati", "solve_piqp", "solve_ipopt"):  # core then answers 'failed'
+        monkeypatch.setattr(shape_solvers.Solvers, name, failing(getattr(shape_solvers.Solvers, name)))
     store, config = setup
     scenario = paper_scenario()
     for robot in scenario["robots"]:
-        robot["control_weight"] = 1e-8  # beyond double precision: core answers 'failed'
+        robot["control_weight"] = 1e-8  # so the message also names the badly conditioned weights
     job, _ = store.submit("solve", json.dumps(scenario), {"soft": False})
     assert run_job(store.claim("w"), store, config).status == "failed"
     problem = _stored_problem(store, job.id)
