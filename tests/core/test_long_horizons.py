@@ -8,7 +8,6 @@ compares with it live at K = 300 (rotating plane) and with its recorded objectiv
 PIQP is no second opinion here: it stops at its iteration limit from K = 300 on.
 """
 
-import os
 
 import pytest
 
@@ -56,7 +55,8 @@ def test_the_fast_path_answers_long_horizons(steps, rotation_rate):
     assert result.diagnostics.objective == pytest.approx(reference, rel=1e-6)
 
 
-@pytest.mark.skipif(not os.environ.get("KEEPOUT_SLOW_TESTS"), reason="IPOPT at K = 1000 and 2000 takes ~80 s")
+# IPOPT at K = 1000 and 2000 takes ~80 s: a long check, run by .ci/run after the everyday suite.
+@pytest.mark.reliability
 @pytest.mark.parametrize("key", list(IPOPT_OBJECTIVES), ids=lambda key: f"{key[0]}-{'fixed' if key[1] == 0 else 'rotating'}")
 def test_the_recorded_objectives_are_ipopts(key):
     assert _ipopt_objective(_paper(*key)) == pytest.approx(IPOPT_OBJECTIVES[key], rel=1e-9)
