@@ -25,3 +25,14 @@ def modified(scenario: dict, **changes) -> dict:
     result = copy.deepcopy(scenario)
     result.update(changes)
     return result
+
+
+def stopping_at_max_iterations(method):
+    """A solver path's method whose answer is replaced by an iteration-limit stop, to exercise the fallbacks."""
+    from core.forward.solution import QPStatus
+
+    def stopped(*args, **kwargs):
+        solution = method(*args, **kwargs)
+        solution.status, solution.detail = QPStatus.MAX_ITERATIONS, ""
+        return solution
+    return stopped

@@ -5,12 +5,11 @@ import pytest
 import core
 from benchmarks.naive_opti import solve_with_opti
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE
-from core.forward.solution import QPStatus
 from core.forward.solvers import shape_solvers
 from core.forward.template import build_template
 from core.model.scenario import game_shape
 from schemas import Scenario
-from tests.builders import modified, paper_scenario
+from tests.builders import modified, paper_scenario, stopping_at_max_iterations
 
 OBJECTIVE_RTOL = 1e-6
 
@@ -31,12 +30,7 @@ def test_one_template_serves_every_scenario_of_a_shape():
     assert result.diagnostics.objective == pytest.approx(objective, rel=OBJECTIVE_RTOL)
 
 
-def _failing(method):
-    def failing(*args, **kwargs):
-        solution = method(*args, **kwargs)
-        solution.status, solution.detail = QPStatus.MAX_ITERATIONS, ""
-        return solution
-    return failing
+_failing = stopping_at_max_iterations
 
 
 def _sloppy(method):

@@ -30,18 +30,11 @@ def _stored_problem(store, job_id):
 
 
 def test_a_solve_no_path_can_answer_fails_the_job_as_a_solver_fault(setup, monkeypatch):
-    from core.forward.solution import QPStatus
     from core.forward.solvers import shape_solvers
-
-    def failing(method):
-        def stopped(*args, **kwargs):
-            solution = method(*args, **kwargs)
-            solution.status, solution.detail = QPStatus.MAX_ITERATIONS, ""
-            return solution
-        return stopped
+    from tests.builders import stopping_at_max_iterations
 
     for name in ("solve_riccati", "solve_piqp", "solve_ipopt"):  # core then answers 'failed'
-        monkeypatch.setattr(shape_solvers.Solvers, name, failing(getattr(shape_solvers.Solvers, name)))
+        monkeypatch.setattr(shape_solvers.Solvers, name, stopping_at_max_iterations(getattr(shape_solvers.Solvers, name)))
     store, config = setup
     scenario = paper_scenario()
     for robot in scenario["robots"]:
