@@ -67,3 +67,16 @@ def with_hyperplanes(scenario: dict, rotation_rate: float, koz_radius: float) ->
     for plane in result["hyperplanes"]:
         plane["rotation_rate_rad_s"], plane["koz_radius_m"] = rotation_rate, koz_radius
     return result
+
+
+def fleet_scenario(n_robots: int, setup: str) -> dict:
+    """The reference layout (half circle, goals opposite, all pairs) with either set-up's values:
+    'reference' as the reference code has it, 'paper' with Table I's (K 44, dt 5 s, terminal cost, rho 30 m)."""
+    scenario = reference_scenario(n_robots)
+    if setup == "paper":
+        scenario.update(dt_s=5.0, steps=44, cost={"goal_cost": "terminal", "goal_weight": 1.0})
+        scenario = with_hyperplanes(scenario, *PAPER_TRUTH)
+    elif setup != "reference":
+        raise ValueError(f"unknown set-up {setup!r}: expected 'paper' or 'reference'")
+    scenario["name"] = f"{setup}-layout-{n_robots}robot"
+    return scenario
