@@ -16,19 +16,20 @@ LEARNABLE: tuple[str, ...] = ("rotation_rate", "koz_radius", "initial_state")
 
 
 class ObservedRobot(StrictModel):
-    id: str
-    positions_m: list[list[float] | None] = Field(description="K+1 rows; null marks a missing step.")
-    velocities_m_s: list[list[float] | None] | None = Field(None, description="Optional entirely; null rows are missing steps.")
+    id: str = Field(description="Id of the observed robot, as in the scenario.")
+    positions_m: list[list[float] | None] = Field(description="Observed Hill-frame positions at k=0..K: K+1 rows of dims, in m; null marks a missing step.")
+    velocities_m_s: list[list[float] | None] | None = Field(None, description=(
+        "Observed velocities at k=0..K, K+1 rows of dims, in m/s; optional entirely; null rows are missing steps."))
 
 
 class Observation(StrictModel):
-    times_s: list[float] = Field(description="Must equal the scenario's grid k*dt_s, k=0..K.")
-    robots: list[ObservedRobot] = Field(min_length=1)
+    times_s: list[float] = Field(description="Must equal the scenario's grid k*dt_s, k=0..K, in s.")
+    robots: list[ObservedRobot] = Field(min_length=1, description="The observed robots (any subset of the scenario's).")
 
 
 class Demonstration(StrictModel):
-    scenario: Scenario
-    observation: Observation
+    scenario: Scenario = Field(description="The set-up of this demonstration; its hyperplane values are the initial guesses.")
+    observation: Observation = Field(description="What was observed of it.")
 
     @model_validator(mode="after")
     def _check_observation_fits(self) -> Demonstration:
@@ -45,14 +46,16 @@ def _learning_rates_schema(schema: dict[str, Any]) -> None:
 
 
 class LearnSettings(StrictModel):
-    parameters: list[LearnableParameter] = Field(default_factory=lambda: list(DEFAULT_PARAMETERS), min_length=1)
+    parameters: list[LearnableParameter] = Field(default_factory=lambda: list(DEFAULT_PARAMETERS), min_length=1, description=(
+        "What to learn: rotation_rate (omega, rad/s), koz_radius (rho, m), initial_state (positions m, velocities m/s)."))
     couples: list[tuple[str, str]] | None = Field(
         None, description="(ego, obstacle) ids whose omega and rho are learned; default every couple. Others keep their values."
     )
     shared: bool = Field(False, description="One (omega, rho) for all couples.")
-    method: Literal["auto", "adam"] = "auto"
-    max_iterations: int = Field(100, ge=1, le=100_000)
-    tolerance: float = Field(1e-6, gt=0.0)
+    method: Literal["auto", "adam"] = Field("auto", description=(
+        "auto: contact-curve scan, then Levenberg-Marquardt, posterior mean along the omega-rho valley; adam: the paper's Algorithm 1."))
+    max_iterations: int = Field(100, ge=1, le=100_000, description="Most optimizer iterations.")
+    tolerance: float = Field(1e-6, gt=0.0, description="auto: stop when the relative step falls below this; adam (when set): when ||grad loss|| does.")
     learning_rates: dict[str, float] | None = Field(None, description="adam only; keys rotation_rate, koz_radius, initial_state.",
                                                     json_schema_extra=_learning_rates_schema)
 
@@ -86,10 +89,12 @@ _ONE_SOURCE: list[JsonValue] = [
 class LearnRequest(StrictModel):
     model_config = ConfigDict(json_schema_extra={"oneOf": _ONE_SOURCE})
 
-    scenario: Scenario | None = Field(None, json_schema_extra=_absent_not_null)
-    observation: Observation | None = Field(None, json_schema_extra=_absent_not_null)
-    demonstrations: list[Demonstration] | None = Field(None, min_length=1, json_schema_extra=_absent_not_null)
-    learn: LearnSettings = Field(default_factory=LearnSettings)
+    scenario: Scenario | None = Field(None, json_schema_extra=_absent_not_null, description=(
+        "With observation: one demonstration; its hyperplane values are the initial guesses."))
+    observation: Observation | None = Field(None, json_schema_extra=_absent_not_null, description="What was observed of scenario.")
+    demonstrations: list[Demonstration] | None = Field(None, min_length=1, json_schema_extra=_absent_not_null, description=(
+        "Instead of scenario + observation: several demonstrations sharing the learned values (couples matched by ids)."))
+    learn: LearnSettings = Field(default_factory=LearnSettings, description="What to learn and how.")
 
     @field_validator("scenario", "observation", "demonstrations", mode="before")
     @classmethod
@@ -194,29 +199,30 @@ def check_observation(scenario: Scenario, observation: Observation, prefix: tupl
 
 
 class LearnedHyperplane(BaseModel):
-    ego: str
-    obstacle: str
-    rotation_rate_rad_s: float
-    koz_radius_m: float
-    rotation_rate_ci95: list[float] | None = None
-    koz_radius_ci95: list[float] | None = None
+    ego: str = Field(description="Id of the robot kept outside the zone.")
+    obstacle: str = Field(description="Id of the robot at the zone's centre.")
+    rotation_rate_rad_s: float = Field(description="Learned omega, in rad/s.")
+    koz_radius_m: float = Field(description="Learned rho, in m.")
+    rotation_rate_ci95: list[float] | None = Field(None, description="95% interval [low, high] of omega, in rad/s.")
+    koz_radius_ci95: list[float] | None = Field(None, description="95% interval [low, high] of rho, in m.")
 
 
 class LearnDiagnostics(BaseModel):
-    learn_ms: float
-    forward_solves: int
-    degenerate_rows: int
+    learn_ms: float = Field(description="Wall time of the whole learn, in ms.")
+    forward_solves: int = Field(description="Forward equilibria solved while learning.")
+    degenerate_rows: int = Field(description="Binding rows with a near-zero multiplier at the answer (one-sided derivative).")
 
 
 class LearnResult(BaseModel):
-    status: Literal["converged", "max_iterations", "failed"]
-    message: str
+    status: Literal["converged", "max_iterations", "failed"] = Field(description="How learning stopped.")
+    message: str = Field(description="For people: what was learned, or why not.")
     hyperplanes: list[LearnedHyperplane] = Field(default_factory=list)
     initial_state: dict[str, dict[str, list[float]]] | None = Field(
         None, description="When learned: robot id -> {position_m, velocity_m_s}."
     )
-    loss_history: list[float] = Field(default_factory=list)
-    iterations: int = 0
-    fit_rms_m: float | None = None
-    trajectory: SolveResult | None = None
-    diagnostics: LearnDiagnostics
+    loss_history: list[float] = Field(default_factory=list, description=(
+        "Loss ||r||^2 at each iteration: summed squared differences from the observation, in m^2 (+ (m/s)^2 for velocities)."))
+    iterations: int = Field(0, description="Optimizer iterations taken.")
+    fit_rms_m: float | None = Field(None, description="RMS distance between the learned equilibrium and the observed positions, in m.")
+    trajectory: SolveResult | None = Field(None, description="The equilibrium of the first demonstration's scenario with the learned values.")
+    diagnostics: LearnDiagnostics = Field(description="Cost of learning.")

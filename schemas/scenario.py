@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from datetime import UTC, datetime
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
+from pydantic import AwareDatetime, BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 from pydantic.json_schema import JsonDict
 
 from schemas._errors import FieldErrors
@@ -41,12 +42,49 @@ class StrictModel(BaseModel):
 
 
 class Orbit(StrictModel):
-    altitude_km: float = Field(400.0, gt=0.0, le=1e6, description="Altitude of the circular reference orbit.")
+    altitude_km: float = Field(400.0, gt=0.0, le=1e6, description=(
+        "Altitude of the chief's circular reference orbit above the Earth's equatorial radius (6378.137 km), in km: "
+        "sets the HCW mean motion n = sqrt(mu / a^3), mu = 398600.4418 km^3/s^2."))
+
+
+# Names written into OEM metadata lines (CENTER_NAME): printable ASCII, no leading or trailing space.
+_KVN_NAME = r"^[!-~]([ -~]*[!-~])?$"
+ORIENTATION_FIELDS = ("inclination_deg", "raan_deg", "arg_latitude_deg")
+
+
+class Chief(StrictModel):
+    """The spacecraft whose Hill frame (RIC) the plan is written in, and where its circular orbit lies."""
+
+    name: str = Field(min_length=1, max_length=64, pattern=_KVN_NAME, description=(
+        "The chief's name: CENTER_NAME of the relative OEM export. Printable ASCII."))
+    inclination_deg: float | None = Field(None, ge=0.0, le=180.0, description=(
+        "Inclination of the chief's circular orbit to the EME2000 equator, in degrees. "
+        "With raan_deg and arg_latitude_deg it places the orbit: all three or none."))
+    raan_deg: float | None = Field(None, ge=-360.0, le=360.0, description=(
+        "Right ascension of the ascending node in EME2000, in degrees."))
+    arg_latitude_deg: float | None = Field(None, ge=-360.0, le=360.0, description=(
+        "Argument of latitude (angle from the ascending node along the orbit) at epoch_utc (t = 0), in degrees."))
+
+    @model_validator(mode="after")
+    def _orientation_all_or_none(self) -> Chief:
+        given = {name: getattr(self, name) is not None for name in ORIENTATION_FIELDS}
+        if any(given.values()) and not all(given.values()):
+            errors = FieldErrors("Chief")
+            for name in (name for name, present in given.items() if not present):
+                errors.add((name,), "missing", f"{name} is required with the other orientation fields "
+                           f"({', '.join(ORIENTATION_FIELDS)}): all three or none", None)
+            errors.raise_if_any()
+        return self
+
+    @property
+    def has_orbit(self) -> bool:
+        return self.inclination_deg is not None
 
 
 class CostSpec(StrictModel):
-    goal_cost: Literal["terminal", "running"] = "terminal"
-    goal_weight: float = Field(1.0, ge=0.0, le=1e12, description="w in w*||p - g||^2 (1/m^2).")
+    goal_cost: Literal["terminal", "running"] = Field("terminal", description=(
+        "terminal: w*||p_K - g||^2 + xi*sum ||u_k||^2; running: the average over k of w*||p_k - g||^2 + xi*||u_k||^2."))
+    goal_weight: float = Field(1.0, ge=0.0, le=1e12, description="w in w*||p - g||^2, in 1/m^2.")
 
 
 # Vectors have dims components; the scenario's validator checks that, and says so in the JSON schema
@@ -55,20 +93,25 @@ _VECTOR: JsonDict = {"minItems": 2, "maxItems": 3}
 
 
 class RobotSpec(StrictModel):
-    id: str = Field(min_length=1, max_length=64)
-    mass_kg: float = Field(100.0, gt=0.0, le=1e9)
-    max_thrust_n: float = Field(1.0, gt=0.0, le=1e9, description="Per-axis thrust limit |u|_inf <= u_max.")
-    position_m: list[Metres] = Field(json_schema_extra=_VECTOR)
-    velocity_m_s: list[MetresPerSecond] = Field(json_schema_extra=_VECTOR)
-    goal_m: list[Metres] = Field(json_schema_extra=_VECTOR)
-    control_weight: float = Field(1e-4, gt=0.0, le=1e12, description="xi in xi*||u||^2 (1/N^2); > 0 keeps the QP strictly convex.")
+    id: str = Field(min_length=1, max_length=64, description="Unique robot id: OBJECT_NAME in the OEM exports.")
+    mass_kg: float = Field(100.0, gt=0.0, le=1e9, description="Mass, in kg.")
+    max_thrust_n: float = Field(1.0, gt=0.0, le=1e9, description="Per-axis thrust limit |u|_inf <= u_max, in N.")
+    position_m: list[Metres] = Field(json_schema_extra=_VECTOR, description=(
+        "Initial position in the chief's Hill frame (x radial, y along-track[, z cross-track]), dims numbers, in m."))
+    velocity_m_s: list[MetresPerSecond] = Field(json_schema_extra=_VECTOR, description=(
+        "Initial velocity relative to the Hill frame, dims numbers, in m/s."))
+    goal_m: list[Metres] = Field(json_schema_extra=_VECTOR, description="Goal position in the Hill frame, dims numbers, in m.")
+    control_weight: float = Field(1e-4, gt=0.0, le=1e12, description="xi in xi*||u||^2, in 1/N^2; > 0 keeps the QP strictly convex.")
 
 
 class HyperplaneSpec(StrictModel):
-    ego: str = Field(description="Robot that must stay outside the keep-out zone.")
-    obstacle: str = Field(description="Robot at the centre of the keep-out zone.")
-    rotation_rate_rad_s: float = Field(ge=-100.0, le=100.0)
-    koz_radius_m: float = Field(gt=0.0, le=1e7)
+    ego: str = Field(description="Id of the robot that must stay outside the keep-out zone.")
+    obstacle: str = Field(description="Id of the robot at the centre of the keep-out zone.")
+    rotation_rate_rad_s: float = Field(ge=-100.0, le=100.0, description=(
+        "omega: rate at which the separating line turns about the obstacle, in rad/s (positive counter-clockwise "
+        "from x towards y)."))
+    koz_radius_m: float = Field(gt=0.0, le=1e7, description=(
+        "rho: radius of the keep-out zone around the obstacle in the x-y plane, in m (in 3D a cylinder along z)."))
 
 
 def _vectors_of(dims: int) -> dict:
@@ -81,14 +124,26 @@ def _vectors_of(dims: int) -> dict:
 class Scenario(StrictModel):
     model_config = ConfigDict(json_schema_extra={"allOf": [_vectors_of(2), _vectors_of(3)]})
 
-    name: str | None = None
-    dims: Literal[2, 3]
-    orbit: Orbit = Field(default_factory=Orbit)
-    dt_s: float = Field(gt=0.0, le=1e6)
+    name: str | None = Field(None, description="A name for people; not used by the solver.")
+    dims: Literal[2, 3] = Field(description="2: planar (x radial, y along-track); 3: adds z cross-track.")
+    epoch_utc: AwareDatetime | None = Field(None, description=(
+        "The UTC instant of t = 0 (k = 0), ISO 8601 with a time zone, e.g. 2026-03-01T12:00:00Z; another offset "
+        "is converted to UTC. Required by the OEM and CZML exports, which date every state."))
+    chief: Chief | None = Field(None, description=(
+        "The spacecraft at the origin of the Hill frame, and its orbit's orientation: required by the inertial exports."))
+    orbit: Orbit = Field(default_factory=Orbit, description="The chief's circular reference orbit.")
+    dt_s: float = Field(gt=0.0, le=1e6, description="Time step, in s: states at t_k = k*dt_s.")
     steps: int = Field(ge=1, description="K: states k=0..K, controls k=0..K-1.")
-    cost: CostSpec = Field(default_factory=CostSpec)
-    robots: list[RobotSpec] = Field(min_length=1)
-    hyperplanes: list[HyperplaneSpec] = Field(default_factory=list)
+    cost: CostSpec = Field(default_factory=CostSpec, description="Each robot's cost.")
+    robots: list[RobotSpec] = Field(min_length=1, description="The robots, each with its own cost and thrust limit.")
+    hyperplanes: list[HyperplaneSpec] = Field(default_factory=list, description=(
+        "Keep-out couples: the ego stays outside the obstacle's zone, on the outer side of the rotating line, at k=1..K."))
+
+    @field_validator("epoch_utc")
+    @classmethod
+    def _in_utc(cls, value: datetime | None) -> datetime | None:
+        # An aware instant converts to UTC losslessly; the exports then write it as is.
+        return None if value is None else value.astimezone(UTC)
 
     @model_validator(mode="after")
     def _check_consistency(self, info: ValidationInfo) -> Scenario:
