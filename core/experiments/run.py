@@ -1,0 +1,16 @@
+"""One entry point for every experiment kind: a validated request in, an ExperimentRun out."""
+
+from __future__ import annotations
+
+from importlib import import_module
+
+from core.experiments.artifacts import ExperimentRun
+from core.experiments.trials import Progress, ShouldStop
+
+_MODULES = {"noise": "core.experiments.noise_bands", "velocity": "core.experiments.velocity_sweep",
+            "generalize": "core.experiments.generalize", "3d": "core.experiments.three_d"}
+
+
+def run_experiment(request, *, workers: int = 1, progress: Progress | None = None, should_stop: ShouldStop | None = None) -> ExperimentRun:
+    """``request`` is one of schemas.experiment's experiment models (its ``kind`` picks the study)."""
+    return import_module(_MODULES[request.kind]).run(request, workers=workers, progress=progress, should_stop=should_stop)
