@@ -1,4 +1,4 @@
-"""The ``keepout`` command: ``solve``, ``learn`` and ``serve``.
+"""The ``keepout`` command: ``solve``, ``learn``, ``serve`` and ``experiment``.
 
 Exit codes: 0 solved (or learned), 3 infeasible, 2 invalid input (with the field path), 1 anything else.
 """
@@ -14,6 +14,7 @@ from typing import Any
 from pydantic import ValidationError
 
 from core.errors import InvalidModelError
+from service import experiment_command
 
 EXIT_OK, EXIT_FAULT, EXIT_INVALID, EXIT_INFEASIBLE = 0, 1, 2, 3
 
@@ -142,6 +143,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--data-dir", default=None, help="where jobs, results and recordings live")
     serve.add_argument("--workers", type=int, default=None, help="worker processes that run jobs")
     serve.set_defaults(handler=cmd_serve)
+    experiment_command.add_to(commands)
     return parser
 
 

@@ -24,8 +24,8 @@ class ExperimentRun:
     cancelled: bool
     elapsed_s: float
     files: dict[str, bytes] = field(default_factory=dict)  # name -> content (CSV, PNG, JSON)
-    # Solve results worth a recording (the service and the CLI render them; core draws no recordings).
-    recordings: dict[str, Any] = field(default_factory=dict)
+    # Plans worth a recording, name -> (scenario, SolveResult): the service and the CLI render them.
+    recordings: dict[str, tuple[dict[str, Any], Any]] = field(default_factory=dict)
 
     def write(self, folder: Path) -> list[Path]:
         folder.mkdir(parents=True, exist_ok=True)

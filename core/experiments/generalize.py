@@ -51,7 +51,8 @@ def run(config, *, workers: int = 1, progress: Progress | None = None, should_st
     files: dict[str, bytes] = {}
     recordings = {}
     if (should_stop is None or not should_stop()) and np.isfinite(omega):
-        plan = core.solve(with_hyperplanes(fleet, omega, rho))
+        planned_scenario = with_hyperplanes(fleet, omega, rho)
+        plan = core.solve(planned_scenario)
         reference = core.solve(with_hyperplanes(fleet, *PAPER_TRUTH))
         summary["plan"] = {"status": plan.status, "message": plan.message, "min_separation_m": plan.diagnostics.min_separation_m}
         summary["plan_with_truth"] = {"status": reference.status, "min_separation_m": reference.diagnostics.min_separation_m}
@@ -66,7 +67,7 @@ def run(config, *, workers: int = 1, progress: Progress | None = None, should_st
             files["trajectories.png"] = figures.top_down(
                 paths, _closest_zones(plan, rho), goals,
                 f"{config.robots} robots planned with ω {omega:.5g} rad/s, ρ {rho:.4g} m learned from 2 robots (σ {config.noise_m:g})")
-            recordings["plan"] = plan
+            recordings["plan"] = (planned_scenario, plan)
         if progress is not None:
             progress(2, 2)
     files["summary.json"] = json_bytes(summary)

@@ -55,7 +55,8 @@ def run(config, *, workers: int = 1, progress: Progress | None = None, should_st
         files["trajectories_3d.png"] = figures.three_d(
             {r.id: np.array(r.positions_m) for r in plan.robots}, {r["id"]: np.array(r["goal_m"]) for r in truth["robots"]},
             f"3D plan with the learned ω, ρ (demonstration noise σ {config.noise_m:g})")
-        recordings["plan"] = plan
+        planned = with_hyperplanes(truth, plane.rotation_rate_rad_s, plane.koz_radius_m) if learned.hyperplanes else truth
+        recordings["plan"] = (planned, plan)
     files["summary.json"] = json_bytes(summary)
     return ExperimentRun(kind="3d", summary=summary, trials_done=1, trials_total=1, cancelled=False,
                          elapsed_s=time.perf_counter() - started, files=files, recordings=recordings)

@@ -97,7 +97,8 @@ def test_generalize_plans_the_fleet_with_the_learned_values():
     plan = rows_of(run.files["plan.csv"])
     assert len(plan) == 4 * 45 and {r["robot_id"] for r in plan} == {"r1", "r2", "r3", "r4"}
     png_size(run.files["trajectories.png"])
-    assert run.recordings["plan"].status == "solved"
+    scenario, plan_result = run.recordings["plan"]
+    assert plan_result.status == "solved" and len(scenario["robots"]) == 4
 
 
 def test_requests_that_would_run_for_hours_are_refused_with_the_field():

@@ -1,0 +1,97 @@
+"""``keepout experiment KIND``: one of the paper's studies, run here, its files written to a folder.
+
+Trials run in parallel over processes; a progress bar with an estimated time to finish goes to stderr.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+from pydantic import TypeAdapter, ValidationError
+
+from schemas.experiment import ExperimentRequest
+
+
+def add_to(commands: argparse._SubParsersAction) -> None:
+    parser = commands.add_parser(
+        "experiment", help="run one of the paper's studies (noise, velocity, generalize, 3d) and write its CSV, PNG and recordings",
+        description="Run one of the paper's studies. Writes CSV tables, PNG figures, summary.json and, for generalize and 3d, "
+                    "a recording of the plan (plan.rrd) into OUTDIR.")
+    parser.add_argument("kind", choices=["noise", "velocity", "generalize", "3d"])
+    parser.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="folder for the files (created if missing)")
+    parser.add_argument("--trials", type=int, help="trials per level (noise, velocity)")
+    parser.add_argument("--levels", type=float, nargs="+", metavar="SIGMA",
+                        help="noise levels in m (noise; default Table I's 0:5:40) or velocity sigmas in m/s (velocity; default 0:0.1:1)")
+    parser.add_argument("--robots", type=int, nargs="+", metavar="N", help="fleet sizes (velocity; default 2..6) or the one fleet size (generalize)")
+    parser.add_argument("--setup", choices=["paper", "reference"], help="paper: Table I; reference: the reference code's set-up")
+    parser.add_argument("--method", choices=["auto", "adam"], help="learn method (noise; default auto)")
+    parser.add_argument("--adam-steps", type=int, help="iterations of adam (default 30, as in the paper)")
+    parser.add_argument("--learn-initial-state", action="store_true", help="learn the initial states too (noise)")
+    parser.add_argument("--noise", type=float, help="noise on the demonstration in m (generalize, 3d)")
+    parser.add_argument("--seed", type=int, help="root seed: the same seed gives the same CSV (default 0)")
+    parser.add_argument("--workers", type=int, default=min(2, os.cpu_count() or 1), help="processes for the trials")
+    parser.set_defaults(handler=run_command)
+
+
+def request_from(args: argparse.Namespace) -> dict:
+    request: dict = {"kind": args.kind}
+    options = {
+        "trials_per_level": args.trials, "setup": args.setup, "method": args.method, "adam_steps": args.adam_steps, "seed": args.seed,
+        "noise_m": args.noise,
+    }
+    if args.kind == "noise":
+        options["noise_levels_m"] = args.levels
+        options["learn_initial_state"] = args.learn_initial_state or None
+    elif args.kind == "velocity":
+        options["velocity_sigmas_m_s"] = args.levels
+        options["robot_counts"] = args.robots
+    elif args.kind == "generalize" and args.robots:
+        options["robots"] = args.robots[0]
+    request.update({key: value for key, value in options.items() if value is not None})
+    return request
+
+
+def run_command(args: argparse.Namespace) -> int:
+    from core.experiments.run import run_experiment
+    from service.cli import EXIT_FAULT, EXIT_INVALID, EXIT_OK, format_validation_error
+
+    try:
+        config = TypeAdapter(ExperimentRequest).validate_python(request_from(args))
+    except ValidationError as error:
+        print(f"error: {format_validation_error(error)}", file=sys.stderr)
+        return EXIT_INVALID
+    folder = Path(args.output)
+    started = time.monotonic()
+
+    def progress(done: int, total: int) -> None:
+        elapsed = time.monotonic() - started
+        eta = elapsed / done * (total - done) if done else float("nan")
+        filled = int(30 * done / total) if total else 30
+        sys.stderr.write(f"\r[{'#' * filled}{'.' * (30 - filled)}] {done}/{total} trials, {elapsed:.0f} s, about {eta:.0f} s to go ")
+        sys.stderr.flush()
+
+    try:
+        run = run_experiment(config, workers=max(1, args.workers), progress=progress)
+    except KeyboardInterrupt:
+        print("\ninterrupted", file=sys.stderr)
+        return EXIT_FAULT
+    sys.stderr.write("\n")
+    written = run.write(folder)
+    for name, (scenario, result) in run.recordings.items():
+        written.append(_record(folder / f"{name}.rrd", scenario, result))
+    print(f"{run.kind}: {run.trials_done}/{run.trials_total} trials in {run.elapsed_s:.1f} s")
+    for path in written:
+        print(f"  wrote {path}")
+    return EXIT_OK
+
+
+def _record(path: Path, scenario: dict, result) -> Path:
+    from schemas import Scenario
+    from service.recording import write_solve_recording
+
+    write_solve_recording(path, path.stem, Scenario.model_validate(scenario), result)
+    return path
