@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from core.model.dynamics import EARTH_RADIUS_KM, mean_motion_rad_s
 
@@ -42,7 +43,7 @@ class CircularChiefOrbit:
     def mean_motion_rad_s(self) -> float:
         return mean_motion_rad_s(self.altitude_km)
 
-    def ric_basis(self, times_s: np.ndarray) -> np.ndarray:
+    def ric_basis(self, times_s: ArrayLike) -> np.ndarray:
         """Q(t) for each time: shape (N, 3, 3), columns the radial, along-track and cross-track unit vectors."""
         u = np.radians(self.arg_latitude_deg) + self.mean_motion_rad_s * np.asarray(times_s, dtype=float)
         inclination, raan = np.radians(self.inclination_deg), np.radians(self.raan_deg)
@@ -53,18 +54,18 @@ class CircularChiefOrbit:
         in_plane[:, 2, 2] = 1.0
         return orientation @ in_plane
 
-    def chief_state_km(self, times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def chief_state_km(self, times_s: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
         """The chief's EME2000 position (km) and velocity (km/s) at each time, shapes (N, 3)."""
         basis = self.ric_basis(times_s)
         speed_km_s = self.radius_km * self.mean_motion_rad_s  # circular: v = n a
         return self.radius_km * basis[:, :, 0], speed_km_s * basis[:, :, 1]
 
 
-def ric_to_eme2000(orbit: CircularChiefOrbit, times_s: np.ndarray, positions_m: np.ndarray,
-                   velocities_m_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def ric_to_eme2000(orbit: CircularChiefOrbit, times_s: ArrayLike, positions_m: ArrayLike,
+                   velocities_m_s: ArrayLike) -> tuple[np.ndarray, np.ndarray]:
     """A deputy's RIC states (metres, m/s; planar rows get z = 0) as EME2000 positions (km) and velocities (km/s)."""
-    rho_km = _spatial(positions_m) * _KM_PER_M
-    rho_dot_km_s = _spatial(velocities_m_s) * _KM_PER_M
+    rho_km = as_spatial(positions_m) * _KM_PER_M
+    rho_dot_km_s = as_spatial(velocities_m_s) * _KM_PER_M
     n = orbit.mean_motion_rad_s
     # w x rho with w = (0, 0, n): the velocity an observer fixed in the rotating frame would not see.
     frame_rotation = np.column_stack([-n * rho_km[:, 1], n * rho_km[:, 0], np.zeros(len(rho_km))])
@@ -75,14 +76,14 @@ def ric_to_eme2000(orbit: CircularChiefOrbit, times_s: np.ndarray, positions_m: 
     return position, velocity
 
 
-def _spatial(rows: np.ndarray) -> np.ndarray:
+def as_spatial(rows: ArrayLike) -> np.ndarray:
     """Rows of 2 or 3 components as rows of 3: a planar plan lies in the chief's orbital plane (z = 0)."""
-    rows = np.atleast_2d(np.asarray(rows, dtype=float))
-    if rows.shape[1] == 3:
-        return rows
-    if rows.shape[1] != 2:
-        raise ValueError(f"expected rows of 2 or 3 components, got {rows.shape[1]}")
-    return np.column_stack([rows, np.zeros(len(rows))])
+    array = np.atleast_2d(np.asarray(rows, dtype=float))
+    if array.shape[1] == 3:
+        return array
+    if array.shape[1] != 2:
+        raise ValueError(f"expected rows of 2 or 3 components, got {array.shape[1]}")
+    return np.column_stack([array, np.zeros(len(array))])
 
 
 def _rotation_x(angle: float) -> np.ndarray:

@@ -8,11 +8,12 @@ from contextlib import asynccontextmanager
 from fastapi import FastAPI
 from fastapi.middleware.cors import CORSMiddleware
 from fastapi.openapi.utils import get_openapi
+from fastapi_offline import FastAPIOffline
 from pydantic.json_schema import models_json_schema
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from schemas import LearnRequest, Problem, Scenario
-from service.api.routes import health, jobs, metrics
+from service.api.routes import exports, health, jobs, metrics
 from service.logs import RequestLog
 from service.metrics import Metrics
 from service.problems import EVERY_OPERATION, documented
@@ -43,7 +44,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         finally:
             pool.stop()
 
-    app = FastAPI(
+    # Swagger UI and ReDoc from the package's own assets (/static-offline-docs), not a CDN: /docs works offline.
+    app = FastAPIOffline(
         title="Keepout",
         version=package_version(),
         summary="Collision-free game-theoretic spacecraft trajectories, and learning their safety parameters.",
@@ -61,7 +63,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST", "DELETE"],
                            allow_headers=["Authorization", "X-API-Key", "Content-Type", "Idempotency-Key"])
     app.add_middleware(RequestLog)  # outermost: also logs what the host check and CORS refuse
-    for module in (jobs, health, metrics):
+    for module in (jobs, exports, health, metrics):
         app.include_router(module.router)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]  # FastAPI's documented way to extend it
     return app

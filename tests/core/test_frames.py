@@ -19,7 +19,7 @@ ORBITS = [
 ]
 
 
-def _chief_by_elements(orbit: CircularChiefOrbit, t_s: float) -> tuple[np.ndarray, np.ndarray]:
+def chief_by_elements(orbit: CircularChiefOrbit, t_s: float) -> tuple[np.ndarray, np.ndarray]:
     """r and v of a circular orbit written out from (a, i, Omega, u): the textbook component formulas."""
     a = EARTH_RADIUS_KM + orbit.altitude_km
     n = np.sqrt(EARTH_MU_KM3_S2 / a**3)
@@ -34,8 +34,8 @@ def _chief_by_elements(orbit: CircularChiefOrbit, t_s: float) -> tuple[np.ndarra
     return r, v
 
 
-def _independent_ric_to_inertial(orbit, t_s, rho_m, rho_dot_m_s):
-    r, v = _chief_by_elements(orbit, t_s)
+def independent_ric_to_inertial(orbit, t_s, rho_m, rho_dot_m_s):
+    r, v = chief_by_elements(orbit, t_s)
     radial = r / np.linalg.norm(r)
     cross = np.cross(r, v) / np.linalg.norm(np.cross(r, v))
     along = np.cross(cross, radial)
@@ -53,7 +53,7 @@ def test_deputy_states_match_the_independent_conversion(orbit):
     velocities = rng.uniform(-2.0, 2.0, (23, 3))
     got_r, got_v = ric_to_eme2000(orbit, times, positions, velocities)
     for k, t in enumerate(times):
-        want_r, want_v = _independent_ric_to_inertial(orbit, t, positions[k], velocities[k])
+        want_r, want_v = independent_ric_to_inertial(orbit, t, positions[k], velocities[k])
         assert np.max(np.abs(got_r[k] - want_r)) < POSITION_TOLERANCE_KM
         assert np.max(np.abs(got_v[k] - want_v)) < VELOCITY_TOLERANCE_KM_S
 
@@ -88,6 +88,6 @@ def test_the_chief_is_a_circular_orbit_of_the_given_altitude(orbit):
     assert np.max(np.abs(integrated.y[:3].T - r)) < POSITION_TOLERANCE_KM
     # After one period it is back where it started, and the state at t=0 is the elements' own.
     np.testing.assert_allclose(r[-1], r[0], atol=POSITION_TOLERANCE_KM)
-    start_r, start_v = _chief_by_elements(orbit, 0.0)
+    start_r, start_v = chief_by_elements(orbit, 0.0)
     np.testing.assert_allclose(r[0], start_r, atol=POSITION_TOLERANCE_KM)
     np.testing.assert_allclose(v[0], start_v, atol=VELOCITY_TOLERANCE_KM_S)

@@ -1,0 +1,117 @@
+"""CCSDS OEM (502.0-B-3, KVN) of a plan: one message per object, written by the ``oem`` package.
+
+An OEM holds the ephemeris of one object (the package's own reader refuses a second OBJECT_NAME), so a
+plan is one message per robot; ``inertial`` adds one for the chief. The relative messages use the chief's
+Hill frame, REF_FRAME = RIC with CENTER_NAME = the chief: a SANA local orbital frame whose use an ICD must
+define, which docs/frames.md is and the header's COMMENT names. The package writes no COMMENT lines,
+so they are inserted into its text where the standard allows them: after CCSDS_OEM_VERS (header), after
+META_START (metadata) and before the first state (data, where the planned thrust goes).
+"""
+
+from __future__ import annotations
+
+import tempfile
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+from astropy.time import Time
+from oem import OrbitEphemerisMessage
+from oem.components import EphemerisSegment, HeaderSection, MetaDataSection
+
+from core.frames import as_spatial, ric_to_eme2000
+from service.exports.plan import Plan
+from service.version import package_version
+
+_KM_PER_M = 1e-3
+ORIGINATOR = "KEEPOUT"
+ICD = "Keepout docs/frames.md"
+
+
+def robot_oem(plan: Plan, robot_id: str, *, inertial: bool) -> str:
+    """The OEM of one robot: RIC relative to the chief, or (inertial) EME2000 about the Earth."""
+    epochs = plan.epochs("an OEM")
+    index = plan.scenario.robot_index(robot_id)
+    trajectory = plan.result.robots[index]
+    times = plan.times_s
+    positions = as_spatial(trajectory.positions_m)
+    velocities = as_spatial(trajectory.velocities_m_s)
+    if inertial:
+        orbit = plan.chief_orbit("an inertial OEM")
+        positions_km, velocities_km_s = ric_to_eme2000(orbit, times, positions, velocities)
+        frame, center = "EME2000", "EARTH"
+    else:
+        positions_km, velocities_km_s = positions * _KM_PER_M, velocities * _KM_PER_M
+        frame, center = "RIC", plan.chief_name
+    text = _kvn(robot_id, center, frame, epochs, positions_km, velocities_km_s)
+    return _with_comments(text, _header_comments(plan, frame), _thrust_comments(plan, index, epochs))
+
+
+def chief_oem(plan: Plan) -> str:
+    """The chief's own EME2000 ephemeris: the circular orbit the RIC frame rides on."""
+    epochs = plan.epochs("an OEM")
+    orbit = plan.chief_orbit("an inertial OEM")
+    positions_km, velocities_km_s = orbit.chief_state_km(plan.times_s)
+    text = _kvn(plan.chief_name, "EARTH", "EME2000", epochs, positions_km, velocities_km_s)
+    comments = [f"Chief {plan.chief_name}: circular orbit, altitude {orbit.altitude_km:g} km, inclination "
+                f"{orbit.inclination_deg:g} deg, RAAN {orbit.raan_deg:g} deg, argument of latitude "
+                f"{orbit.arg_latitude_deg:g} deg at the first epoch; the origin of the plan's RIC frame ({ICD})"]
+    return _with_comments(text, comments, [])
+
+
+def _kvn(name: str, center: str, frame: str, epochs: Time, positions_km: np.ndarray, velocities_km_s: np.ndarray) -> str:
+    # Epochs as datetimes: the package formats each with strftime, which astropy's Time does slowly.
+    stamps = list(epochs.to_datetime())
+    metadata = MetaDataSection({
+        "OBJECT_NAME": name, "OBJECT_ID": name, "CENTER_NAME": center, "REF_FRAME": frame, "TIME_SYSTEM": "UTC",
+        "START_TIME": epochs[0].strftime("%Y-%m-%dT%H:%M:%S.%f"), "STOP_TIME": epochs[-1].strftime("%Y-%m-%dT%H:%M:%S.%f"),
+    })
+    columns = (*positions_km.T.tolist(), *velocities_km_s.T.tolist())
+    segment = EphemerisSegment(metadata, (stamps, *columns))
+    header = HeaderSection({"CCSDS_OEM_VERS": "2.0", "CREATION_DATE": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S"),
+                            "ORIGINATOR": ORIGINATOR})
+    message = OrbitEphemerisMessage(header, [segment])
+    with tempfile.TemporaryDirectory(prefix="keepout-oem-") as folder:
+        path = Path(folder) / "plan.oem"
+        message.save_as(path, file_format="kvn")
+        return path.read_text()
+
+
+def _header_comments(plan: Plan, frame: str) -> list[str]:
+    scenario, result = plan.scenario, plan.result
+    lines = [f"Keepout {package_version()} plan {plan.label}" + (f" ({scenario.name})" if scenario.name else "")
+             + f": status {result.status}"]
+    if frame == "RIC":
+        lines.append(f"REF_FRAME RIC: the Hill frame of the chief {plan.chief_name} (x radial, y along-track, "
+                     f"z cross-track; circular orbit at {scenario.orbit.altitude_km:g} km), defined in {ICD}")
+    else:
+        lines.append(f"EME2000 states: the chief's circular orbit plus the rotated RIC plan, as {ICD} states")
+    lines.append("Units: km and km/s; epochs are epoch_utc plus the plan's elapsed seconds")
+    if scenario.dims == 2:
+        lines.append("Planar plan (dims=2): the RIC z and vz are zero")
+    if result.status == "infeasible":
+        worst = max((v.violation_m for v in result.violations), default=0.0)
+        lines.append(f"Least-violating plan: {len(result.violations)} keep-out row(s) violated, worst by {worst:.3f} m")
+    return lines
+
+
+def _thrust_comments(plan: Plan, index: int, epochs: Time) -> list[str]:
+    thrust = as_spatial(plan.result.robots[index].thrust_n)
+    stamps = epochs[: len(thrust)].strftime("%Y-%m-%dT%H:%M:%S.%f")
+    lines = ["Planned thrust, N, RIC axes, held from each epoch to the next (zero-order hold): EPOCH FX FY FZ"]
+    lines += [f"{stamp} {fx:.9e} {fy:.9e} {fz:.9e}" for stamp, (fx, fy, fz) in zip(stamps, thrust, strict=True)]
+    return lines
+
+
+def _with_comments(text: str, header: list[str], data: list[str]) -> str:
+    lines = text.splitlines()
+    out: list[str] = []
+    for number, line in enumerate(lines):
+        out.append(line)
+        if number == 0:  # CCSDS_OEM_VERS
+            out += [f"COMMENT {comment}" for comment in header]
+        if line.strip() == "META_STOP":
+            out.append("")
+            out += [f"COMMENT {comment}" for comment in data]
+    return "\n".join(out) + "\n"
+
