@@ -43,13 +43,20 @@ class NoiseExperiment(_Trials):
         "'reference': the reference code's (K 15, dt 10 s, running cost w 10, truth rho 20 m)."))
     noise_levels_m: list[NoiseLevel] = Field(
         default_factory=lambda: list(TABLE_I_NOISE_LEVELS_M), min_length=1, max_length=MAX_LEVELS,
-        description="Standard deviations of the observation noise, in m for positions and m/s for velocities.")
+        description="Standard deviations of the observation noise, in m for positions and m/s for velocities (default Table I's 0:5:40).")
+    levels_preset: Literal["table-i", "text"] | None = Field(None, description=(
+        "Instead of noise_levels_m: 'table-i' is Table I's 0:5:40; 'text' is the paper's text, 20 levels from 0 to 20, "
+        "run as 0:1:20 like the reference code."))
     method: Literal["auto", "adam"] = Field("auto", description="The learn method; 'adam' is the paper's Algorithm 1.")
     adam_steps: int = Field(30, ge=1, le=500, description="Iterations of 'adam' (the paper uses 30).")
     learn_initial_state: bool = Field(False, description="Learn every robot's initial state as well, as the reference code's Monte Carlo does.")
 
     @model_validator(mode="after")
     def _bounded(self) -> NoiseExperiment:
+        if self.levels_preset is not None:
+            if "noise_levels_m" in self.model_fields_set:
+                raise ValueError("give noise_levels_m or levels_preset, not both")
+            self.noise_levels_m = list(TABLE_I_NOISE_LEVELS_M if self.levels_preset == "table-i" else TEXT_NOISE_LEVELS_M)
         _check_total(len(self.noise_levels_m) * self.trials_per_level, "levels x trials_per_level")
         return self
 

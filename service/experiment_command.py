@@ -24,8 +24,9 @@ def add_to(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("kind", choices=["noise", "velocity", "generalize", "3d"])
     parser.add_argument("-o", "--output", required=True, metavar="OUTDIR", help="folder for the files (created if missing)")
     parser.add_argument("--trials", type=int, help="trials per level (noise, velocity)")
-    parser.add_argument("--levels", type=float, nargs="+", metavar="SIGMA",
-                        help="noise levels in m (noise; default Table I's 0:5:40) or velocity sigmas in m/s (velocity; default 0:0.1:1)")
+    parser.add_argument("--levels", nargs="+", metavar="SIGMA",
+                        help="noise levels in m (noise; default Table I's 0:5:40; 'table-i' or 'text' for the paper's two lists) "
+                             "or velocity sigmas in m/s (velocity; default 0:0.1:1)")
     parser.add_argument("--robots", type=int, nargs="+", metavar="N", help="fleet sizes (velocity; default 2..6) or the one fleet size (generalize)")
     parser.add_argument("--setup", choices=["paper", "reference"], help="paper: Table I; reference: the reference code's set-up")
     parser.add_argument("--method", choices=["auto", "adam"], help="learn method (noise; default auto)")
@@ -43,11 +44,13 @@ def request_from(args: argparse.Namespace) -> dict:
         "trials_per_level": args.trials, "setup": args.setup, "method": args.method, "adam_steps": args.adam_steps, "seed": args.seed,
         "noise_m": args.noise,
     }
-    if args.kind == "noise":
+    if args.kind == "noise" and args.levels and args.levels[0] in ("table-i", "text"):
+        options["levels_preset"] = args.levels[0]
+    elif args.kind == "noise":
         options["noise_levels_m"] = args.levels
         options["learn_initial_state"] = args.learn_initial_state or None
     elif args.kind == "velocity":
-        options["velocity_sigmas_m_s"] = args.levels
+        options["velocity_sigmas_m_s"] = args.levels  # strings: validation converts them or names the bad one
         options["robot_counts"] = args.robots
     elif args.kind == "generalize" and args.robots:
         options["robots"] = args.robots[0]
