@@ -216,7 +216,7 @@ class LearnDiagnostics(BaseModel):
 class LearnResult(BaseModel):
     status: Literal["converged", "max_iterations", "failed"] = Field(description="How learning stopped.")
     message: str = Field(description="For people: what was learned, or why not.")
-    hyperplanes: list[LearnedHyperplane] = Field(default_factory=list)
+    hyperplanes: list[LearnedHyperplane] = Field(default_factory=list, description="The learned values of each learned couple.")
     initial_state: dict[str, dict[str, list[float]]] | None = Field(
         None, description="When learned: robot id -> {position_m, velocity_m_s}."
     )

@@ -22,7 +22,7 @@ class HyperplaneReport(BaseModel):
     rotation_rate_rad_s: float = Field(description="omega the plan was solved with, in rad/s.")
     koz_radius_m: float = Field(description="rho the plan was solved with, in m.")
     alpha_rad: float = Field(description="Initial angle of the normal, atan2 of p_ego(0) - p_obstacle(0) in the x-y plane, in rad.")
-    min_margin_m: float | None = Field(description="min over k=1..K of n_k.(p_ego - p_obstacle) - rho; negative = violated.")
+    min_margin_m: float | None = Field(description="min over k=1..K of n_k.(p_ego - p_obstacle) - rho, in m; negative = violated.")
     active_steps: list[int] = Field(description="Steps k where the constraint binds: margin within 1e-6 m of zero.")
 
 

@@ -62,7 +62,8 @@ def test_the_schema_states_the_constraints_the_service_enforces(client):
     assert (position["minItems"], position["maxItems"]) == (2, 3)
     assert {"if": {"properties": {"dims": {"const": 2}}, "required": ["dims"]}}.items() <= schemas["Scenario"]["allOf"][0].items()
     learn = schemas["LearnRequest"]
-    assert learn["properties"]["scenario"] == {"$ref": "#/components/schemas/Scenario"}, "not nullable"
+    scenario_field = learn["properties"]["scenario"]
+    assert scenario_field["$ref"] == "#/components/schemas/Scenario" and "anyOf" not in scenario_field, "not nullable"
     assert [branch["required"] for branch in learn["oneOf"]] == [["scenario", "observation"], ["demonstrations"]]
     (cursor,) = [p for p in document["paths"]["/v1/jobs"]["get"]["parameters"] if p["name"] == "cursor"]
     assert cursor["schema"]["type"] == "string" and "anyOf" not in cursor["schema"]
@@ -102,3 +103,51 @@ def test_one_log_line_per_job_transition_and_per_request(server, client):
     requests = [line for line in log.splitlines() if "INFO keepout.http request " in line and f"job={job['id']}" in line]
     assert any("method=POST path=/v1/solve status=202" in line for line in requests), requests
     assert any(f"method=GET path=/v1/jobs/{job['id']} status=200 duration_ms=" in line for line in requests), requests
+
+
+def test_the_docs_pages_load_their_scripts_and_styles_from_the_app_itself(anonymous):
+    for page, title in (("/docs", "Swagger UI"), ("/redoc", "ReDoc")):
+        response = anonymous.get(page)
+        assert response.status_code == 200 and f"Keepout - {title}" in response.text
+        assert not re.search(r"(?:src|href)\s*=\s*[\"']?(?:https?:)?//", response.text), f"{page} loads from elsewhere"
+        assets = re.findall(r"(?:src|href)=\"(/[^\"]+)\"", response.text)
+        assert any(asset.endswith(".js") for asset in assets), assets
+        for asset in assets:
+            loaded = anonymous.get(asset)
+            assert loaded.status_code == 200 and len(loaded.content) > 1000, asset
+            if asset.endswith(".js"):
+                assert "javascript" in loaded.headers["content-type"], asset
+            if asset.endswith(".css"):
+                assert loaded.headers["content-type"].startswith("text/css"), asset
+        assert "'/openapi.json'" in response.text or '"/openapi.json"' in response.text
+
+
+def test_every_field_of_the_scenario_result_and_learn_models_is_described_with_its_unit(client):
+    schemas = client.get("/openapi.json").json()["components"]["schemas"]
+    models = ("Scenario", "Orbit", "Chief", "CostSpec", "RobotSpec", "HyperplaneSpec", "SolveResult", "RobotTrajectory",
+              "HyperplaneReport", "Violation", "Diagnostics", "LearnRequest", "LearnSettings", "Observation",
+              "ObservedRobot", "Demonstration", "LearnResult", "LearnedHyperplane", "LearnDiagnostics")
+    undescribed = [f"{model}.{name}" for model in models for name, field in schemas[model]["properties"].items()
+                   if not field.get("description")]
+    assert undescribed == []
+    # Quantities name their unit where the name carries one.
+    scenario = schemas["Scenario"]["properties"]
+    assert " s" in scenario["dt_s"]["description"] and "km" in schemas["Orbit"]["properties"]["altitude_km"]["description"]
+    assert "degrees" in schemas["Chief"]["properties"]["raan_deg"]["description"]
+    assert "UTC" in scenario["epoch_utc"]["description"]
+    for model in models:
+        for name, field in schemas[model]["properties"].items():
+            for suffix, unit in (("_m", "m"), ("_m_s", "m/s"), ("_n", "N"), ("_rad_s", "rad/s"), ("_km", "km"), ("_ms", "ms")):
+                if name.endswith(suffix):
+                    assert f" {unit}" in field["description"], f"{model}.{name} does not state {unit}"
+
+
+def test_the_export_operation_is_documented_with_its_media_types_and_examples(client):
+    operation = client.get("/openapi.json").json()["paths"]["/v1/jobs/{job_id}/export"]["get"]
+    assert operation["operationId"] == "export_job"
+    content = operation["responses"]["200"]["content"]
+    assert set(content) == {"application/zip", "text/plain", "application/json", "text/csv"}
+    assert "REF_FRAME = RIC" in content["text/plain"]["example"] and content["text/csv"]["example"].startswith("robot_id,t_s")
+    (format_parameter,) = [p for p in operation["parameters"] if p["name"] == "format"]
+    assert format_parameter["required"] and set(format_parameter["schema"]["enum"]) == {"oem", "oem-inertial", "czml", "csv"}
+    assert {"409", "422"} <= set(operation["responses"])
