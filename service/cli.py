@@ -1,4 +1,4 @@
-"""The ``keepout`` command: ``solve``, ``learn``, ``serve`` and ``experiment``.
+"""The keepout command: solve, learn, export, serve and experiment.
 
 Exit codes: 0 solved (or learned), 3 infeasible, 2 invalid input (with the field path), 1 anything else.
 """
@@ -42,34 +42,63 @@ def format_validation_error(error: ValidationError) -> str:
     return "\n".join(lines)
 
 
-def _write(result: Any, output: str | None) -> None:
+def _write(result: Any, output: str | None, as_json: bool) -> None:
+    """The full result to ``output`` if given, and to stdout with --json."""
     text = result.model_dump_json(indent=2)
     if output:
         Path(output).write_text(text + "\n")
-    else:
+    if as_json:
         print(text)
+
+
+# Printed numbers are rounded to what they mean: metres to the millimetre, times to the millisecond,
+# rates to 5 significant digits; a residual needs only its order of magnitude.
+def _millimetres(value: float) -> str:
+    return f"{round(value, 3) + 0.0:.3f}"  # + 0.0: no "-0.000"
+
+
+def _metres(value: float | None) -> str:
+    return "n/a" if value is None else _millimetres(value) + " m"
+
+
+def _significant(value: float | None, digits: int = 5) -> str:
+    return "n/a" if value is None else f"{value:.{digits}g}"
+
+
+def _interval(bounds: list[float] | None, form: str) -> str:
+    return "" if bounds is None else " [" + ", ".join(format(bound, form) for bound in bounds) + "]"
 
 
 def _solve_summary(result: Any) -> str:
     d = result.diagnostics
     lines = [f"status: {result.status}", f"message: {result.message}"]
-    if result.status == "solved" or result.robots:
-        separation = d.min_separation_m if d.min_separation_m is None else round(d.min_separation_m, 3)
-        lines.append(
-            f"objective {d.objective:.6g} | KKT residual {d.kkt_residual:.1e} | min separation {separation} m"
-            f" | solver {d.solver} | {d.solve_ms:.1f} ms"
-        )
+    if result.robots:
+        residual = "n/a" if d.kkt_residual is None else f"{d.kkt_residual:.1e}"
+        lines.append(f"objective {_significant(d.objective, 6)} | KKT residual {residual} | min separation "
+                     f"{_metres(d.min_separation_m)} | solver {d.solver} | {d.solve_ms:.0f} ms")
         for robot in result.robots:
-            end = ", ".join(f"{v:.3f}" for v in robot.positions_m[-1])
-            lines.append(f"  {robot.id}: ends at ({end}) m")
+            end = ", ".join(_millimetres(v) for v in robot.positions_m[-1])
+            lines.append(f"  {robot.id}: ends at ({end}) m" + ("" if robot.goal_miss_m is None else
+                                                                f", {_metres(robot.goal_miss_m)} from its goal"))
         for plane in result.hyperplanes:
-            lines.append(
-                f"  {plane.ego}->{plane.obstacle}: min margin {plane.min_margin_m:.3f} m, active at {len(plane.active_steps)} step(s)"
-            )
+            lines.append(f"  {plane.ego}->{plane.obstacle}: min margin {_metres(plane.min_margin_m)}, "
+                         f"active at {len(plane.active_steps)} step(s)")
     for violation in result.violations[:10]:
-        lines.append(f"  violation {violation.ego}->{violation.obstacle} k={violation.step}: {violation.violation_m:.3f} m")
+        lines.append(f"  violation {violation.ego}->{violation.obstacle} k={violation.step}: {_metres(violation.violation_m)}")
     if len(result.violations) > 10:
         lines.append(f"  ... {len(result.violations) - 10} more violation(s)")
+    return "\n".join(lines)
+
+
+def _learn_summary(result: Any) -> str:
+    lines = [f"status: {result.status}", f"message: {result.message}"]
+    if result.fit_rms_m is not None:
+        lines.append(f"fit RMS {_metres(result.fit_rms_m)} | {result.iterations} iteration(s) | "
+                     f"{result.diagnostics.forward_solves} forward solve(s) | {result.diagnostics.learn_ms:.0f} ms")
+    for plane in result.hyperplanes:
+        lines.append(f"  {plane.ego}->{plane.obstacle}: rotation_rate {plane.rotation_rate_rad_s:.5g} rad/s"
+                     f"{_interval(plane.rotation_rate_ci95, '.5g')}, koz_radius {plane.koz_radius_m:.3f} m"
+                     f"{_interval(plane.koz_radius_ci95, '.3f')}")
     return "\n".join(lines)
 
 
@@ -81,8 +110,8 @@ def cmd_solve(args: argparse.Namespace) -> int:
         result = core.solve(data, soft=args.soft)
     except ValidationError as error:
         return _fail(EXIT_INVALID, format_validation_error(error))
-    _write(result, args.output)
-    print(_solve_summary(result), file=sys.stderr if not args.output else sys.stdout)
+    _write(result, args.output, args.json)
+    print(_solve_summary(result), file=sys.stderr if args.json else sys.stdout)
     return {"solved": EXIT_OK, "infeasible": EXIT_INFEASIBLE}.get(result.status, EXIT_FAULT)
 
 
@@ -99,13 +128,26 @@ def cmd_learn(args: argparse.Namespace) -> int:
     if not args.quiet:
         _progress_bar(1.0, result.status)
         print(file=sys.stderr)
-    _write(result, args.output)
-    lines = [f"status: {result.status}", f"message: {result.message}"]
-    for plane in result.hyperplanes:
-        lines.append(f"  {plane.ego}->{plane.obstacle}: rotation_rate {plane.rotation_rate_rad_s:.6g} rad/s {plane.rotation_rate_ci95}, "
-                     f"koz_radius {plane.koz_radius_m:.4g} m {plane.koz_radius_ci95}")
-    print("\n".join(lines), file=sys.stderr if not args.output else sys.stdout)
+    _write(result, args.output, args.json)
+    print(_learn_summary(result), file=sys.stderr if args.json else sys.stdout)
     return EXIT_OK if result.status in ("converged", "max_iterations") else EXIT_FAULT
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from service.exports import ExportUnavailable, export, plan_from_files
+
+    result, request = _read_json(args.result), _read_json(args.scenario)
+    try:
+        plan = plan_from_files(request, result, label=Path(args.result).stem)
+        exported = export(plan, args.format, args.robot)
+    except ValidationError as error:
+        return _fail(EXIT_INVALID, format_validation_error(error))
+    except ExportUnavailable as refusal:
+        where = f"{args.scenario}: {refusal.field}: " if refusal.field and refusal.field != "robot" else ""
+        return _fail(EXIT_INVALID, where + refusal.detail)
+    Path(args.output).write_bytes(exported.content)
+    print(f"wrote {args.output} ({exported.media_type.split(';')[0]}, {len(exported.content):,} bytes)")
+    return EXIT_OK
 
 
 def _progress_bar(fraction: float, message: str) -> None:
@@ -124,19 +166,38 @@ def cmd_serve(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from service.version import package_version
 
-    parser = argparse.ArgumentParser(prog="keepout", description=__doc__.splitlines()[0])
-    parser.add_argument("--version", action="version", version=f"keepout {package_version()}")
+    doc = __doc__ or ""
+    parser = argparse.ArgumentParser(prog="keepout", description=doc.splitlines()[0], epilog=doc.split("\n\n")[1].strip())
+    parser.add_argument("--version", action="version", version=f"keepout {package_version()}",
+                        help="print the installed version and exit")
     commands = parser.add_subparsers(dest="command", required=True)
-    solve = commands.add_parser("solve", help="solve a scenario's game")
+    solve = commands.add_parser("solve", help="solve a scenario's game and print a summary",
+                                description="Solve a scenario's game; print a one-screen summary (--json: the full result).")
     solve.add_argument("scenario", help="scenario JSON file")
-    solve.add_argument("-o", "--output", help="write the SolveResult JSON here (default: stdout)")
+    solve.add_argument("-o", "--output", help="also write the full SolveResult JSON to this file")
+    solve.add_argument("--json", action="store_true", help="print the full SolveResult JSON instead of the summary")
     solve.add_argument("--soft", action="store_true", help="if infeasible, return the least-violating plan")
     solve.set_defaults(handler=cmd_solve)
-    learn = commands.add_parser("learn", help="learn hyperplane parameters from observed trajectories")
+    learn = commands.add_parser("learn", help="learn hyperplane parameters from observed trajectories",
+                                description="Learn (omega, rho) from observed trajectories; print a summary (--json: the full result).")
     learn.add_argument("request", help="LearnRequest JSON file")
-    learn.add_argument("-o", "--output", help="write the LearnResult JSON here (default: stdout)")
+    learn.add_argument("-o", "--output", help="also write the full LearnResult JSON to this file")
+    learn.add_argument("--json", action="store_true", help="print the full LearnResult JSON instead of the summary")
     learn.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     learn.set_defaults(handler=cmd_learn)
+    exporter = commands.add_parser(
+        "export", help="write a result's plan as CCSDS OEM, CZML or CSV",
+        description="Write the plan of RESULT.json (a SolveResult, or a LearnResult's learned trajectory) in a format "
+                    "mission-planning tools load. OEM: a zip of one file per robot, or --robot's file. The frames are "
+                    "defined in docs/frames.md.")
+    exporter.add_argument("result", metavar="RESULT.json", help="SolveResult or LearnResult JSON file (keepout solve/learn -o, or GET .../result)")
+    exporter.add_argument("--scenario", required=True, metavar="SCENARIO.json",
+                          help="the scenario (or learn request) JSON the result was computed from: epoch, chief, orbit")
+    exporter.add_argument("--format", required=True, choices=["oem", "oem-inertial", "czml", "csv"],
+                          help="oem: RIC relative to the chief; oem-inertial: EME2000; czml: Cesium; csv: one row per robot per step")
+    exporter.add_argument("--robot", help="OEM only: this robot's file instead of the zip of all")
+    exporter.add_argument("-o", "--output", required=True, help="the file to write")
+    exporter.set_defaults(handler=cmd_export)
     serve = commands.add_parser("serve", help="run the HTTP service (settings also from KEEPOUT_* variables)")
     serve.add_argument("--host", default=None, help="default 127.0.0.1")
     serve.add_argument("--port", type=int, default=None, help="default 8000")
