@@ -70,11 +70,20 @@ def run_command(args: argparse.Namespace) -> int:
     folder = Path(args.output)
     started = time.monotonic()
 
+    shown = [0.0]
+    # On a terminal the bar is redrawn in place a few times a second; in a log, a line every 10 s.
+    interval_s, end = (0.25, "\r") if sys.stderr.isatty() else (10.0, "\n")
+
     def progress(done: int, total: int) -> None:
-        elapsed = time.monotonic() - started
+        now = time.monotonic()
+        if now - shown[0] < interval_s and done < total:
+            return
+        shown[0] = now
+        elapsed = now - started
         eta = elapsed / done * (total - done) if done else float("nan")
         filled = int(30 * done / total) if total else 30
-        sys.stderr.write(f"\r[{'#' * filled}{'.' * (30 - filled)}] {done}/{total} trials, {elapsed:.0f} s, about {eta:.0f} s to go ")
+        bar = f"[{'#' * filled}{'.' * (30 - filled)}] {done}/{total} trials, {elapsed:.0f} s, about {eta:.0f} s to go"
+        sys.stderr.write(f"\r{bar} " if end == "\r" else f"{bar}\n")
         sys.stderr.flush()
 
     try:
@@ -82,7 +91,8 @@ def run_command(args: argparse.Namespace) -> int:
     except KeyboardInterrupt:
         print("\ninterrupted", file=sys.stderr)
         return EXIT_FAULT
-    sys.stderr.write("\n")
+    if sys.stderr.isatty():
+        sys.stderr.write("\n")
     written = run.write(folder)
     for name, (scenario, result) in run.recordings.items():
         written.append(_record(folder / f"{name}.rrd", scenario, result))
