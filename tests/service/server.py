@@ -22,7 +22,7 @@ API_KEY = "test-key-0123456789"
 # What a solve recording of a two-robot scenario (r1, r2, one couple) contains.
 SOLVE_ENTITIES = {
     "/world/robots/r1", "/world/robots/r2", "/world/paths/r1", "/world/paths/r2", "/world/goals/r1", "/world/goals/r2",
-    "/world/koz/r1-r2", "/world/hyperplanes/r1-r2", "/world/thrust/r1", "/world/thrust/r2",
+    "/world/koz/r2", "/world/hyperplanes/r1-r2", "/world/thrust/r1", "/world/thrust/r2",
 }
 
 
