@@ -61,7 +61,8 @@ def export(plan: Plan, format: ExportFormat, robot: str | None = None) -> Export
     if inertial:
         files[_file_name(name, plan.chief_name, frame) + ".oem"] = chief_oem(plan)
     buffer = io.BytesIO()
-    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED) as archive:
+    # Level 1: KVN text still shrinks about fourfold, at a fraction of the default level's time.
+    with zipfile.ZipFile(buffer, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as archive:
         for filename, text in files.items():
             archive.writestr(filename, text)
     return ExportFile(buffer.getvalue(), MEDIA_TYPES["zip"], _file_name(name, frame, "oem") + ".zip")

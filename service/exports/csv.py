@@ -19,7 +19,7 @@ COLUMNS = ("robot_id", "t_s", "epoch_utc", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_
 def csv_table(plan: Plan) -> str:
     times = plan.result.times_s
     if plan.scenario.epoch_utc is not None:
-        stamps = [stamp + "Z" for stamp in plan.epochs("CSV").isot]
+        stamps = [stamp + "Z" for stamp in plan.epoch_stamps("CSV")]
     else:
         stamps = [""] * len(times)
     buffer = io.StringIO()

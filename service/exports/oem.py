@@ -15,7 +15,6 @@ from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
-from astropy.time import Time
 from oem import OrbitEphemerisMessage
 from oem.components import EphemerisSegment, HeaderSection, MetaDataSection
 
@@ -30,7 +29,6 @@ ICD = "Keepout docs/frames.md"
 
 def robot_oem(plan: Plan, robot_id: str, *, inertial: bool) -> str:
     """The OEM of one robot: RIC relative to the chief, or (inertial) EME2000 about the Earth."""
-    epochs = plan.epochs("an OEM")
     index = plan.scenario.robot_index(robot_id)
     trajectory = plan.result.robots[index]
     times = plan.times_s
@@ -43,31 +41,30 @@ def robot_oem(plan: Plan, robot_id: str, *, inertial: bool) -> str:
     else:
         positions_km, velocities_km_s = positions * _KM_PER_M, velocities * _KM_PER_M
         frame, center = "RIC", plan.chief_name
-    text = _kvn(robot_id, center, frame, epochs, positions_km, velocities_km_s)
-    return _with_comments(text, _header_comments(plan, frame), _thrust_comments(plan, index, epochs))
+    text = _kvn(robot_id, center, frame, plan, positions_km, velocities_km_s)
+    return _with_comments(text, _header_comments(plan, frame), _thrust_comments(plan, index))
 
 
 def chief_oem(plan: Plan) -> str:
     """The chief's own EME2000 ephemeris: the circular orbit the RIC frame rides on."""
-    epochs = plan.epochs("an OEM")
     orbit = plan.chief_orbit("an inertial OEM")
     positions_km, velocities_km_s = orbit.chief_state_km(plan.times_s)
-    text = _kvn(plan.chief_name, "EARTH", "EME2000", epochs, positions_km, velocities_km_s)
+    text = _kvn(plan.chief_name, "EARTH", "EME2000", plan, positions_km, velocities_km_s)
     comments = [f"Chief {plan.chief_name}: circular orbit, altitude {orbit.altitude_km:g} km, inclination "
                 f"{orbit.inclination_deg:g} deg, RAAN {orbit.raan_deg:g} deg, argument of latitude "
                 f"{orbit.arg_latitude_deg:g} deg at the first epoch; the origin of the plan's RIC frame ({ICD})"]
     return _with_comments(text, comments, [])
 
 
-def _kvn(name: str, center: str, frame: str, epochs: Time, positions_km: np.ndarray, velocities_km_s: np.ndarray) -> str:
-    # Epochs as datetimes: the package formats each with strftime, which astropy's Time does slowly.
-    stamps = list(epochs.to_datetime())
+def _kvn(name: str, center: str, frame: str, plan: Plan, positions_km: np.ndarray, velocities_km_s: np.ndarray) -> str:
+    stamps = plan.epoch_stamps("an OEM")
     metadata = MetaDataSection({
         "OBJECT_NAME": name, "OBJECT_ID": name, "CENTER_NAME": center, "REF_FRAME": frame, "TIME_SYSTEM": "UTC",
-        "START_TIME": epochs[0].strftime("%Y-%m-%dT%H:%M:%S.%f"), "STOP_TIME": epochs[-1].strftime("%Y-%m-%dT%H:%M:%S.%f"),
+        "START_TIME": stamps[0], "STOP_TIME": stamps[-1],
     })
     columns = (*positions_km.T.tolist(), *velocities_km_s.T.tolist())
-    segment = EphemerisSegment(metadata, (stamps, *columns))
+    # The package formats each epoch with strftime: datetimes do it fast, astropy's Time slowly.
+    segment = EphemerisSegment(metadata, (plan.epoch_datetimes("an OEM"), *columns))
     header = HeaderSection({"CCSDS_OEM_VERS": "2.0", "CREATION_DATE": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S"),
                             "ORIGINATOR": ORIGINATOR})
     message = OrbitEphemerisMessage(header, [segment])
@@ -95,9 +92,9 @@ def _header_comments(plan: Plan, frame: str) -> list[str]:
     return lines
 
 
-def _thrust_comments(plan: Plan, index: int, epochs: Time) -> list[str]:
+def _thrust_comments(plan: Plan, index: int) -> list[str]:
     thrust = as_spatial(plan.result.robots[index].thrust_n)
-    stamps = epochs[: len(thrust)].strftime("%Y-%m-%dT%H:%M:%S.%f")
+    stamps = plan.epoch_stamps("an OEM")[: len(thrust)]
     lines = ["Planned thrust, N, RIC axes, held from each epoch to the next (zero-order hold): EPOCH FX FY FZ"]
     lines += [f"{stamp} {fx:.9e} {fy:.9e} {fz:.9e}" for stamp, (fx, fy, fz) in zip(stamps, thrust, strict=True)]
     return lines

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import re
 from dataclasses import dataclass
+from datetime import datetime
+from functools import cached_property
 
 import numpy as np
 from astropy.time import Time, TimeDelta
@@ -54,9 +56,31 @@ class Plan:
     def epochs(self, format_name: str) -> Time:
         """The UTC instant of each t_k: epoch_utc plus t_k elapsed SI seconds (a leap second inside the plan counts)."""
         self.require_epoch(format_name)
+        return self._epochs
+
+    def epoch_stamps(self, format_name: str) -> list[str]:
+        """The epochs as ISO 8601 UTC strings to the microsecond, without a zone letter (OEM's form)."""
+        self.require_epoch(format_name)
+        return self._stamps
+
+    @cached_property
+    def _epochs(self) -> Time:
         assert self.scenario.epoch_utc is not None
         start = Time(self.scenario.epoch_utc.replace(tzinfo=None), scale="utc", precision=6)
         return start + TimeDelta(self.times_s, format="sec")
+
+    @cached_property
+    def _stamps(self) -> list[str]:
+        return list(self._epochs.isot)
+
+    def epoch_datetimes(self, format_name: str) -> list[datetime]:
+        """The epochs as naive UTC datetimes (a state inside a leap second has none: datetime has no second 60)."""
+        self.require_epoch(format_name)
+        return self._datetimes
+
+    @cached_property
+    def _datetimes(self) -> list[datetime]:
+        return list(self._epochs.to_datetime())
 
     def require_epoch(self, format_name: str) -> None:
         if self.scenario.epoch_utc is None:
