@@ -9,6 +9,12 @@ from pydantic import BaseModel, Field
 
 JobKind = Literal["solve", "learn"]
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+# What a finished job's result says: a solve's own status; a learn that produced values is "solved".
+JobOutcome = Literal["solved", "infeasible", "failed"]
+# A job's name and tags are free text a person chooses, bounded so that listings stay small.
+JOB_NAME_MAX_CHARS = 200
+TAG_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9._:/-]{0,63}$"
+MAX_TAGS = 16
 
 
 class JobLinks(BaseModel):
@@ -26,6 +32,11 @@ class Job(BaseModel):
     cost: int = Field(0, ge=0, description=(
         "Estimated cost in robot-couple-steps (robots x couples x steps, times the expected forward solves "
         "of a learn job): big jobs run in their own lane, and the run's timeout grows with it."))
+    name: str | None = Field(None, max_length=JOB_NAME_MAX_CHARS, description="The name given at submission (?name=).")
+    tags: list[str] = Field(default_factory=list, max_length=MAX_TAGS, description="The tags given at submission (?tag=, repeated).")
+    outcome: JobOutcome | None = Field(None, description=(
+        "Once finished: 'solved' or 'infeasible' as the solve's result says ('solved' for a learn that produced "
+        "values), 'failed' for a failed job; null while queued or running, and for a cancelled job."))
     created_at: datetime
     started_at: datetime | None = None
     finished_at: datetime | None = None

@@ -14,6 +14,7 @@ import asyncio
 import functools
 import hashlib
 import json
+import re
 import secrets
 from dataclasses import dataclass
 from typing import Annotated, Any, TypeVar
@@ -23,12 +24,21 @@ from pydantic import BaseModel, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from schemas import Job, LearnRequest, Scenario
+from schemas.job import JOB_NAME_MAX_CHARS, MAX_TAGS, TAG_PATTERN
 from service.cost import estimate
 from service.metrics import Metrics
-from service.problems import BodyTimeout, NotFound, PayloadTooLarge, Unauthorized, UnsupportedMediaType, invalid_request
+from service.problems import (
+    BodyTimeout,
+    NotFound,
+    PayloadTooLarge,
+    Unauthorized,
+    UnsupportedMediaType,
+    invalid_parameter,
+    invalid_request,
+)
 from service.recorder import Recorder
 from service.settings import Settings
-from service.store import JobStore, StoredOutcome, StoredRecording
+from service.store import JobStore, Labels, StoredOutcome, StoredRecording
 from service.workers import WorkerPool
 
 _Model = TypeVar("_Model", bound=BaseModel)
@@ -159,10 +169,42 @@ class Submission:
     canonical: str
     cost: int
     client: str = "unknown"
+    labels: Labels = Labels()
 
     def fingerprint(self, kind: str, options: dict[str, Any]) -> str:
-        text = f"{kind}\n{json.dumps(options, sort_keys=True)}\n{self.canonical}"
+        # The labels are part of what was asked: a retry naming the job differently is another request.
+        labels = {"name": self.labels.name, "tags": list(self.labels.tags)} if self.labels != Labels() else {}
+        text = f"{kind}\n{json.dumps({**options, **labels}, sort_keys=True)}\n{self.canonical}"
         return hashlib.sha256(text.encode()).hexdigest()
+
+
+_TAG = re.compile(TAG_PATTERN)
+# The submissions' label parameters, stated for the OpenAPI document (read from the query by ``labels``).
+LABEL_PARAMETERS = [
+    {"name": "name", "in": "query", "required": False, "description": "A name to find the job by (GET /v1/jobs?name=).",
+     "schema": {"type": "string", "minLength": 1, "maxLength": JOB_NAME_MAX_CHARS}},
+    {"name": "tag", "in": "query", "required": False, "style": "form", "explode": True,
+     "description": f"A tag to find the job by (GET /v1/jobs?tag=); repeat for several, at most {MAX_TAGS}.",
+     "schema": {"type": "array", "maxItems": MAX_TAGS, "items": {"type": "string", "pattern": TAG_PATTERN}}},
+]
+
+
+def labels(request: Request) -> Labels:
+    """``?name=`` and ``?tag=`` (repeated) of a submission, read from the query rather than declared:
+    each declared parameter costs every submission its resolution."""
+    query = request.query_params
+    name, tags = query.get("name"), query.getlist("tag")
+    if name is None and not tags:
+        return Labels()
+    if name is not None and not 1 <= len(name) <= JOB_NAME_MAX_CHARS:
+        raise invalid_parameter("name", name[:64], ValueError(f"a name has 1 to {JOB_NAME_MAX_CHARS} characters, got {len(name)}"))
+    if len(tags) > MAX_TAGS:
+        raise invalid_parameter("tag", tags[:MAX_TAGS], ValueError(f"at most {MAX_TAGS} tags, got {len(tags)}"))
+    for tag in tags:
+        if not _TAG.fullmatch(tag):
+            raise invalid_parameter("tag", tag[:64], ValueError(
+                "a tag is 1 to 64 letters, digits and . _ : / - (starting with a letter or digit)"))
+    return Labels(name=name, tags=tuple(tags))
 
 
 def _is_json(content_type: str | None) -> bool:
@@ -217,7 +259,7 @@ async def _submission(request: Request, model: type[_Model]) -> Submission:
         canonical, cost = _validated(raw, settings, model)
     else:
         canonical, cost = await run_in_threadpool(_validated, raw, settings, model)
-    return Submission(canonical=canonical, cost=cost, client=client_identity(request, settings))
+    return Submission(canonical=canonical, cost=cost, client=client_identity(request, settings), labels=labels(request))
 
 
 async def solve_submission(request: Request) -> Submission:

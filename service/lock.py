@@ -1,4 +1,5 @@
-"""One ``keepout serve`` per data directory: an exclusive lock on ``<data_dir>/keepout.lock``.
+"""One ``keepout serve`` per data directory (an exclusive lock on ``<data_dir>/keepout.lock``), and one
+worker pool per shared PostgreSQL store (an advisory lock).
 
 A second server on the same directory would re-queue the first one's running jobs at start-up and run
 them twice. The lock is an ``flock``, so the kernel drops it when its holder dies, even by ``kill -9``:
@@ -10,6 +11,9 @@ from __future__ import annotations
 import fcntl
 import os
 from pathlib import Path
+
+import sqlalchemy as sa
+from sqlalchemy.engine import Connection, Engine
 
 LOCK_FILE_NAME = "keepout.lock"
 
@@ -47,3 +51,47 @@ class DataDirectoryLock:
             fcntl.flock(self._fd, fcntl.LOCK_UN)
             os.close(self._fd)
             self._fd = None
+
+
+class DatabaseInUse(Exception):
+    """Another server's worker pool already runs jobs from this PostgreSQL database."""
+
+
+# pg_try_advisory_lock key of the process pool (fixed; no other code of the database uses it).
+_POOL_LOCK_KEY = 0x6B65_6570_6F75_7404
+
+
+class DatabasePoolLock:
+    """The data-directory lock's counterpart for a shared PostgreSQL store: one process pool per database.
+
+    A process pool re-queues, at its start, every run no live worker of its own holds; a second pool on
+    the same database would take the first one's running jobs for interrupted ones. A session-level
+    advisory lock, held on a connection of its own for the pool's life, forbids that; PostgreSQL drops
+    it when the connection dies, so a restart after ``kill -9`` is never refused. API processes without
+    workers (``--workers 0``) do not take it.
+    """
+
+    def __init__(self, engine: Engine) -> None:
+        self.engine = engine
+        self._connection: Connection | None = None
+
+    def acquire(self) -> DatabasePoolLock:
+        connection = self.engine.connect()
+        held = connection.execute(sa.text("SELECT pg_try_advisory_lock(:key)"), {"key": _POOL_LOCK_KEY}).scalar()
+        connection.commit()
+        if not held:
+            connection.close()
+            raise DatabaseInUse(
+                "another keepout serve runs a worker pool on this PostgreSQL database; start this one with "
+                "--workers 0 (an API replica), or give it another database")
+        self._connection = connection
+        return self
+
+    def release(self) -> None:
+        if self._connection is not None:
+            try:
+                self._connection.execute(sa.text("SELECT pg_advisory_unlock(:key)"), {"key": _POOL_LOCK_KEY})
+                self._connection.commit()
+            finally:
+                self._connection.close()
+                self._connection = None

@@ -32,7 +32,7 @@ _EXTRA_SCHEMAS = (Scenario, LearnRequest, Problem)
 def create_app(settings: Settings | None = None) -> FastAPI:
     settings = settings or get_settings()
     settings.data_dir.mkdir(parents=True, exist_ok=True)
-    store = JobStore(settings.database_path, synchronous=settings.sqlite_synchronous)
+    store = JobStore(settings.store_url, synchronous=settings.sqlite_synchronous)
     registry = Metrics(store)
     pool = WorkerPool(settings, store, registry)
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import errno
 import logging
 import re
-import sqlite3
 from collections.abc import Iterable
 from typing import Any
 
@@ -21,6 +20,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from core.errors import ForwardSolveError, InvalidModelError, KeepoutError, SolverFaultError
 from schemas import Problem
+from service.storage.errors import StorageError
 
 PROBLEM_MEDIA_TYPE = "application/problem+json"
 _TYPE_BASE = "urn:keepout:problem:"
@@ -104,18 +104,18 @@ RETRY_AFTER_S = 5
 
 
 def is_storage_full(exc: BaseException) -> bool:
-    """SQLite's SQLITE_FULL, or an ENOSPC from the file system."""
-    if isinstance(exc, sqlite3.OperationalError):
-        return "full" in str(exc).lower() or getattr(exc, "sqlite_errorcode", None) == 13  # SQLITE_FULL
+    """The store's database is full (SQLite's SQLITE_FULL, PostgreSQL's disk_full), or an ENOSPC from the file system."""
+    if isinstance(exc, StorageError):
+        return exc.full
     return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
 
 
 def storage_error(exc: BaseException) -> StorageUnavailable | None:
     """The 503 for a store that cannot be written (disk full, locked, I/O error); None for other exceptions.
 
-    The text of SQLite's error stays in the log: it may name files.
+    The text of the database's error stays in the log: it may name files or hosts.
     """
-    if not isinstance(exc, (sqlite3.OperationalError, sqlite3.DatabaseError)) and not is_storage_full(exc):
+    if not isinstance(exc, StorageError) and not is_storage_full(exc):
         return None
     headers = {"Retry-After": str(RETRY_AFTER_S)}
     if is_storage_full(exc):
@@ -285,9 +285,9 @@ def _allowed_methods(request: Request) -> str:
 
 
 def install(app: FastAPI) -> None:
-    # sqlite3.Error has a handler of its own: the catch-all Exception handler answers, then re-raises.
+    # StorageError has a handler of its own: the catch-all Exception handler answers, then re-raises.
     for kind in (ServiceError, RequestValidationError, ValidationError, StarletteHTTPException, KeepoutError,
-                 sqlite3.Error, Exception):
+                 StorageError, Exception):
         app.add_exception_handler(kind, handle)
 
 

@@ -11,6 +11,7 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from schemas import ScenarioLimits
+from service.storage.engine import normalised_url, sqlite_url
 
 _DEFAULT_LIMITS = ScenarioLimits()
 # Keys nobody should deploy with; refusing them beats a service that only looks protected.
@@ -24,6 +25,9 @@ class Settings(BaseSettings):
     host: str = "127.0.0.1"
     port: int = Field(8000, ge=0, le=65535)
     data_dir: Path = Path("keepout-data")
+    database_url: str | None = Field(None, description=(
+        "The job store: unset, SQLite under data_dir; postgresql://user@host:port/db (psycopg 3) to share "
+        "jobs between API processes and workers on other machines."))
     workers: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1), ge=0, le=256,
                          description="Worker processes; 0 accepts jobs without running them (API-only tests).")
     api_key: SecretStr | None = Field(None, description="When set, every /v1 and /metrics request must carry it.")
@@ -81,6 +85,16 @@ class Settings(BaseSettings):
                 raise ValueError("KEEPOUT_API_KEY must be at least 8 characters and not a well-known default")
         return value
 
+    @field_validator("database_url")
+    @classmethod
+    def _supported_database(cls, value: str | None) -> str | None:
+        if value in (None, ""):
+            return None
+        scheme = value.split("://", 1)[0] if "://" in value else ""
+        if scheme not in ("sqlite", "postgresql", "postgres", "postgresql+psycopg"):
+            raise ValueError("KEEPOUT_DATABASE_URL must be sqlite:///PATH or postgresql://USER@HOST:PORT/DATABASE")
+        return normalised_url(value)
+
     @field_validator("data_dir")
     @classmethod
     def _absolute(cls, value: Path) -> Path:
@@ -123,8 +137,14 @@ class Settings(BaseSettings):
         return ScenarioLimits(max_steps=self.max_steps, max_robots=self.max_robots, max_robot_steps=self.max_robot_steps)
 
     @property
-    def database_path(self) -> Path:
-        return self.data_dir / "jobs.sqlite3"
+    def store_url(self) -> str:
+        """The job store's database: KEEPOUT_DATABASE_URL, else the embedded SQLite file under data_dir."""
+        return self.database_url or sqlite_url(self.data_dir / "jobs.sqlite3")
+
+    @property
+    def shared_store(self) -> bool:
+        """Whether the store is a server other machines may share (PostgreSQL), not a file of this one."""
+        return not self.store_url.startswith("sqlite")
 
     @property
     def recordings_dir(self) -> Path:

@@ -1,8 +1,16 @@
-"""Jobs, results, recordings and idempotency keys in one SQLite database (WAL), shared by API and workers.
+"""Jobs, results, recordings' sources and idempotency keys in one database, shared by API and workers.
 
-The database is the only truth. A running job carries the ``claim`` token of the worker run that
-owns it; every write a worker makes is fenced on that token and on ``status='running'``, so a job
-cancelled, re-queued or timed out meanwhile can never be overwritten by a late worker.
+The database is the only truth: SQLite (WAL, under the data directory) by default, or PostgreSQL
+(``KEEPOUT_DATABASE_URL``) so that several API processes and workers on other machines share it; one
+SQLAlchemy Core layer speaks to both (``service.storage``). A running job carries the ``claim`` token
+of the worker run that owns it; every write a worker makes is fenced on that token and on
+``status='running'``, so a job cancelled, re-queued or timed out meanwhile can never be overwritten by
+a late worker. Every database error leaves the store as a ``StorageError``.
+
+On PostgreSQL, where claims and submissions from several processes interleave under READ COMMITTED,
+a claim and a batch of submissions each take a transaction-scoped advisory lock first: the count of
+running big jobs (lanes) and of a client's active jobs is then read and acted on atomically, as
+SQLite's single writer gives for free.
 """
 
 from __future__ import annotations
@@ -10,67 +18,43 @@ from __future__ import annotations
 import json
 import queue
 import re
-import sqlite3
 import threading
 import time
 import uuid
 from concurrent.futures import Future
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
+
+import sqlalchemy as sa
+from sqlalchemy.engine import Connection, Engine, Row
 
 from schemas import Job, JobKind, JobLinks, JobPage, JobStatus
+from schemas.job import JobOutcome
 from service.problems import failure_message
+from service.storage import migrate
+from service.storage.engine import IMMEDIATE, Synchronous, open_engine, sqlite_url
+from service.storage.errors import StorageError
+from service.storage.tables import idempotency, job_tags, jobs
+
+__all__ = ["StorageError"]  # re-exported: what callers catch
 
 JOBS_PATH = "/v1/jobs"
 ACTIVE: tuple[JobStatus, ...] = ("queued", "running")
 TERMINAL: tuple[JobStatus, ...] = ("succeeded", "failed", "cancelled")
-# A cursor is a job's seq (a non-negative SQLite INTEGER, below 2**63) as 16 hex digits: the pattern
+# A cursor is a job's seq (a non-negative 64-bit integer, below 2**63) as 16 hex digits: the pattern
 # states exactly which cursors are accepted, so the OpenAPI document can say it.
 CURSOR_PATTERN = "^[0-7][0-9a-f]{15}$"
 _CURSOR = re.compile(CURSOR_PATTERN)
+# pg_advisory_xact_lock keys (fixed 64-bit numbers no other code of the database uses).
+_CLAIM_LOCK_KEY = 0x6B65_6570_6F75_7402
+_SUBMIT_LOCK_KEY = 0x6B65_6570_6F75_7403
 
-_SCHEMA = """
-CREATE TABLE IF NOT EXISTS jobs (
-    seq         INTEGER PRIMARY KEY AUTOINCREMENT,
-    id          TEXT NOT NULL UNIQUE,
-    kind        TEXT NOT NULL,
-    status      TEXT NOT NULL,
-    progress    REAL NOT NULL DEFAULT 0,
-    message     TEXT NOT NULL DEFAULT '',
-    created_at  REAL NOT NULL,
-    started_at  REAL,
-    finished_at REAL,
-    request     TEXT NOT NULL,
-    options     TEXT NOT NULL DEFAULT '{}',
-    result      TEXT,
-    problem     TEXT,
-    attempts    INTEGER NOT NULL DEFAULT 0,
-    claim       TEXT,
-    cost        INTEGER NOT NULL DEFAULT 0,
-    client      TEXT
-);
-CREATE INDEX IF NOT EXISTS jobs_by_status ON jobs(status, seq);
-CREATE INDEX IF NOT EXISTS jobs_by_kind ON jobs(kind, seq);
-CREATE INDEX IF NOT EXISTS jobs_by_claim ON jobs(claim) WHERE claim IS NOT NULL;
-CREATE TABLE IF NOT EXISTS idempotency (
-    key         TEXT PRIMARY KEY,
-    fingerprint TEXT NOT NULL,
-    job_id      TEXT NOT NULL REFERENCES jobs(id) ON DELETE CASCADE,
-    created_at  REAL NOT NULL
-);
-"""
-# Columns added since the first release, for databases created before them.
-_ADDED_COLUMNS = {"cost": "INTEGER NOT NULL DEFAULT 0", "client": "TEXT"}
-# Indexes on added columns come after the columns exist.
-_INDEXES_ON_ADDED = """
-CREATE INDEX IF NOT EXISTS jobs_active_by_client ON jobs(client) WHERE status IN ('queued', 'running');
-"""
-
-_JOB_COLUMNS = "id, kind, status, progress, message, created_at, started_at, finished_at, cost"
-_N_JOB_COLUMNS = 9
-_TERMINAL_SQL = "(" + ", ".join(f"'{status}'" for status in TERMINAL) + ")"
+_JOB_COLUMNS = (jobs.c.id, jobs.c.kind, jobs.c.status, jobs.c.progress, jobs.c.message, jobs.c.created_at,
+                jobs.c.started_at, jobs.c.finished_at, jobs.c.cost, jobs.c.name, jobs.c.tags, jobs.c.outcome)
+_N_JOB_COLUMNS = len(_JOB_COLUMNS)
+_RUNNING = jobs.c.status == "running"
 
 
 class TooManyActiveJobs(Exception):
@@ -110,6 +94,14 @@ class Lanes:
 
 
 @dataclass(frozen=True)
+class Labels:
+    """What a person finds a job by: an optional name and tags, given at submission."""
+
+    name: str | None = None
+    tags: tuple[str, ...] = field(default_factory=tuple)
+
+
+@dataclass(frozen=True)
 class StoredOutcome:
     """What GET .../result needs: the job and whichever document it ended with."""
 
@@ -142,12 +134,13 @@ def _datetime(value: float | None) -> datetime | None:
     return None if value is None else datetime.fromtimestamp(value, tz=UTC)
 
 
-def _job(row: tuple) -> Job:
+def _job(row: Row | tuple) -> Job:
     job_id = row[0]
     base = f"{JOBS_PATH}/{job_id}"
     return Job(
         id=job_id, kind=row[1], status=row[2], progress=row[3], message=row[4],
         created_at=_datetime(row[5]), started_at=_datetime(row[6]), finished_at=_datetime(row[7]), cost=row[8],
+        name=row[9], tags=json.loads(row[10]) if row[10] else [], outcome=row[11],
         links=JobLinks(self=base, result=f"{base}/result", recording=f"{base}/recording.rrd"),
     )
 
@@ -168,68 +161,62 @@ def decode_cursor(cursor: str) -> int:
     return int(cursor, 16)
 
 
-def _like_prefix(prefix: str) -> str:
-    """A LIKE pattern (ESCAPE '\\') matching every string that starts with ``prefix``."""
-    return prefix.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_") + "%"
-
-
-def _requeue(db: sqlite3.Connection, where: str, args: tuple, message: str) -> int:
+def _requeue(db: Connection, where: sa.ColumnElement[bool], message: str) -> int:
     """Queue running jobs again (``where`` picks them): unclaimed, not started, no progress."""
-    cursor = db.execute("UPDATE jobs SET status = 'queued', claim = NULL, started_at = NULL, progress = 0, message = ? "
-                        f"WHERE status = 'running' AND {where}", (message, *args))
-    return cursor.rowcount
+    return db.execute(jobs.update().where(_RUNNING, where).values(
+        status="queued", claim=None, started_at=None, progress=0, message=message)).rowcount
 
 
-def _fail(db: sqlite3.Connection, where: str, args: tuple, problem: dict[str, Any]) -> int:
+def _fail(db: Connection, where: sa.ColumnElement[bool], problem: dict[str, Any]) -> int:
     """Fail running jobs (``where`` picks them) with ``problem``."""
-    cursor = db.execute("UPDATE jobs SET status = 'failed', finished_at = ?, message = ?, problem = ? "
-                        f"WHERE status = 'running' AND {where}",
-                        (time.time(), failure_message(problem), json.dumps(problem), *args))
-    return cursor.rowcount
+    return db.execute(jobs.update().where(_RUNNING, where).values(
+        status="failed", outcome="failed", finished_at=time.time(), message=failure_message(problem),
+        problem=json.dumps(problem))).rowcount
+
+
+def _advisory_lock(db: Connection, key: int) -> None:
+    if db.dialect.name == "postgresql":
+        db.execute(sa.text("SELECT pg_advisory_xact_lock(:key)"), {"key": key})
 
 
 class JobStore:
-    """One instance per process; each thread gets its own connection (sqlite3 objects are per thread)."""
+    """One instance per process, safe to share between its threads (the engine pools connections).
 
-    def __init__(self, path: Path, *, synchronous: Literal["NORMAL", "FULL"] = "FULL") -> None:
-        self.path = Path(path)
-        self.synchronous = synchronous
-        self._local = threading.local()
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        db = self._connection()
-        db.executescript(_SCHEMA)
-        present = {row[1] for row in db.execute("PRAGMA table_info(jobs)")}
-        for name, declaration in _ADDED_COLUMNS.items():
-            if name not in present:
-                db.execute(f"ALTER TABLE jobs ADD COLUMN {name} {declaration}")
-        db.executescript(_INDEXES_ON_ADDED)
+    ``location`` is a database URL (``sqlite:///…``, ``postgresql://…``) or the path of a SQLite file.
+    The schema is migrated to the current revision on opening unless ``migrate`` is False (workers
+    open a store their API has already migrated).
+    """
+
+    def __init__(self, location: str | Path, *, synchronous: Synchronous = "FULL", migrate_schema: bool = True) -> None:
+        if isinstance(location, Path):
+            location = sqlite_url(location)
+        database = sa.make_url(location).database
+        if location.startswith("sqlite") and database and database != ":memory:":
+            Path(database).parent.mkdir(parents=True, exist_ok=True)
+        self.url = location
+        self.engine: Engine = open_engine(location, synchronous=synchronous)
+        self.postgres = self.engine.dialect.name == "postgresql"
+        if migrate_schema:
+            migrate.upgrade(self.engine)
+        self._writer = self.engine.execution_options(**{IMMEDIATE: True})
         self._committer = _GroupCommitter(self)
 
-    def _connection(self) -> sqlite3.Connection:
-        db = getattr(self._local, "db", None)
-        if db is None:
-            db = sqlite3.connect(self.path, isolation_level=None, timeout=30.0)
-            db.execute("PRAGMA journal_mode=WAL")
-            # In WAL mode NORMAL survives a killed process; FULL also survives power loss.
-            db.execute(f"PRAGMA synchronous={self.synchronous}")
-            db.execute("PRAGMA foreign_keys=ON")
-            self._local.db = db
-        return db
+    def _transaction(self) -> Any:
+        """A write transaction (on SQLite, BEGIN IMMEDIATE: the write lock up front)."""
+        return self._writer.begin()
 
-    def _transaction(self) -> _Transaction:
-        return _Transaction(self._connection())
+    def _read(self) -> Any:
+        return self.engine.connect()
 
     def close(self) -> None:
-        db = getattr(self._local, "db", None)
-        if db is not None:
-            db.close()
-            self._local.db = None
+        self.engine.dispose()
 
     # --- the API side -------------------------------------------------------------------------
 
     def submit(self, kind: JobKind, request: str, options: dict[str, Any], *,
                idempotency_key: str | None = None, fingerprint: str | None = None,
-               cost: int = 0, client: str | None = None, max_active: int = 0) -> tuple[Job, bool]:
+               cost: int = 0, client: str | None = None, max_active: int = 0,
+               labels: Labels | None = None) -> tuple[Job, bool]:
         """Queue a job; with a key already used, return its job instead. Returns (job, created).
 
         With ``max_active``, a ``client`` that already has that many queued or running jobs gets
@@ -237,163 +224,181 @@ class JobStore:
         share one transaction, so one commit (one fsync under FULL) serves many.
         """
         return self.submit_future(kind, request, options, idempotency_key=idempotency_key, fingerprint=fingerprint,
-                                  cost=cost, client=client, max_active=max_active).result()
+                                  cost=cost, client=client, max_active=max_active, labels=labels).result()
 
     def submit_future(self, kind: JobKind, request: str, options: dict[str, Any], *,
                       idempotency_key: str | None = None, fingerprint: str | None = None,
-                      cost: int = 0, client: str | None = None, max_active: int = 0) -> Future:
+                      cost: int = 0, client: str | None = None, max_active: int = 0,
+                      labels: Labels | None = None) -> Future:
         """``submit`` without waiting: a future of its (job, created), set once the batch has committed."""
         return self._committer.submit(_Submission(kind, request, options, idempotency_key, fingerprint,
-                                                  cost, client, max_active))
+                                                  cost, client, max_active, labels or Labels()))
 
     @classmethod
-    def _insert(cls, db: sqlite3.Connection, item: _Submission) -> tuple[Job, bool]:
+    def _insert(cls, db: Connection, item: _Submission) -> tuple[Job, bool]:
         if item.key is not None:
-            row = db.execute("SELECT fingerprint, job_id FROM idempotency WHERE key = ?", (item.key,)).fetchone()
+            row = db.execute(sa.select(idempotency.c.fingerprint, idempotency.c.job_id)
+                             .where(idempotency.c.key == item.key)).first()
             if row is not None:
                 if row[0] != item.fingerprint:
                     raise IdempotencyMismatch(item.key, row[1])
                 return cls._job_in(db, row[1]), False
         if item.max_active and item.client is not None:
             # In the batch's transaction: submissions batched together count each other.
-            active = db.execute("SELECT COUNT(*) FROM jobs WHERE client = ? AND status IN ('queued', 'running')",
-                                (item.client,)).fetchone()[0]
+            active = db.execute(sa.select(sa.func.count()).select_from(jobs)
+                                .where(jobs.c.client == item.client, jobs.c.status.in_(ACTIVE))).scalar_one()
             if active >= item.max_active:
                 raise TooManyActiveJobs(active, item.max_active)
         job_id, now = str(uuid.uuid4()), time.time()
-        db.execute(
-            "INSERT INTO jobs (id, kind, status, created_at, request, options, cost, client) "
-            "VALUES (?, ?, 'queued', ?, ?, ?, ?, ?)",
-            (job_id, item.kind, now, item.request, json.dumps(item.options), item.cost, item.client),
-        )
+        tags = list(dict.fromkeys(item.labels.tags))  # in the order given, each once
+        db.execute(jobs.insert().values(
+            id=job_id, kind=item.kind, status="queued", created_at=now, request=item.request,
+            options=json.dumps(item.options), cost=item.cost, client=item.client,
+            name=item.labels.name, tags=json.dumps(tags)))
+        if tags:
+            db.execute(job_tags.insert(), [{"job_id": job_id, "tag": tag} for tag in tags])
         if item.key is not None:
-            db.execute("INSERT INTO idempotency (key, fingerprint, job_id, created_at) VALUES (?, ?, ?, ?)",
-                       (item.key, item.fingerprint, job_id, now))
+            db.execute(idempotency.insert().values(key=item.key, fingerprint=item.fingerprint, job_id=job_id, created_at=now))
         return cls._job_in(db, job_id), True
 
     def get(self, job_id: str) -> Job | None:
-        return self._get(self._connection(), job_id)
+        with self._read() as db:
+            return self._get(db, job_id)
 
     @classmethod
-    def _job_in(cls, db: sqlite3.Connection, job_id: str) -> Job:
+    def _job_in(cls, db: Connection, job_id: str) -> Job:
         """A job this transaction has just written or found: it exists."""
         job = cls._get(db, job_id)
         assert job is not None, job_id
         return job
 
     @staticmethod
-    def _get(db: sqlite3.Connection, job_id: str) -> Job | None:
-        row = db.execute(f"SELECT {_JOB_COLUMNS} FROM jobs WHERE id = ?", (job_id,)).fetchone()
+    def _get(db: Connection, job_id: str) -> Job | None:
+        row = db.execute(sa.select(*_JOB_COLUMNS).where(jobs.c.id == job_id)).first()
         return None if row is None else _job(row)
 
-    def page(self, *, status: JobStatus | None = None, kind: JobKind | None = None,
+    def page(self, *, status: JobStatus | None = None, kind: JobKind | None = None, name: str | None = None,
+             tag: str | None = None, outcome: JobOutcome | None = None,
              limit: int = 50, cursor: str | None = None) -> JobPage:
-        """Newest first. ``cursor`` is the ``next_cursor`` of the previous page (InvalidCursor if forged)."""
-        where: list[str] = []
-        args: list[object] = []
+        """Newest first, filtered by every criterion given. ``cursor`` is the ``next_cursor`` of the
+        previous page (InvalidCursor if forged)."""
+        query = sa.select(*_JOB_COLUMNS, jobs.c.seq)
         if status is not None:
-            where.append("status = ?")
-            args.append(status)
+            query = query.where(jobs.c.status == status)
         if kind is not None:
-            where.append("kind = ?")
-            args.append(kind)
+            query = query.where(jobs.c.kind == kind)
+        if name is not None:
+            query = query.where(jobs.c.name == name)
+        if outcome is not None:
+            query = query.where(jobs.c.outcome == outcome)
+        if tag is not None:
+            query = query.where(sa.exists().where(job_tags.c.job_id == jobs.c.id, job_tags.c.tag == tag))
         if cursor is not None:
-            where.append("seq < ?")
-            args.append(decode_cursor(cursor))
-        clause = f"WHERE {' AND '.join(where)}" if where else ""
-        rows = self._connection().execute(
-            f"SELECT {_JOB_COLUMNS}, seq FROM jobs {clause} ORDER BY seq DESC LIMIT ?", (*args, limit + 1)
-        ).fetchall()
+            query = query.where(jobs.c.seq < decode_cursor(cursor))
+        with self._read() as db:
+            rows = db.execute(query.order_by(jobs.c.seq.desc()).limit(limit + 1)).all()
         more = len(rows) > limit
         rows = rows[:limit]
         return JobPage(data=[_job(row) for row in rows], next_cursor=encode_cursor(rows[-1][-1]) if more else None)
 
     def outcome(self, job_id: str) -> StoredOutcome | None:
-        row = self._connection().execute(f"SELECT {_JOB_COLUMNS}, result, problem FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        with self._read() as db:
+            row = db.execute(sa.select(*_JOB_COLUMNS, jobs.c.result, jobs.c.problem).where(jobs.c.id == job_id)).first()
         return None if row is None else StoredOutcome(_job(row), *row[_N_JOB_COLUMNS:])
 
     def recording_of(self, job_id: str) -> StoredRecording | None:
-        row = self._connection().execute(f"SELECT {_JOB_COLUMNS}, request, result FROM jobs WHERE id = ?", (job_id,)).fetchone()
+        with self._read() as db:
+            row = db.execute(sa.select(*_JOB_COLUMNS, jobs.c.request, jobs.c.result).where(jobs.c.id == job_id)).first()
         return None if row is None else StoredRecording(_job(row), *row[_N_JOB_COLUMNS:])
 
     def cancel(self, job_id: str) -> Cancelled | None:
         """Queued or running -> cancelled at once. None if there is no such job."""
         with self._transaction() as db:
-            row = db.execute("SELECT status, claim FROM jobs WHERE id = ?", (job_id,)).fetchone()
+            # FOR UPDATE (PostgreSQL): a worker finishing the run meanwhile waits for this decision.
+            row = db.execute(sa.select(jobs.c.status, jobs.c.claim).where(jobs.c.id == job_id).with_for_update()).first()
             if row is None:
                 return None
             if row[0] in ACTIVE:
-                db.execute(
-                    "UPDATE jobs SET status = 'cancelled', finished_at = ?, message = 'cancelled by request' WHERE id = ?",
-                    (time.time(), job_id),
-                )
+                db.execute(jobs.update().where(jobs.c.id == job_id, jobs.c.status.in_(ACTIVE))
+                           .values(status="cancelled", finished_at=time.time(), message="cancelled by request"))
             return Cancelled(job=self._job_in(db, job_id), previous=row[0], claim=row[1])
 
+    def is_cancelled(self, job_id: str) -> bool:
+        """Whether the job was cancelled (or deleted): what a run checks between its steps."""
+        with self._read() as db:
+            status = db.execute(sa.select(jobs.c.status).where(jobs.c.id == job_id)).scalar()
+        return status in (None, "cancelled")
+
     def delete(self, job_id: str) -> bool:
-        """Remove a finished job with its result and idempotency keys; False if there was none."""
+        """Remove a job with its result, tags and idempotency keys; False if there was none."""
         with self._transaction() as db:
-            return db.execute("DELETE FROM jobs WHERE id = ? RETURNING id", (job_id,)).fetchone() is not None
+            return db.execute(jobs.delete().where(jobs.c.id == job_id).returning(jobs.c.id)).first() is not None
 
     def counts(self) -> dict[tuple[str, str], int]:
-        rows = self._connection().execute("SELECT kind, status, COUNT(*) FROM jobs GROUP BY kind, status").fetchall()
+        with self._read() as db:
+            rows = db.execute(sa.select(jobs.c.kind, jobs.c.status, sa.func.count()).group_by(jobs.c.kind, jobs.c.status)).all()
         return {(kind, status): count for kind, status, count in rows}
 
     def ping(self) -> None:
-        self._connection().execute("SELECT 1 FROM jobs LIMIT 1").fetchall()
+        with self._read() as db:
+            db.execute(sa.select(jobs.c.seq).limit(1)).all()
 
     # --- the worker side ----------------------------------------------------------------------
 
     def claim(self, worker: str, lanes: Lanes | None = None) -> ClaimedJob | None:
         """Take the oldest queued job this worker may run (see Lanes), or None."""
-        return self._claim(self._connection(), worker, lanes)
+        with self._transaction() as db:
+            return self._claim(db, worker, lanes)
 
     @staticmethod
-    def _claim(db: sqlite3.Connection, worker: str, lanes: Lanes | None) -> ClaimedJob | None:
+    def _claim(db: Connection, worker: str, lanes: Lanes | None) -> ClaimedJob | None:
+        _advisory_lock(db, _CLAIM_LOCK_KEY)
         token = f"{worker}:{uuid.uuid4().hex[:12]}"
+        oldest = sa.select(jobs.c.seq).where(jobs.c.status == "queued")
+        if lanes is not None:
+            running_big = (sa.select(sa.func.count()).select_from(jobs)
+                           .where(_RUNNING, jobs.c.cost >= lanes.big_cost).scalar_subquery())
+            oldest = oldest.where(sa.or_(jobs.c.cost < lanes.big_cost, running_big < lanes.big_slots))
         # One statement, so the count of running big jobs and the claim are one atomic write.
-        eligible = "" if lanes is None else (
-            "AND (cost < :big OR (SELECT COUNT(*) FROM jobs WHERE status = 'running' AND cost >= :big) < :slots) ")
         row = db.execute(
-            "UPDATE jobs SET status = 'running', started_at = :now, claim = :claim, attempts = attempts + 1, "
-            "progress = 0, message = 'running' "
-            f"WHERE seq = (SELECT seq FROM jobs WHERE status = 'queued' {eligible}ORDER BY seq LIMIT 1) "
-            "RETURNING id, kind, request, options, cost, created_at",
-            {"now": time.time(), "claim": token, "big": 0 if lanes is None else lanes.big_cost,
-             "slots": 0 if lanes is None else lanes.big_slots},
-        ).fetchone()
+            jobs.update()
+            .where(jobs.c.seq == oldest.order_by(jobs.c.seq).limit(1).scalar_subquery(), jobs.c.status == "queued")
+            .values(status="running", started_at=time.time(), claim=token, attempts=jobs.c.attempts + 1,
+                    progress=0, message="running")
+            .returning(jobs.c.id, jobs.c.kind, jobs.c.request, jobs.c.options, jobs.c.cost, jobs.c.created_at)
+        ).first()
         if row is None:
             return None
         return ClaimedJob(id=row[0], kind=row[1], request=row[2], options=json.loads(row[3]), claim=token,
                           cost=row[4], created_at=row[5])
 
     def report_progress(self, claim: str, fraction: float, message: str) -> bool:
-        cursor = self._connection().execute(
-            "UPDATE jobs SET progress = ?, message = ? WHERE claim = ? AND status = 'running'",
-            (min(max(fraction, 0.0), 1.0), message, claim),
-        )
-        return cursor.rowcount == 1
+        with self._transaction() as db:
+            return db.execute(jobs.update().where(jobs.c.claim == claim, _RUNNING)
+                              .values(progress=min(max(fraction, 0.0), 1.0), message=message)).rowcount == 1
 
     def finish(self, claim: str, status: JobStatus, message: str, *, result: str | None = None,
-               problem: dict[str, Any] | None = None) -> bool:
+               problem: dict[str, Any] | None = None, outcome: JobOutcome | None = None) -> bool:
         """Record the end of a run; False when the job is no longer this run's (cancelled meanwhile)."""
-        return self._finish(self._connection(), claim, status, message, result, problem)
+        with self._transaction() as db:
+            return self._finish(db, claim, status, message, result, problem, outcome)
 
     def finish_and_claim(self, claim: str, status: JobStatus, message: str, *, worker: str, lanes: Lanes | None,
-                         result: str | None = None, problem: dict[str, Any] | None = None) -> tuple[bool, ClaimedJob | None]:
+                         result: str | None = None, problem: dict[str, Any] | None = None,
+                         outcome: JobOutcome | None = None) -> tuple[bool, ClaimedJob | None]:
         """``finish`` this run and ``claim`` the worker's next job in one transaction: one commit per job, not two."""
         with self._transaction() as db:
-            stored = self._finish(db, claim, status, message, result, problem)
+            stored = self._finish(db, claim, status, message, result, problem, outcome)
             return stored, self._claim(db, worker, lanes)
 
     @staticmethod
-    def _finish(db: sqlite3.Connection, claim: str, status: JobStatus, message: str, result: str | None,
-                problem: dict[str, Any] | None) -> bool:
-        cursor = db.execute(
-            "UPDATE jobs SET status = ?, progress = 1, message = ?, finished_at = ?, result = ?, problem = ? "
-            "WHERE claim = ? AND status = 'running'",
-            (status, message, time.time(), result, None if problem is None else json.dumps(problem), claim),
-        )
-        return cursor.rowcount == 1
+    def _finish(db: Connection, claim: str, status: JobStatus, message: str, result: str | None,
+                problem: dict[str, Any] | None, outcome: JobOutcome | None) -> bool:
+        if outcome is None and status == "failed":
+            outcome = "failed"
+        return db.execute(jobs.update().where(jobs.c.claim == claim, _RUNNING).values(
+            status=status, progress=1, message=message, finished_at=time.time(), result=result,
+            problem=None if problem is None else json.dumps(problem), outcome=outcome)).rowcount == 1
 
     # --- the supervisor side ------------------------------------------------------------------
 
@@ -402,30 +407,32 @@ class JobStore:
 
     def running_jobs(self, worker: str) -> list[tuple[str, str]]:
         """(claim, job id) of the runs ``worker`` holds."""
-        rows = self._connection().execute(
-            "SELECT claim, id FROM jobs WHERE status = 'running' AND claim LIKE ? ESCAPE '\\'", (_like_prefix(worker + ":"),),
-        ).fetchall()
+        with self._read() as db:
+            rows = db.execute(sa.select(jobs.c.claim, jobs.c.id)
+                              .where(_RUNNING, jobs.c.claim.startswith(worker + ":", autoescape=True))).all()
         return [(row[0], row[1]) for row in rows]
 
     def release(self, claim: str, *, max_attempts: int, problem: dict[str, Any], count_attempt: bool = True) -> JobStatus | None:
         """A run ended without finishing (its worker died): queue it again, or fail it after max_attempts."""
         with self._transaction() as db:
-            row = db.execute("SELECT id, attempts FROM jobs WHERE claim = ? AND status = 'running'", (claim,)).fetchone()
+            row = db.execute(sa.select(jobs.c.id, jobs.c.attempts).where(jobs.c.claim == claim, _RUNNING)
+                             .with_for_update()).first()
             if row is None:
                 return None
             job_id, attempts = row
             if not count_attempt:
-                db.execute("UPDATE jobs SET attempts = attempts - 1 WHERE id = ?", (job_id,))
+                db.execute(jobs.update().where(jobs.c.id == job_id).values(attempts=jobs.c.attempts - 1))
                 attempts -= 1
             if attempts < max_attempts:
-                _requeue(db, "id = ?", (job_id,), "re-queued: its worker stopped")
+                _requeue(db, jobs.c.id == job_id, "re-queued: its worker stopped")
                 return "queued"
-            _fail(db, "id = ?", (job_id,), problem)
+            _fail(db, jobs.c.id == job_id, problem)
             return "failed"
 
     def fail(self, claim: str, problem: dict[str, Any]) -> bool:
         """Fail this run's job; False when the job is no longer this run's (finished or cancelled meanwhile)."""
-        return _fail(self._connection(), "claim = ?", (claim,), problem) == 1
+        with self._transaction() as db:
+            return _fail(db, jobs.c.claim == claim, problem) == 1
 
     def requeue_interrupted(self, *, max_attempts: int, problem: dict[str, Any], boot: str | None = None) -> tuple[int, int]:
         """At start-up no run of an earlier boot can be alive (one server per data directory): every
@@ -435,26 +442,24 @@ class JobStore:
         of the whole server. Such a run counts as an attempt: a job that takes the server down with it
         runs again until ``max_attempts``, then fails with ``problem``. Returns (re-queued, failed).
         """
-        where: str = "1"
-        args: tuple[str, ...] = ()
+        where: sa.ColumnElement[bool] = sa.true()
         if boot is not None:
-            where, args = "(claim IS NULL OR claim NOT LIKE ? ESCAPE '\\')", (_like_prefix(boot),)
+            where = sa.or_(jobs.c.claim.is_(None), sa.not_(jobs.c.claim.startswith(boot, autoescape=True)))
         with self._transaction() as db:
-            requeued = _requeue(db, f"attempts < ? AND {where}", (max_attempts, *args), "re-queued after a restart")
-            failed = _fail(db, where, args, problem)
+            requeued = _requeue(db, sa.and_(jobs.c.attempts < max_attempts, where), "re-queued after a restart")
+            failed = _fail(db, where, problem)
         return requeued, failed
 
     def has_queued(self) -> bool:
         """Whether any job is queued: a read, so idle workers poll without taking the write lock."""
-        return self._connection().execute("SELECT 1 FROM jobs WHERE status = 'queued' LIMIT 1").fetchone() is not None
+        with self._read() as db:
+            return db.execute(sa.select(jobs.c.seq).where(jobs.c.status == "queued").limit(1)).first() is not None
 
     def purge_finished_before(self, cutoff: float) -> list[str]:
         """Delete terminal jobs finished before ``cutoff`` (unix s); returns their ids."""
         with self._transaction() as db:
-            rows = db.execute(
-                f"DELETE FROM jobs WHERE status IN {_TERMINAL_SQL} AND finished_at < ? RETURNING id",
-                (cutoff,),
-            ).fetchall()
+            rows = db.execute(jobs.delete().where(jobs.c.status.in_(TERMINAL), jobs.c.finished_at < cutoff)
+                              .returning(jobs.c.id)).all()
         return [row[0] for row in rows]
 
 
@@ -468,6 +473,7 @@ class _Submission:
     cost: int = 0
     client: str | None = None
     max_active: int = 0
+    labels: Labels = field(default_factory=Labels)
 
 
 class _GroupCommitter:
@@ -513,10 +519,12 @@ class _GroupCommitter:
         outcomes: list[tuple[Future, tuple[Job, bool] | BaseException]] = []
         try:
             with self.store._transaction() as db:
+                _advisory_lock(db, _SUBMIT_LOCK_KEY)
                 for item, future in batch:
                     try:
+                        # A savepoint per refusal would cost a round trip each; a refusal writes nothing.
                         outcomes.append((future, self.store._insert(db, item)))
-                    except (IdempotencyMismatch, TooManyActiveJobs) as refusal:  # writes nothing for this one
+                    except (IdempotencyMismatch, TooManyActiveJobs) as refusal:
                         outcomes.append((future, refusal))
         except Exception as error:  # the transaction rolled back: nobody's job was queued
             for _, future in batch:
@@ -527,28 +535,3 @@ class _GroupCommitter:
                 future.set_exception(outcome)
             else:
                 future.set_result(outcome)
-
-
-class _Transaction:
-    """BEGIN IMMEDIATE takes the write lock up front, so read-then-write never deadlocks on upgrade."""
-
-    def __init__(self, db: sqlite3.Connection) -> None:
-        self.db = db
-
-    def __enter__(self) -> sqlite3.Connection:
-        self.db.execute("BEGIN IMMEDIATE")
-        return self.db
-
-    def __exit__(self, kind: type[BaseException] | None, *_: object) -> None:
-        if kind is not None:
-            self.db.execute("ROLLBACK")
-            return
-        try:
-            self.db.execute("COMMIT")
-        except BaseException:
-            # A failed COMMIT (disk full, I/O error, a deferred constraint) can leave the transaction
-            # open; this connection is reused, so roll it back or every later BEGIN fails.
-            if self.db.in_transaction:
-                self.db.execute("ROLLBACK")
-            raise
-

@@ -33,7 +33,6 @@ import multiprocessing
 import multiprocessing.connection
 import os
 import signal
-import sqlite3
 import threading
 import time
 import uuid
@@ -45,12 +44,14 @@ from typing import Any
 
 from core.errors import ForwardSolveError, SolverFaultError
 from schemas import JobStatus, LearnRequest, Scenario, ScenarioLimits
+from schemas.job import JobOutcome
+from service.lock import DatabasePoolLock
 from service.logs import job_event
 from service.metrics import Metrics
 from service.problems import JobTimedOut, WorkerCrashed, failure, failure_message
 from service.recorder import PARTIAL_SUFFIX, recording_path
 from service.settings import Settings
-from service.store import ClaimedJob, JobStore, Lanes
+from service.store import ClaimedJob, JobStore, Lanes, StorageError
 
 _IDLE_POLL_S = 0.5
 _PROGRESS_INTERVAL_S = 0.25
@@ -69,7 +70,8 @@ _log = logging.getLogger("keepout.workers")
 class WorkerConfig:
     """What a worker process needs, picklable for the spawn start method."""
 
-    database_path: Path
+    database_url: str
+    data_dir: Path
     limits: ScenarioLimits
     log_level: str
     shape_cache_mb: float = 1024.0
@@ -79,7 +81,7 @@ class WorkerConfig:
 
     @classmethod
     def of(cls, settings: Settings) -> WorkerConfig:
-        return cls(database_path=settings.database_path, limits=settings.limits, log_level=settings.log_level,
+        return cls(database_url=settings.store_url, data_dir=settings.data_dir, limits=settings.limits, log_level=settings.log_level,
                    shape_cache_mb=settings.shape_cache_mb,
                    lanes=Lanes(big_cost=settings.big_job_cost, big_slots=settings.big_lane_workers),
                    max_jobs=settings.worker_max_jobs, max_rss_mb=settings.worker_max_rss_mb)
@@ -167,10 +169,14 @@ class WorkerPool:
         self._thread: threading.Thread | None = None
         self._next_housekeeping = 0.0
         self._storage = _Throttled(_log)
+        self._database_lock: DatabasePoolLock | None = None
 
     # --- called from the API --------------------------------------------------------------------
 
     def start(self) -> None:
+        if self.settings.shared_store and self.settings.workers > 0:
+            # Raises DatabaseInUse: a second pool would re-queue this one's running jobs below.
+            self._database_lock = DatabasePoolLock(self.store.engine).acquire()
         self.settings.recordings_dir.mkdir(parents=True, exist_ok=True)
         _sweep_partials(self.settings.recordings_dir, older_than_s=0.0)  # no run is alive yet
         self._requeue_pending = True
@@ -197,10 +203,13 @@ class WorkerPool:
             try:
                 for claim in self.store.running_claims(worker.name):
                     self.store.release(claim, max_attempts=self.settings.max_attempts, problem={}, count_attempt=False)
-            except sqlite3.Error as error:
+            except StorageError as error:
                 _log.warning("could not re-queue the runs of worker %s at stop: %s", worker.name, error)
             worker.conn.close()
         self.metrics.workers_alive.set(0)
+        if self._database_lock is not None:
+            self._database_lock.release()
+            self._database_lock = None
 
     def notify(self) -> None:
         """A job was queued: wake one idle worker."""
@@ -378,7 +387,7 @@ class WorkerPool:
             # This boot's own runs (claimed by workers started meanwhile) are alive: left alone.
             requeued, failed = self.store.requeue_interrupted(max_attempts=self.settings.max_attempts, problem=crashed,
                                                               boot=f"{self._boot}.")
-        except sqlite3.Error as error:
+        except StorageError as error:
             self._storage.trouble("re-queueing the runs interrupted by the previous stop", error)
             return
         self._requeue_pending = False
@@ -393,7 +402,7 @@ class WorkerPool:
         for name in list(self._unreleased):
             try:
                 self._release_runs(name)
-            except sqlite3.Error as error:
+            except StorageError as error:
                 self._storage.trouble(f"re-queueing the runs of exited worker {name}", error)
                 return
         if not self._requeue_pending and not self._unreleased:
@@ -412,7 +421,7 @@ class WorkerPool:
             try:
                 # Fenced on the claim: False when the run finished meanwhile, and then its worker is left alone.
                 failed = self.store.fail(run.claim, timed_out)
-            except sqlite3.Error as error:
+            except StorageError as error:
                 self._storage.trouble(f"failing the overdue job {run.job_id}", error)
                 continue
             if failed:
@@ -431,7 +440,7 @@ class WorkerPool:
         if days is not None:
             try:
                 purged = self.store.purge_finished_before(time.time() - days * 86400.0)
-            except sqlite3.Error as error:
+            except StorageError as error:
                 self._storage.trouble("purging jobs past retention", error)
                 return
             for job_id in purged:
@@ -493,12 +502,12 @@ def worker_main(name: str, config: WorkerConfig, conn: Connection, wake: Any, pa
 
     # The kernels load (or, on a fresh install, compile: one worker compiles, the others wait on the
     # lock and load its cache) in the background; meanwhile jobs are answered by the other paths.
-    core.warm_up(background=True, lock_path=config.database_path.parent / KERNELS_LOCK)
+    core.warm_up(background=True, lock_path=config.data_dir / KERNELS_LOCK)
     from core.forward.shape_cache import SHAPE_CACHE
 
     SHAPE_CACHE.set_budget_mb(config.shape_cache_mb)
 
-    store = JobStore(config.database_path, synchronous="NORMAL")
+    store = JobStore(config.database_url, synchronous="NORMAL", migrate_schema=False)
     storage = _Throttled(_log)
     conn.send(("ready",))
     jobs_run, job, retiring = 0, None, None
@@ -513,7 +522,7 @@ def worker_main(name: str, config: WorkerConfig, conn: Connection, wake: Any, pa
         if job is None:
             try:
                 job = store.claim(name, config.lanes) if store.has_queued() else None
-            except sqlite3.Error as error:  # e.g. the disk is full: claiming is a write
+            except StorageError as error:  # e.g. the disk is full: claiming is a write
                 storage.trouble("claiming a job", error)
                 time.sleep(_STORAGE_RETRY_MAX_S)
                 continue
@@ -562,6 +571,7 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *, on_stall:
 
     started = time.perf_counter()
     status: JobStatus
+    outcome: JobOutcome
     solve_s: float | None = None
     result_json: str | None = None
     problem: dict[str, Any] | None = None
@@ -584,29 +594,50 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *, on_stall:
             problem = failure(SolverFaultError(result.message) if job.kind == "solve" else ForwardSolveError(result.message))
         else:
             status = "succeeded"
+        outcome = job_outcome(result.status)
     except Exception as exc:  # a job's failure is data for the client, not a crash of the worker
         _log.warning("job %s failed", job.id, exc_info=True)
         problem = failure(exc, job_id=job.id)
-        status, message = "failed", failure_message(problem)
+        status, message, outcome = "failed", failure_message(problem), "failed"
     worker = claim_next() if claim_next is not None else None
-    stored, next_job = _store_outcome(store, job, status, message, result_json, problem, on_stall, worker, config.lanes)
+    stored, next_job = _store_outcome(store, job, _Ending(status, message, result_json, problem, outcome), on_stall,
+                                      worker, config.lanes)
     return Outcome(status=status if stored else "cancelled", solve_s=solve_s, run_s=time.perf_counter() - started,
                    next_job=next_job)
 
 
-def _store_outcome(store: JobStore, job: ClaimedJob, status: JobStatus, message: str, result: str | None,
-                   problem: dict[str, Any] | None, on_stall: Callable[[], None] | None,
+def job_outcome(result_status: str) -> JobOutcome:
+    """The job's outcome from its result's status: a solve's own (solved, infeasible, failed); a learn
+    that produced values (converged, or stopped at max_iterations) counts as solved."""
+    if result_status in ("solved", "infeasible", "failed"):
+        return result_status  # type: ignore[return-value]  # narrowed by the test above
+    return "solved"
+
+
+@dataclass(frozen=True)
+class _Ending:
+    """How a run ended, as the store records it."""
+
+    status: JobStatus
+    message: str
+    result: str | None
+    problem: dict[str, Any] | None
+    outcome: JobOutcome
+
+
+def _store_outcome(store: JobStore, job: ClaimedJob, ending: _Ending, on_stall: Callable[[], None] | None,
                    worker: str | None, lanes: Lanes | None) -> tuple[bool, ClaimedJob | None]:
     delay_s = _STORAGE_RETRY_FIRST_S
     storage = _Throttled(_log)
+    fields: dict[str, Any] = {"result": ending.result, "problem": ending.problem, "outcome": ending.outcome}
     while True:
         try:
             if worker is None:
-                stored, next_job = store.finish(job.claim, status, message, result=result, problem=problem), None
+                stored, next_job = store.finish(job.claim, ending.status, ending.message, **fields), None
             else:
-                stored, next_job = store.finish_and_claim(job.claim, status, message, worker=worker, lanes=lanes,
-                                                          result=result, problem=problem)
-        except sqlite3.Error as error:
+                stored, next_job = store.finish_and_claim(job.claim, ending.status, ending.message, worker=worker,
+                                                          lanes=lanes, **fields)
+        except StorageError as error:
             if on_stall is not None:
                 on_stall()
                 on_stall = None
@@ -633,5 +664,5 @@ class _ProgressReporter:
             self._last = now
             try:
                 self.store.report_progress(self.claim, self._fraction, message)
-            except sqlite3.Error:
+            except StorageError:
                 pass  # progress is advisory: a store that cannot take it now must not fail the job

@@ -14,8 +14,10 @@ import time
 from datetime import datetime
 
 import httpx
+import pytest
 
 from tests.builders import paper_scenario
+from tests.service.databases import postgres_schema
 from tests.service.scenarios import paper_learn_request
 from tests.service.server import API_KEY, ROOT, Server, free_port, metric, pid_alive, submit, wait_for
 
@@ -44,8 +46,19 @@ def assert_finished_with_a_result(client, job: dict) -> None:
     assert client.get(job["links"]["recording"]).status_code == 200
 
 
-def test_kill9_with_queued_and_running_jobs_then_restart_finishes_them_all(tmp_path):
-    server = Server(data_dir=tmp_path / "data", workers=1, env={"KEEPOUT_API_KEY": API_KEY}).start()
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.reliability)])
+def store_env(request) -> dict[str, str]:
+    """The server's job store: the embedded SQLite (everyday suite), or a fresh schema of the real
+    PostgreSQL (the long pass)."""
+    if request.param == "sqlite":
+        yield {}
+    else:
+        with postgres_schema() as url:
+            yield {"KEEPOUT_DATABASE_URL": url}
+
+
+def test_kill9_with_queued_and_running_jobs_then_restart_finishes_them_all(tmp_path, store_env):
+    server = Server(data_dir=tmp_path / "data", workers=1, env={"KEEPOUT_API_KEY": API_KEY, **store_env}).start()
     try:
         with server.client(api_key=API_KEY) as client:
             running = submit(client, "/v1/learn", long_learn())["id"]
@@ -107,3 +120,23 @@ def test_a_second_server_on_the_same_data_directory_refuses_to_start(tmp_path):
         assert first.process.poll() is None and httpx.get(f"{first.base_url}/readyz").status_code == 200
     finally:
         first.stop()
+
+
+@pytest.mark.reliability
+def test_on_postgresql_any_replica_answers_for_any_job_and_a_second_pool_is_refused(tmp_path):
+    with postgres_schema() as url:
+        env = {"KEEPOUT_API_KEY": API_KEY, "KEEPOUT_DATABASE_URL": url}
+        pool = Server(data_dir=tmp_path / "a", workers=1, env=env).start()
+        replica = Server(data_dir=tmp_path / "b", workers=0, env=env).start()  # an API replica: no pool of its own
+        try:
+            with replica.client(api_key=API_KEY) as via_replica, pool.client(api_key=API_KEY) as via_pool:
+                job = submit(via_replica, "/v1/solve", paper_scenario())["id"]
+                assert_finished_with_a_result(via_replica, wait_for(via_pool, job, timeout=EVENT_TIMEOUT_S))
+            second = subprocess.run(
+                [sys.executable, "-m", "service.cli", "serve", "--port", str(free_port()), "--data-dir", str(tmp_path / "c"),
+                 "--workers", "1"], cwd=ROOT, capture_output=True, text=True, timeout=60,
+                env={**os.environ, "KEEPOUT_LOG_LEVEL": "warning", **env})
+            assert second.returncode != 0 and "another keepout serve runs a worker pool" in second.stderr, second.stderr[-2000:]
+        finally:
+            replica.stop()
+            pool.stop()

@@ -4,17 +4,16 @@ and that a store it cannot write (a full disk) never stops it from replacing wor
 from __future__ import annotations
 
 import os
-import sqlite3
 import time
 
 import pytest
 
 from service.metrics import Metrics
 from service.settings import Settings
-from service.store import JobStore
+from service.store import JobStore, StorageError
 from service.workers import WorkerPool, _Run, _Worker
 
-DISK_FULL = sqlite3.OperationalError("database or disk is full")
+DISK_FULL = StorageError("database or disk is full", full=True)
 
 
 class _FakeProcess:
@@ -44,7 +43,7 @@ class _FakeConn:
 def pool(tmp_path) -> WorkerPool:
     settings = Settings(data_dir=tmp_path / "data", workers=0, job_timeout_s=5.0, job_timeout_min_s=1.0,
                         job_timeout_ms_per_cost=1.0)
-    store = JobStore(settings.database_path, synchronous="NORMAL")
+    store = JobStore(settings.store_url, synchronous="NORMAL")
     return WorkerPool(settings, store, Metrics(store))
 
 

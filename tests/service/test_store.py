@@ -1,7 +1,9 @@
-"""The job store on its own: fencing of worker writes, cancel, re-queue after a crash, retention, idempotency."""
+"""The job store on its own: fencing of worker writes, cancel, re-queue after a crash, retention, idempotency,
+names, tags and outcomes; on SQLite and on the real PostgreSQL alike (each test on a fresh database)."""
 
 from __future__ import annotations
 
+import json
 import sqlite3
 import threading
 import time
@@ -9,20 +11,32 @@ from concurrent.futures import Future
 
 import pytest
 
+from service.storage import migrate
 from service.store import (
     IdempotencyMismatch,
     JobStore,
+    Labels,
     Lanes,
+    StorageError,
     TooManyActiveJobs,
     _Submission,
     decode_cursor,
     encode_cursor,
 )
+from tests.service.databases import BACKENDS, database_url
+
+
+@pytest.fixture(params=BACKENDS)
+def url(request, tmp_path) -> str:
+    with database_url(request.param, tmp_path) as location:
+        yield location
 
 
 @pytest.fixture
-def store(tmp_path) -> JobStore:
-    return JobStore(tmp_path / "jobs.sqlite3", synchronous="NORMAL")
+def store(url) -> JobStore:
+    opened = JobStore(url, synchronous="NORMAL")
+    yield opened
+    opened.close()
 
 
 def queue(store: JobStore, n: int = 1) -> list[str]:
@@ -154,16 +168,40 @@ def test_a_store_made_before_cost_and_client_columns_gains_them(tmp_path):
     store = JobStore(path, synchronous="NORMAL")
     assert store.get("old").cost == 0
     assert store.submit("solve", "{}", {}, cost=7, client="a")[0].cost == 7
+    assert migrate.current(store.engine) == migrate.head()
 
 
-def test_a_failed_commit_rolls_back_and_leaves_the_store_usable(store):
-    with pytest.raises(sqlite3.IntegrityError):
+def test_a_store_made_before_names_and_outcomes_gains_them_with_outcomes_of_finished_jobs(tmp_path):
+    path = tmp_path / "before-labels.sqlite3"
+    store = JobStore(path, synchronous="NORMAL")
+    with store.engine.begin() as db:  # back to revision 0001: what a store of the previous release holds
+        db.exec_driver_sql("DROP TABLE job_tags")
+        for index in ("jobs_by_name", "jobs_by_outcome"):
+            db.exec_driver_sql(f"DROP INDEX {index}")
+        for column in ("name", "tags", "outcome"):
+            db.exec_driver_sql(f"ALTER TABLE jobs DROP COLUMN {column}")
+        db.exec_driver_sql("UPDATE alembic_version SET version_num = '0001'")
+        for job_id, kind, status, result in (("a", "solve", "succeeded", {"status": "infeasible"}),
+                                             ("b", "learn", "succeeded", {"status": "converged"}),
+                                             ("c", "solve", "failed", None), ("d", "solve", "queued", None)):
+            db.exec_driver_sql("INSERT INTO jobs (id, kind, status, created_at, request, result) VALUES (?, ?, ?, 0, '{}', ?)",
+                               (job_id, kind, status, None if result is None else json.dumps(result)))
+    store.close()
+    reopened = JobStore(path, synchronous="NORMAL")
+    assert {job_id: reopened.get(job_id).outcome for job_id in "abcd"} == {"a": "infeasible", "b": "solved", "c": "failed", "d": None}
+    assert reopened.get("a").tags == [] and reopened.get("a").name is None
+    assert migrate.current(reopened.engine) == migrate.head()
+
+
+def test_a_failed_commit_rolls_back_and_leaves_the_store_usable(tmp_path):
+    store = JobStore(tmp_path / "jobs.sqlite3", synchronous="NORMAL")
+    with pytest.raises(StorageError) as failed:
         with store._transaction() as db:
             # Deferred foreign keys are checked by COMMIT itself: this COMMIT fails.
-            db.execute("PRAGMA defer_foreign_keys = ON")
-            db.execute("INSERT INTO idempotency (key, fingerprint, job_id, created_at) VALUES ('k', 'f', 'no-such-job', 0)")
-    assert not store._connection().in_transaction
-    assert len(queue(store, 2)) == 2, "later transactions on the same connection still begin"
+            db.exec_driver_sql("PRAGMA defer_foreign_keys = ON")
+            db.exec_driver_sql("INSERT INTO idempotency (key, fingerprint, job_id, created_at) VALUES ('k', 'f', 'no-such-job', 0)")
+    assert isinstance(failed.value.__cause__, sqlite3.IntegrityError) and not failed.value.full
+    assert len(queue(store, 2)) == 2, "later transactions on the same pooled connections still begin"
     assert store.cancel(store.page().data[0].id).job.status == "cancelled"
 
 
@@ -184,3 +222,95 @@ def test_a_submission_whose_request_went_away_is_not_written_and_the_writer_goes
     kept, created = store.submit("solve", "{}", {})
     assert created and [job.id for job in store.page().data] == [kept.id]
     assert store.submit("solve", "{}", {})[1], "the writer thread is still serving"
+
+
+def finish_one(store: JobStore, status: str, outcome: str | None) -> str:
+    run = store.claim("w")
+    assert store.finish(run.claim, status, "done", result="{}", outcome=outcome)
+    return run.id
+
+
+def test_names_tags_and_outcomes_are_shown_and_every_filter_narrows_the_listing(store):
+    labelled = {
+        "a": store.submit("solve", "{}", {}, labels=Labels("dock", ("night", "r1")))[0].id,
+        "b": store.submit("solve", "{}", {}, labels=Labels("dock", ("r1", "r1")))[0].id,
+        "c": store.submit("learn", "{}", {}, labels=Labels(None, ("night",)))[0].id,
+        "d": store.submit("solve", "{}", {})[0].id,
+    }
+    # Outcomes as the workers record them: a's result was infeasible, b solved, c failed; d stays queued.
+    assert [finish_one(store, *ending) for ending in (("succeeded", "infeasible"), ("succeeded", "solved"), ("failed", None))] == \
+        [labelled["a"], labelled["b"], labelled["c"]]
+    job = store.get(labelled["b"])
+    assert (job.name, job.tags, job.outcome) == ("dock", ["r1"], "solved"), "a tag given twice is kept once"
+    assert store.get(labelled["c"]).outcome == "failed", "a failed job's outcome is failed without being told"
+    assert store.get(labelled["d"]).outcome is None
+
+    def listed(**filters) -> set[str]:
+        return {name for name, job_id in labelled.items() if job_id in {j.id for j in store.page(limit=100, **filters).data}}
+
+    assert listed() == set("abcd")
+    assert listed(name="dock") == {"a", "b"}
+    assert listed(tag="night") == {"a", "c"} and listed(tag="r1") == {"a", "b"} and listed(tag="nothing") == set()
+    assert listed(outcome="solved") == {"b"} and listed(outcome="infeasible") == {"a"} and listed(outcome="failed") == {"c"}
+    assert listed(name="dock", tag="night") == {"a"} and listed(tag="night", kind="solve") == {"a"}
+    assert listed(status="queued", tag="night") == set()
+    first = store.page(tag="r1", limit=1)
+    assert [j.id for j in first.data] == [labelled["b"]] and first.next_cursor is not None
+    assert [j.id for j in store.page(tag="r1", limit=1, cursor=first.next_cursor).data] == [labelled["a"]]
+
+
+def test_failures_by_timeout_crash_or_restart_carry_the_failed_outcome(store):
+    queue(store, 2)
+    problem = {"title": "Job timed out", "status": 504, "detail": "over"}
+    timed_out = store.claim("w1")
+    assert store.fail(timed_out.claim, problem)
+    crashed = store.claim("w2")
+    assert store.release(crashed.claim, max_attempts=1, problem=problem) == "failed"
+    assert {store.get(run.id).outcome for run in (timed_out, crashed)} == {"failed"}
+
+
+def test_deleting_a_job_deletes_its_tags_and_idempotency_key(store):
+    job, _ = store.submit("solve", "{}", {}, idempotency_key="k", fingerprint="f", labels=Labels("x", ("t",)))
+    store.cancel(job.id)
+    assert store.delete(job.id)
+    assert store.page(tag="t").data == []
+    again, created = store.submit("solve", "{}", {}, idempotency_key="k", fingerprint="other")
+    assert created and again.id != job.id, "the key went with its job"
+
+
+def test_two_processes_claiming_at_once_never_take_the_same_job_and_respect_the_big_lane(url):
+    """Two stores on one database stand for two worker machines: each claim is exclusive, and no more
+    than ``big_slots`` big jobs ever run, however the claims interleave."""
+    stores = [JobStore(url, synchronous="NORMAL") for _ in range(2)]
+    lanes = Lanes(big_cost=100, big_slots=2)
+    try:
+        ids = {stores[0].submit("solve", "{}", {}, cost=1000 if i % 3 == 0 else 1)[0].id for i in range(60)}
+        claimed: list[tuple[str, bool]] = []
+        errors: list[BaseException] = []
+        big_running_max = [0]
+        lock = threading.Lock()
+
+        def work(store: JobStore, name: str) -> None:
+            try:
+                while (run := store.claim(name, lanes)) is not None:
+                    with lock:
+                        claimed.append((run.id, run.cost >= 100))
+                    # Any committed snapshot must hold at most big_slots running big jobs.
+                    running_big = [j for j in store.page(status="running", limit=1000).data if j.cost >= 100]
+                    with lock:
+                        big_running_max[0] = max(big_running_max[0], len(running_big))
+                    assert store.finish(run.claim, "succeeded", "ok", result="{}", outcome="solved")
+            except BaseException as error:  # surfaced below, in the test's thread
+                errors.append(error)
+
+        threads = [threading.Thread(target=work, args=(store, f"m{i}.{t}")) for i, store in enumerate(stores) for t in range(3)]
+        for thread in threads:
+            thread.start()
+        for thread in threads:
+            thread.join()
+        assert not errors, errors
+        assert sorted(job_id for job_id, _ in claimed) == sorted(ids), "each job claimed exactly once"
+        assert big_running_max[0] <= lanes.big_slots
+    finally:
+        for store in stores:
+            store.close()

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import json
-import sqlite3
 from pathlib import Path
 
 import pytest
 
 import core
 from schemas import ScenarioLimits
-from service.store import JobStore
+from service.store import JobStore, StorageError
 from service.workers import WorkerConfig, retirement_reason, rss_bytes, run_job
 from tests.builders import paper_scenario
 from tests.service.scenarios import paper_learn_request
@@ -19,7 +18,7 @@ from tests.service.scenarios import paper_learn_request
 @pytest.fixture
 def setup(tmp_path):
     store = JobStore(tmp_path / "jobs.sqlite3", synchronous="NORMAL")
-    config = WorkerConfig(database_path=store.path, limits=ScenarioLimits(), log_level="warning")
+    config = WorkerConfig(database_url=store.url, data_dir=tmp_path, limits=ScenarioLimits(), log_level="warning")
     return store, config
 
 
@@ -89,7 +88,7 @@ def test_a_result_the_store_cannot_take_is_kept_and_stored_once_it_can(setup, mo
     def full_twice(*args, **kwargs):
         attempts.append(1)
         if len(attempts) <= 2:
-            raise sqlite3.OperationalError("database or disk is full")
+            raise StorageError("database or disk is full", full=True)
         return real_finish(*args, **kwargs)
 
     monkeypatch.setattr(store, "finish", full_twice)
@@ -109,11 +108,11 @@ def test_a_learn_request_stored_with_explicit_nulls_still_runs(setup):
 
 
 def test_a_worker_retires_after_its_job_count_or_memory_ceiling():
-    config = WorkerConfig(database_path=Path("unused"), limits=ScenarioLimits(), log_level="warning",
+    config = WorkerConfig(database_url="sqlite:///unused", data_dir=Path("unused"), limits=ScenarioLimits(), log_level="warning",
                           max_jobs=3, max_rss_mb=100.0)
     assert retirement_reason(config, 2, 50 * 2**20) is None
     assert "worker_max_jobs = 3" in retirement_reason(config, 3, 50 * 2**20)
     assert "worker_max_rss_mb = 100" in retirement_reason(config, 1, 101 * 2**20)
-    unlimited = WorkerConfig(database_path=Path("unused"), limits=ScenarioLimits(), log_level="warning")
+    unlimited = WorkerConfig(database_url="sqlite:///unused", data_dir=Path("unused"), limits=ScenarioLimits(), log_level="warning")
     assert retirement_reason(unlimited, 10**9, 10**12) is None
     assert rss_bytes() > 10 * 2**20, "this process's own resident memory, from /proc"

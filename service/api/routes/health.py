@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import sqlite3
-
 from fastapi import APIRouter
 from pydantic import BaseModel
 
 from service.deps import PoolDep, StoreDep
 from service.problems import NotReady, documented
+from service.store import StorageError
 
 router = APIRouter(tags=["health"])
 
@@ -37,8 +36,8 @@ def livez() -> Liveness:
 def readyz(store: StoreDep, pool: PoolDep) -> Readiness:
     try:
         store.ping()
-    except sqlite3.Error as error:
-        raise NotReady(f"storage unavailable: {error}") from error
+    except StorageError as error:
+        raise NotReady("storage unavailable") from error  # the driver's text may name hosts or files: logged, not sent
     health = pool.health()
     if not health.ok:
         raise NotReady(f"{health.alive} of {health.configured} worker process(es) alive")

@@ -9,7 +9,9 @@ from fastapi import APIRouter, Depends, Query, Response
 from fastapi.responses import FileResponse
 
 from schemas import Job, JobKind, JobPage, JobStatus, LearnRequest, LearnResult, Scenario, SolveResult
+from schemas.job import JOB_NAME_MAX_CHARS, TAG_PATTERN, JobOutcome
 from service.deps import (
+    LABEL_PARAMETERS,
     IdempotencyKeyDep,
     JobDep,
     JobIdDep,
@@ -65,8 +67,9 @@ _SUBMIT_RESPONSES = {
 
 
 def _body_schema(model: type, description: str, example: dict) -> dict:
-    return {"requestBody": {"required": True, "description": description, "content": {"application/json": {
-        "schema": {"$ref": f"#/components/schemas/{model.__name__}"}, "example": example}}}}
+    return {"parameters": LABEL_PARAMETERS,
+            "requestBody": {"required": True, "description": description, "content": {"application/json": {
+                "schema": {"$ref": f"#/components/schemas/{model.__name__}"}, "example": example}}}}
 
 
 async def _accept(kind: JobKind, submission: Submission, options: dict, key: str | None, services: ServicesDep) -> Response:
@@ -75,7 +78,8 @@ async def _accept(kind: JobKind, submission: Submission, options: dict, key: str
         # The group commit's future, awaited: the event loop serves others while the batch commits.
         job, created = await asyncio.wrap_future(store.submit_future(
             kind, submission.canonical, options, idempotency_key=key, fingerprint=submission.fingerprint(kind, options),
-            cost=submission.cost, client=submission.client, max_active=services.settings.max_active_jobs_per_client))
+            cost=submission.cost, client=submission.client, max_active=services.settings.max_active_jobs_per_client,
+            labels=submission.labels))
     except IdempotencyMismatch as mismatch:
         raise IdempotencyKeyReused(
             "this Idempotency-Key was first used with another request body; use a new key for a new request"
@@ -117,11 +121,15 @@ async def submit_learn(submission: LearnSubmission, services: ServicesDep,
 
 @router.get("/jobs", response_model=JobPage, operation_id="list_jobs", summary="A page of jobs, newest first")
 def list_jobs(store: StoreDep, status: JobStatus | None = None, kind: JobKind | None = None,
+              name: Annotated[str | None, Query(min_length=1, max_length=JOB_NAME_MAX_CHARS,
+                                                description="Jobs submitted with this name")] = None,
+              tag: Annotated[str | None, Query(pattern=TAG_PATTERN, description="Jobs submitted with this tag")] = None,
+              outcome: Annotated[JobOutcome | None, Query(description="Finished jobs whose result was this")] = None,
               limit: Annotated[int, Query(ge=1, le=1000)] = 50,
               cursor: Annotated[str | None, Query(description="next_cursor of the previous page",
                                                   pattern=CURSOR_PATTERN)] = None) -> JobPage:
     try:
-        return store.page(status=status, kind=kind, limit=limit, cursor=cursor)
+        return store.page(status=status, kind=kind, name=name, tag=tag, outcome=outcome, limit=limit, cursor=cursor)
     except InvalidCursor as error:
         raise invalid_parameter("cursor", cursor, error) from error
 

@@ -1,0 +1,64 @@
+"""The job store's tables, as SQLAlchemy Core metadata: what the migrations build and the store queries.
+
+Times are unix seconds (double precision): the store compares and orders them, and the API renders them.
+``seq`` orders jobs (claims oldest first, pages newest first) and is the listing's cursor.
+"""
+
+from __future__ import annotations
+
+import sqlalchemy as sa
+
+metadata = sa.MetaData()
+
+# SQLite's AUTOINCREMENT needs exactly INTEGER PRIMARY KEY; PostgreSQL gets a 64-bit identity.
+_SEQ = sa.BigInteger().with_variant(sa.Integer(), "sqlite")
+
+jobs = sa.Table(
+    "jobs", metadata,
+    sa.Column("seq", _SEQ, primary_key=True, autoincrement=True),
+    sa.Column("id", sa.Text, nullable=False, unique=True),
+    sa.Column("kind", sa.Text, nullable=False),
+    sa.Column("status", sa.Text, nullable=False),
+    sa.Column("progress", sa.Float(53), nullable=False, server_default="0"),
+    sa.Column("message", sa.Text, nullable=False, server_default=""),
+    sa.Column("created_at", sa.Float(53), nullable=False),
+    sa.Column("started_at", sa.Float(53)),
+    sa.Column("finished_at", sa.Float(53)),
+    sa.Column("request", sa.Text, nullable=False),
+    sa.Column("options", sa.Text, nullable=False, server_default="{}"),
+    sa.Column("result", sa.Text),
+    sa.Column("problem", sa.Text),
+    sa.Column("attempts", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("claim", sa.Text),
+    sa.Column("cost", sa.BigInteger, nullable=False, server_default="0"),
+    sa.Column("client", sa.Text),
+    # What a person finds a job by (issue 12): a free name, tags (JSON list, shown; job_tags filters),
+    # and the result's outcome once finished: solved | infeasible | failed.
+    sa.Column("name", sa.Text),
+    sa.Column("tags", sa.Text, nullable=False, server_default="[]"),
+    sa.Column("outcome", sa.Text),
+    sqlite_autoincrement=True,
+)
+
+idempotency = sa.Table(
+    "idempotency", metadata,
+    sa.Column("key", sa.Text, primary_key=True),
+    sa.Column("fingerprint", sa.Text, nullable=False),
+    sa.Column("job_id", sa.Text, sa.ForeignKey("jobs.id", ondelete="CASCADE"), nullable=False),
+    sa.Column("created_at", sa.Float(53), nullable=False),
+)
+
+job_tags = sa.Table(
+    "job_tags", metadata,
+    sa.Column("job_id", sa.Text, sa.ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True),
+    sa.Column("tag", sa.Text, primary_key=True),
+)
+
+sa.Index("jobs_by_status", jobs.c.status, jobs.c.seq)
+sa.Index("jobs_by_kind", jobs.c.kind, jobs.c.seq)
+sa.Index("jobs_by_claim", jobs.c.claim, sqlite_where=jobs.c.claim.isnot(None), postgresql_where=jobs.c.claim.isnot(None))
+_ACTIVE = jobs.c.status.in_(("queued", "running"))
+sa.Index("jobs_active_by_client", jobs.c.client, sqlite_where=_ACTIVE, postgresql_where=_ACTIVE)
+sa.Index("jobs_by_name", jobs.c.name, jobs.c.seq)
+sa.Index("jobs_by_outcome", jobs.c.outcome, jobs.c.seq)
+sa.Index("job_tags_by_tag", job_tags.c.tag, job_tags.c.job_id)
