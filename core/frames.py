@@ -76,6 +76,33 @@ def ric_to_eme2000(orbit: CircularChiefOrbit, times_s: ArrayLike, positions_m: A
     return position, velocity
 
 
+# Rows of plain floats, for the exports: the service formats numbers but does no arithmetic on arrays.
+StateRows = list[list[float]]
+
+
+def ric_states_km(positions_m: ArrayLike, velocities_m_s: ArrayLike) -> tuple[StateRows, StateRows]:
+    """RIC states (m, m/s; planar rows get z = 0) in km and km/s, the OEM's units."""
+    return (as_spatial(positions_m) * _KM_PER_M).tolist(), (as_spatial(velocities_m_s) * _KM_PER_M).tolist()
+
+
+def eme2000_states_km(orbit: CircularChiefOrbit, times_s: ArrayLike, positions_m: ArrayLike,
+                      velocities_m_s: ArrayLike) -> tuple[StateRows, StateRows]:
+    """``ric_to_eme2000`` as rows of floats."""
+    position, velocity = ric_to_eme2000(orbit, times_s, positions_m, velocities_m_s)
+    return position.tolist(), velocity.tolist()
+
+
+def chief_states_km(orbit: CircularChiefOrbit, times_s: ArrayLike) -> tuple[StateRows, StateRows]:
+    """``CircularChiefOrbit.chief_state_km`` as rows of floats."""
+    position, velocity = orbit.chief_state_km(times_s)
+    return position.tolist(), velocity.tolist()
+
+
+def spatial_rows(rows: ArrayLike) -> StateRows:
+    """``as_spatial`` as rows of floats."""
+    return as_spatial(rows).tolist()
+
+
 def as_spatial(rows: ArrayLike) -> np.ndarray:
     """Rows of 2 or 3 components as rows of 3: a planar plan lies in the chief's orbital plane (z = 0)."""
     array = np.atleast_2d(np.asarray(rows, dtype=float))

@@ -10,7 +10,7 @@ from __future__ import annotations
 import csv
 import io
 
-from core.frames import as_spatial
+from core.frames import spatial_rows
 from service.exports.plan import Plan
 
 COLUMNS = ("robot_id", "t_s", "epoch_utc", "x_m", "y_m", "z_m", "vx_m_s", "vy_m_s", "vz_m_s", "fx_n", "fy_n", "fz_n")
@@ -26,7 +26,7 @@ def csv_table(plan: Plan) -> str:
     writer = csv.writer(buffer, lineterminator="\n")
     writer.writerow(COLUMNS)
     for robot in plan.result.robots:
-        positions, velocities, thrust = (as_spatial(rows) for rows in (robot.positions_m, robot.velocities_m_s, robot.thrust_n))
+        positions, velocities, thrust = (spatial_rows(rows) for rows in (robot.positions_m, robot.velocities_m_s, robot.thrust_n))
         for k, t_s in enumerate(times):
             force = [repr(float(value)) for value in thrust[k]] if k < len(thrust) else ["", "", ""]
             writer.writerow([robot.id, repr(float(t_s)), stamps[k], *(repr(float(v)) for v in positions[k]),

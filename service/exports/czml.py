@@ -9,12 +9,11 @@ from __future__ import annotations
 
 from datetime import UTC, datetime
 
-import numpy as np
 from czml3 import Document, Packet, Path, Point, Position
 from czml3.properties import Clock, Color, Label
 from czml3.types import IntervalValue, TimeInterval
 
-from core.frames import as_spatial, ric_to_eme2000
+from core.frames import StateRows, chief_states_km, eme2000_states_km
 from service.exports.plan import Plan
 
 _M_PER_KM = 1e3
@@ -32,14 +31,14 @@ def czml_document(plan: Plan) -> str:
     degree = min(_INTERPOLATION_DEGREE, len(times) - 1)
     document = Packet(id="document", name=plan.scenario.name or plan.label, version="1.0",
                       clock=IntervalValue(start=start, end=stop, value=Clock(currentTime=start, multiplier=10)))
-    chief_km, _ = orbit.chief_state_km(times)
+    chief_km, _ = chief_states_km(orbit, times)
     packets = [document, Packet(
         id="chief", name=plan.chief_name, availability=span,
         position=_sampled(start, times, chief_km, degree),
         point=Point(pixelSize=8, color=Color(rgba=[255, 255, 255, 255])),
         label=Label(text=plan.chief_name, show=True))]
     for robot in plan.result.robots:
-        positions_km, _ = ric_to_eme2000(orbit, times, as_spatial(robot.positions_m), as_spatial(robot.velocities_m_s))
+        positions_km, _ = eme2000_states_km(orbit, times, robot.positions_m, robot.velocities_m_s)
         packets.append(Packet(
             id=f"robot/{robot.id}", name=robot.id, availability=span,
             position=_sampled(start, times, positions_km, degree),
@@ -49,8 +48,10 @@ def czml_document(plan: Plan) -> str:
     return Document(packets=packets).dumps()
 
 
-def _sampled(start: datetime, times: np.ndarray, positions_km: np.ndarray, degree: int) -> Position:
-    samples = np.column_stack([times - times[0], positions_km * _M_PER_KM]).ravel().tolist()
+def _sampled(start: datetime, times: list[float], positions_km: StateRows, degree: int) -> Position:
+    # CZML's sampled cartesian: [t, x, y, z, t, x, y, z, ...], seconds after the epoch, metres.
+    samples = [value for t, position in zip(times, positions_km, strict=True)
+               for value in (t - times[0], *(_M_PER_KM * x for x in position))]
     # czml3 declares epoch and interpolation on a mixin that mypy's pydantic plugin does not see.
     return Position(epoch=start, referenceFrame="INERTIAL", interpolationAlgorithm="LAGRANGE",  # type: ignore[call-arg]
                     interpolationDegree=degree, cartesian=samples)

@@ -14,15 +14,13 @@ import tempfile
 from datetime import UTC, datetime
 from pathlib import Path
 
-import numpy as np
 from oem import OrbitEphemerisMessage
 from oem.components import EphemerisSegment, HeaderSection, MetaDataSection
 
-from core.frames import as_spatial, ric_to_eme2000
+from core.frames import StateRows, chief_states_km, eme2000_states_km, ric_states_km, spatial_rows
 from service.exports.plan import Plan
 from service.version import package_version
 
-_KM_PER_M = 1e-3
 ORIGINATOR = "KEEPOUT"
 ICD = "Keepout docs/frames.md"
 
@@ -31,15 +29,12 @@ def robot_oem(plan: Plan, robot_id: str, *, inertial: bool) -> str:
     """The OEM of one robot: RIC relative to the chief, or (inertial) EME2000 about the Earth."""
     index = plan.scenario.robot_index(robot_id)
     trajectory = plan.result.robots[index]
-    times = plan.times_s
-    positions = as_spatial(trajectory.positions_m)
-    velocities = as_spatial(trajectory.velocities_m_s)
     if inertial:
         orbit = plan.chief_orbit("an inertial OEM")
-        positions_km, velocities_km_s = ric_to_eme2000(orbit, times, positions, velocities)
+        positions_km, velocities_km_s = eme2000_states_km(orbit, plan.times_s, trajectory.positions_m, trajectory.velocities_m_s)
         frame, center = "EME2000", "EARTH"
     else:
-        positions_km, velocities_km_s = positions * _KM_PER_M, velocities * _KM_PER_M
+        positions_km, velocities_km_s = ric_states_km(trajectory.positions_m, trajectory.velocities_m_s)
         frame, center = "RIC", plan.chief_name
     text = _kvn(robot_id, center, frame, plan, positions_km, velocities_km_s)
     return _with_comments(text, _header_comments(plan, frame), _thrust_comments(plan, index))
@@ -48,7 +43,7 @@ def robot_oem(plan: Plan, robot_id: str, *, inertial: bool) -> str:
 def chief_oem(plan: Plan) -> str:
     """The chief's own EME2000 ephemeris: the circular orbit the RIC frame rides on."""
     orbit = plan.chief_orbit("an inertial OEM")
-    positions_km, velocities_km_s = orbit.chief_state_km(plan.times_s)
+    positions_km, velocities_km_s = chief_states_km(orbit, plan.times_s)
     text = _kvn(plan.chief_name, "EARTH", "EME2000", plan, positions_km, velocities_km_s)
     comments = [f"Chief {plan.chief_name}: circular orbit, altitude {orbit.altitude_km:g} km, inclination "
                 f"{orbit.inclination_deg:g} deg, RAAN {orbit.raan_deg:g} deg, argument of latitude "
@@ -56,13 +51,13 @@ def chief_oem(plan: Plan) -> str:
     return _with_comments(text, comments, [])
 
 
-def _kvn(name: str, center: str, frame: str, plan: Plan, positions_km: np.ndarray, velocities_km_s: np.ndarray) -> str:
+def _kvn(name: str, center: str, frame: str, plan: Plan, positions_km: StateRows, velocities_km_s: StateRows) -> str:
     stamps = plan.epoch_stamps("an OEM")
     metadata = MetaDataSection({
         "OBJECT_NAME": name, "OBJECT_ID": name, "CENTER_NAME": center, "REF_FRAME": frame, "TIME_SYSTEM": "UTC",
         "START_TIME": stamps[0], "STOP_TIME": stamps[-1],
     })
-    columns = (*positions_km.T.tolist(), *velocities_km_s.T.tolist())
+    columns = (*zip(*positions_km, strict=True), *zip(*velocities_km_s, strict=True))
     # The package formats each epoch with strftime: datetimes do it fast, astropy's Time slowly.
     segment = EphemerisSegment(metadata, (plan.epoch_datetimes("an OEM"), *columns))
     header = HeaderSection({"CCSDS_OEM_VERS": "2.0", "CREATION_DATE": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S"),
@@ -93,7 +88,7 @@ def _header_comments(plan: Plan, frame: str) -> list[str]:
 
 
 def _thrust_comments(plan: Plan, index: int) -> list[str]:
-    thrust = as_spatial(plan.result.robots[index].thrust_n)
+    thrust = spatial_rows(plan.result.robots[index].thrust_n)
     stamps = plan.epoch_stamps("an OEM")[: len(thrust)]
     lines = ["Planned thrust, N, RIC axes, held from each epoch to the next (zero-order hold): EPOCH FX FY FZ"]
     lines += [f"{stamp} {fx:.9e} {fy:.9e} {fz:.9e}" for stamp, (fx, fy, fz) in zip(stamps, thrust, strict=True)]

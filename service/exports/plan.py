@@ -12,7 +12,6 @@ from dataclasses import dataclass
 from datetime import datetime
 from functools import cached_property
 
-import numpy as np
 from astropy.time import Time, TimeDelta
 
 from core.frames import CircularChiefOrbit
@@ -46,8 +45,8 @@ class Plan:
     label: str = "plan"
 
     @property
-    def times_s(self) -> np.ndarray:
-        return np.asarray(self.result.times_s, dtype=float)
+    def times_s(self) -> list[float]:
+        return self.result.times_s
 
     @property
     def chief_name(self) -> str:
