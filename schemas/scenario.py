@@ -49,6 +49,9 @@ class Orbit(StrictModel):
 
 # Names written into OEM metadata lines (CENTER_NAME): printable ASCII, no leading or trailing space.
 _KVN_NAME = r"^[!-~]([ -~]*[!-~])?$"
+# UTC has whole leap seconds since 1972; the upper bound keeps epoch + the longest plan (2000 steps of
+# at most 1e6 s, 63 years) a representable date.
+EARLIEST_EPOCH, LATEST_EPOCH = datetime(1972, 1, 1, tzinfo=UTC), datetime(2200, 1, 1, tzinfo=UTC)
 ORIENTATION_FIELDS = ("inclination_deg", "raan_deg", "arg_latitude_deg")
 
 
@@ -56,7 +59,7 @@ class Chief(StrictModel):
     """The spacecraft whose Hill frame (RIC) the plan is written in, and where its circular orbit lies."""
 
     name: str = Field(min_length=1, max_length=64, pattern=_KVN_NAME, description=(
-        "The chief's name: CENTER_NAME of the relative OEM export. Printable ASCII."))
+        "The chief's name: CENTER_NAME of the relative OEM export. Printable ASCII, no leading or trailing space."))
     inclination_deg: float | None = Field(None, ge=0.0, le=180.0, description=(
         "Inclination of the chief's circular orbit to the EME2000 equator, in degrees. "
         "With raan_deg and arg_latitude_deg it places the orbit: all three or none."))
@@ -143,7 +146,13 @@ class Scenario(StrictModel):
     @classmethod
     def _in_utc(cls, value: datetime | None) -> datetime | None:
         # An aware instant converts to UTC losslessly; the exports then write it as is.
-        return None if value is None else value.astimezone(UTC)
+        if value is None:
+            return None
+        value = value.astimezone(UTC)
+        if not EARLIEST_EPOCH <= value <= LATEST_EPOCH:
+            raise ValueError(f"epoch_utc must lie between {EARLIEST_EPOCH:%Y-%m-%d} and {LATEST_EPOCH:%Y-%m-%d} (UTC), "
+                             f"got {value.isoformat()}")
+        return value
 
     @model_validator(mode="after")
     def _check_consistency(self, info: ValidationInfo) -> Scenario:

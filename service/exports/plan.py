@@ -8,11 +8,13 @@ field it needs named (``ExportUnavailable``, a 422), never filled in with a made
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass
 from datetime import datetime
 from functools import cached_property
 
 from astropy.time import Time, TimeDelta
+from erfa import ErfaWarning
 
 from core.frames import CircularChiefOrbit
 from schemas import LearnRequest, LearnResult, Scenario, SolveResult
@@ -23,6 +25,9 @@ from service.problems import ServiceError
 DEFAULT_CHIEF_NAME = "CHIEF"
 # A name written into an OEM metadata line: printable ASCII without leading or trailing spaces.
 _KVN_NAME = re.compile(r"[!-~]([ -~]*[!-~])?")
+# Past the leap-second table ERFA calls a year "dubious" and assumes no new leap second: so do we. A
+# filter set once (catch_warnings is not thread-safe, and exports run in the API's thread pool).
+warnings.filterwarnings("ignore", message=r".*dubious year", category=ErfaWarning)
 
 
 class ExportUnavailable(ServiceError):

@@ -228,3 +228,25 @@ def test_a_failed_job_is_422(tmp_path):
     client = TestClient(app, base_url="http://127.0.0.1")
     response = client.get(f"/v1/jobs/{job.id}/export", params={"format": "csv"})
     assert response.status_code == 422 and "failed" in response.json()["detail"]
+
+
+def test_the_epoch_and_chief_are_refused_with_their_field_paths(client):
+    cases = [
+        ({"epoch_utc": "2026-03-01T12:00:00"}, "epoch_utc", "timezone"),
+        ({"epoch_utc": "2300-01-01T00:00:00Z"}, "epoch_utc", "between 1972-01-01 and 2200-01-01"),
+        ({"chief": {"name": "ISS", "raan_deg": 10.0}}, "chief.inclination_deg", "all three or none"),
+        ({"chief": {"name": "bad\nname"}}, "chief.name", "pattern"),
+        ({"chief": {"name": "ISS", "inclination_deg": 200.0, "raan_deg": 0.0, "arg_latitude_deg": 0.0}},
+         "chief.inclination_deg", "180"),
+    ]
+    for changes, field, words in cases:
+        response = client.post("/v1/solve", json=modified(paper_scenario(), **changes))
+        assert response.status_code == 422, changes
+        errors = response.json()["errors"]
+        assert field in [error["field"] for error in errors], (changes, errors)
+        assert any(words in error["detail"] for error in errors if error["field"] == field), (changes, errors)
+    # Another offset is the same instant, stored in UTC.
+    job = submit(client, "/v1/solve", modified(paper_scenario(), epoch_utc="2026-03-01T14:00:00+02:00"))
+    job = wait_for(client, job["id"], timeout=180.0)
+    rows = list(csv.DictReader(io.StringIO(_export(client, job["id"], "csv").text)))
+    assert rows[0]["epoch_utc"] == "2026-03-01T12:00:00.000000Z"
