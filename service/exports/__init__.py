@@ -41,6 +41,8 @@ def _file_name(*parts: str) -> str:
 def export(plan: Plan, format: ExportFormat, robot: str | None = None) -> ExportFile:
     """The plan written in ``format``; ``robot`` picks one robot's OEM instead of the zip of all."""
     name = plan.label
+    if robot is not None and format not in ("oem", "oem-inertial"):
+        raise ExportUnavailable(f"robot picks one robot's OEM; {format} holds every robot in one file", field="robot")
     if format == "csv":
         return ExportFile(csv_table(plan).encode(), MEDIA_TYPES["csv"], _file_name(name) + ".csv")
     if format == "czml":

@@ -250,3 +250,33 @@ def test_the_epoch_and_chief_are_refused_with_their_field_paths(client):
     job = wait_for(client, job["id"], timeout=180.0)
     rows = list(csv.DictReader(io.StringIO(_export(client, job["id"], "csv").text)))
     assert rows[0]["epoch_utc"] == "2026-03-01T12:00:00.000000Z"
+
+
+def _plan_with_ids(*ids: str):
+    from service.exports import plan_from_files
+
+    scenario = modified(paper_scenario(), epoch_utc=EPOCH)
+    for robot, robot_id in zip(scenario["robots"], ids, strict=True):
+        robot["id"] = robot_id
+    scenario["hyperplanes"] = []
+    steps = scenario["steps"]
+    result = {"status": "solved", "message": "", "times_s": [k * scenario["dt_s"] for k in range(steps + 1)],
+              "robots": [{"id": robot_id, "positions_m": [[0.0, float(k)] for k in range(steps + 1)],
+                          "velocities_m_s": [[0.0, 1.0]] * (steps + 1), "thrust_n": [[0.0, 0.0]] * steps} for robot_id in ids],
+              "diagnostics": {"solver": "piqp", "solve_ms": 1.0}}
+    return plan_from_files(scenario, result, label="job")
+
+
+def test_robot_ids_cannot_forge_oem_lines_or_escape_the_zip():
+    from service.exports import ExportUnavailable, export
+
+    with pytest.raises(ExportUnavailable) as refused:
+        export(_plan_with_ids("r1", "r2\nOBJECT_NAME = x"), "oem")
+    assert refused.value.field == "robots.1.id"
+    exported = export(_plan_with_ids("../up", 'a "quoted" id'), "oem")
+    names = zipfile.ZipFile(io.BytesIO(exported.content)).namelist()
+    assert names == ["job-.._up-ric.oem", "job-a__quoted__id-ric.oem"], names
+    assert all("/" not in name and '"' not in name for name in names)
+    with pytest.raises(ExportUnavailable) as refused:
+        export(_plan_with_ids("r1", "r2"), "csv", robot="r1")
+    assert refused.value.field == "robot"
