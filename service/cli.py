@@ -163,6 +163,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
     return run(host=args.host, port=args.port, data_dir=args.data_dir, workers=args.workers)
 
 
+def cmd_worker(args: argparse.Namespace) -> int:
+    from service.queue.worker import run
+
+    return run(queues=args.queues.split(",") if args.queues else None, concurrency=args.concurrency)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from service.version import package_version
 
@@ -204,6 +210,10 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--data-dir", default=None, help="where jobs, results and recordings live")
     serve.add_argument("--workers", type=int, default=None, help="worker processes that run jobs")
     serve.set_defaults(handler=cmd_serve)
+    worker = commands.add_parser("worker", help="run a Celery worker for KEEPOUT_BROKER_URL (jobs from the shared store)")
+    worker.add_argument("--queues", default=None, help="comma-separated lanes to consume: small, big (default both)")
+    worker.add_argument("--concurrency", type=int, default=None, help="worker processes (default: CPU count)")
+    worker.set_defaults(handler=cmd_worker)
     experiment_command.add_to(commands)
     return parser
 

@@ -39,7 +39,7 @@ from service.problems import (
 from service.recorder import Recorder
 from service.settings import Settings
 from service.store import JobStore, Labels, StoredOutcome, StoredRecording
-from service.workers import WorkerPool
+from service.workers import JobRunner
 
 _Model = TypeVar("_Model", bound=BaseModel)
 _Found = TypeVar("_Found")
@@ -53,7 +53,7 @@ async def get_store(request: Request) -> JobStore:
     return request.app.state.store
 
 
-async def get_pool(request: Request) -> WorkerPool:
+async def get_pool(request: Request) -> JobRunner:
     return request.app.state.pool
 
 
@@ -71,7 +71,7 @@ class Services:
 
     settings: Settings
     store: JobStore
-    pool: WorkerPool
+    pool: JobRunner
     metrics: Metrics
 
 
@@ -86,7 +86,7 @@ async def get_services(request: Request) -> Services:
 ServicesDep = Annotated[Services, Depends(get_services)]
 SettingsDep = Annotated[Settings, Depends(get_app_settings)]
 StoreDep = Annotated[JobStore, Depends(get_store)]
-PoolDep = Annotated[WorkerPool, Depends(get_pool)]
+PoolDep = Annotated[JobRunner, Depends(get_pool)]
 MetricsDep = Annotated[Metrics, Depends(get_metrics)]
 RecorderDep = Annotated[Recorder, Depends(get_recorder)]
 

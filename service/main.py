@@ -22,7 +22,7 @@ from service.recorder import Recorder
 from service.settings import Settings, get_settings
 from service.store import JobStore
 from service.version import package_version
-from service.workers import WorkerPool
+from service.workers import JobRunner, WorkerPool
 
 # Components the routes refer to by $ref although FastAPI does not see them as parameters:
 # bodies validated by hand (to pass limits as context) and problem documents.
@@ -34,7 +34,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     settings.data_dir.mkdir(parents=True, exist_ok=True)
     store = JobStore(settings.store_url, synchronous=settings.sqlite_synchronous)
     registry = Metrics(store)
-    pool = WorkerPool(settings, store, registry)
+    pool: JobRunner
+    if settings.broker_url is not None:
+        from service.queue.dispatcher import CeleryDispatcher  # Celery is imported only when configured
+
+        pool = CeleryDispatcher(settings, store, registry)
+    else:
+        pool = WorkerPool(settings, store, registry)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:

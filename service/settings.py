@@ -28,6 +28,14 @@ class Settings(BaseSettings):
     database_url: str | None = Field(None, description=(
         "The job store: unset, SQLite under data_dir; postgresql://user@host:port/db (psycopg 3) to share "
         "jobs between API processes and workers on other machines."))
+    broker_url: str | None = Field(None, description=(
+        "Unset: jobs run in this server's worker processes. amqp://… (RabbitMQ) or redis://…: jobs run as Celery "
+        "tasks on `keepout worker` processes anywhere; the job store (KEEPOUT_DATABASE_URL) must then be shared."))
+    heartbeat_s: float = Field(2.0, gt=0, description="A broker worker renews its run's lease this often.")
+    lease_s: float = Field(15.0, gt=0, description=(
+        "A running job whose worker has not renewed its lease for this long is re-queued (its worker vanished)."))
+    republish_after_s: float = Field(120.0, gt=0, description=(
+        "A job still queued this long after its message was published is published again (the message may be lost)."))
     workers: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1), ge=0, le=256,
                          description="Worker processes; 0 accepts jobs without running them (API-only tests).")
     api_key: SecretStr | None = Field(None, description="When set, every /v1 and /metrics request must carry it.")
@@ -71,6 +79,11 @@ class Settings(BaseSettings):
         "Memory a worker may keep for per-shape solver set-ups (templates, PIQP, IPOPT), by estimate; "
         "least recently used shapes are dropped beyond it."))
 
+    @field_validator("broker_url", mode="before")
+    @classmethod
+    def _empty_broker_is_none(cls, value: object) -> object:
+        return None if value == "" else value
+
     @field_validator("api_key", mode="before")
     @classmethod
     def _empty_key_is_none(cls, value: object) -> object:
@@ -106,6 +119,10 @@ class Settings(BaseSettings):
         if self.max_robot_steps < self.max_steps:
             raise ValueError(f"max_robot_steps ({self.max_robot_steps}) must be at least max_steps ({self.max_steps})")
         # The shape cache alone may fill shape_cache_mb: a lower ceiling would recycle workers after every job.
+        if self.broker_url is not None and not self.shared_store:
+            raise ValueError("KEEPOUT_BROKER_URL needs a job store the workers share: set KEEPOUT_DATABASE_URL=postgresql://…")
+        if self.lease_s <= 2 * self.heartbeat_s:
+            raise ValueError(f"lease_s ({self.lease_s:g}) must exceed twice heartbeat_s ({self.heartbeat_s:g})")
         if self.worker_max_rss_mb and self.worker_max_rss_mb <= self.shape_cache_mb:
             raise ValueError(f"worker_max_rss_mb ({self.worker_max_rss_mb:g}) must exceed shape_cache_mb "
                              f"({self.shape_cache_mb:g}), or be 0 to turn the ceiling off")

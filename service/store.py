@@ -16,11 +16,13 @@ SQLite's single writer gives for free.
 from __future__ import annotations
 
 import json
+import logging
 import queue
 import re
 import threading
 import time
 import uuid
+from collections.abc import Callable
 from concurrent.futures import Future
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
@@ -55,6 +57,7 @@ _JOB_COLUMNS = (jobs.c.id, jobs.c.kind, jobs.c.status, jobs.c.progress, jobs.c.m
                 jobs.c.started_at, jobs.c.finished_at, jobs.c.cost, jobs.c.name, jobs.c.tags, jobs.c.outcome)
 _N_JOB_COLUMNS = len(_JOB_COLUMNS)
 _RUNNING = jobs.c.status == "running"
+_log = logging.getLogger("keepout.store")
 
 
 class TooManyActiveJobs(Exception):
@@ -164,7 +167,8 @@ def decode_cursor(cursor: str) -> int:
 def _requeue(db: Connection, where: sa.ColumnElement[bool], message: str) -> int:
     """Queue running jobs again (``where`` picks them): unclaimed, not started, no progress."""
     return db.execute(jobs.update().where(_RUNNING, where).values(
-        status="queued", claim=None, started_at=None, progress=0, message=message)).rowcount
+        status="queued", claim=None, started_at=None, progress=0, message=message, heartbeat_at=None,
+        published_at=None)).rowcount
 
 
 def _fail(db: Connection, where: sa.ColumnElement[bool], problem: dict[str, Any]) -> int:
@@ -200,6 +204,9 @@ class JobStore:
             migrate.upgrade(self.engine)
         self._writer = self.engine.execution_options(**{IMMEDIATE: True})
         self._committer = _GroupCommitter(self)
+        # Called by the submission writer with the jobs a batch created, once it has committed: where a
+        # broker backend publishes them (after the commit, so no message names a job that is not stored).
+        self.on_queued: Callable[[list[Job]], None] | None = None
 
     def _transaction(self) -> Any:
         """A write transaction (on SQLite, BEGIN IMMEDIATE: the write lock up front)."""
@@ -455,6 +462,82 @@ class JobStore:
         with self._read() as db:
             return db.execute(sa.select(jobs.c.seq).where(jobs.c.status == "queued").limit(1)).first() is not None
 
+    # --- the broker backend (service.queue): workers claim the job their message names -----------
+
+    def claim_job(self, job_id: str, worker: str, *, stale_before: float | None = None,
+                  max_attempts: int | None = None) -> ClaimedJob | None:
+        """Claim the job a delivered message names: if it is queued, or (with ``stale_before``) running
+        under a lease not renewed since then, with fewer than ``max_attempts`` runs (its worker vanished:
+        this run takes over). None otherwise: finished, cancelled, or running under a live lease (a
+        duplicate message), so a message delivered twice runs the job once."""
+        token = f"{worker}:{uuid.uuid4().hex[:12]}"
+        now = time.time()
+        claimable: sa.ColumnElement[bool] = jobs.c.status == "queued"
+        if stale_before is not None:
+            taken_over = sa.and_(_RUNNING, jobs.c.heartbeat_at < stale_before)
+            if max_attempts is not None:
+                taken_over = sa.and_(taken_over, jobs.c.attempts < max_attempts)
+            claimable = sa.or_(claimable, taken_over)
+        with self._transaction() as db:
+            row = db.execute(
+                jobs.update().where(jobs.c.id == job_id, claimable)
+                .values(status="running", started_at=now, heartbeat_at=now, claim=token, attempts=jobs.c.attempts + 1,
+                        progress=0, message="running")
+                .returning(jobs.c.id, jobs.c.kind, jobs.c.request, jobs.c.options, jobs.c.cost, jobs.c.created_at)
+            ).first()
+        if row is None:
+            return None
+        return ClaimedJob(id=row[0], kind=row[1], request=row[2], options=json.loads(row[3]), claim=token,
+                          cost=row[4], created_at=row[5])
+
+    def job_of_claim(self, claim: str) -> str | None:
+        with self._read() as db:
+            return db.execute(sa.select(jobs.c.id).where(jobs.c.claim == claim)).scalar()
+
+    def heartbeat(self, claim: str) -> bool:
+        """Renew a run's lease; False when the job is no longer this run's (cancelled, timed out, re-queued)."""
+        with self._transaction() as db:
+            return db.execute(jobs.update().where(jobs.c.claim == claim, _RUNNING)
+                              .values(heartbeat_at=time.time())).rowcount == 1
+
+    def mark_published(self, job_ids: list[str]) -> None:
+        if job_ids:
+            with self._transaction() as db:
+                db.execute(jobs.update().where(jobs.c.id.in_(job_ids), jobs.c.status == "queued")
+                           .values(published_at=time.time()))
+
+    def to_publish(self, *, unpublished_before: float, published_before: float, limit: int = 1000) -> list[tuple[str, int]]:
+        """(id, cost) of queued jobs whose message may be lost: never published (and older than
+        ``unpublished_before``, so a publish in flight is not repeated), or last published before
+        ``published_before``; oldest first."""
+        query = (sa.select(jobs.c.id, jobs.c.cost)
+                 .where(jobs.c.status == "queued",
+                        sa.or_(sa.and_(jobs.c.published_at.is_(None), jobs.c.created_at < unpublished_before),
+                               jobs.c.published_at < published_before))
+                 .order_by(jobs.c.seq).limit(limit))
+        with self._read() as db:
+            return [(row[0], row[1]) for row in db.execute(query).all()]
+
+    def requeue_stale(self, *, heartbeat_before: float, max_attempts: int, problem: dict[str, Any]) -> tuple[list[str], list[str]]:
+        """Running jobs whose lease lapsed (no heartbeat since ``heartbeat_before``: the worker vanished)
+        are queued again, or failed with ``problem`` after ``max_attempts``. Returns (re-queued, failed) ids."""
+        stale = sa.and_(jobs.c.heartbeat_at.isnot(None), jobs.c.heartbeat_at < heartbeat_before)
+        with self._transaction() as db:
+            rows = db.execute(sa.select(jobs.c.id, jobs.c.attempts).where(_RUNNING, stale).with_for_update()).all()
+            again = [job_id for job_id, attempts in rows if attempts < max_attempts]
+            failed = [job_id for job_id, attempts in rows if attempts >= max_attempts]
+            if again:
+                _requeue(db, jobs.c.id.in_(again), "re-queued: its worker stopped answering")
+            if failed:
+                _fail(db, jobs.c.id.in_(failed), problem)
+        return again, failed
+
+    def running_since(self) -> list[tuple[str, str, int, float]]:
+        """(id, claim, cost, started_at) of every running job: what the timeouts are checked against."""
+        with self._read() as db:
+            rows = db.execute(sa.select(jobs.c.id, jobs.c.claim, jobs.c.cost, jobs.c.started_at).where(_RUNNING)).all()
+        return [(row[0], row[1], row[2], row[3]) for row in rows]
+
     def purge_finished_before(self, cutoff: float) -> list[str]:
         """Delete terminal jobs finished before ``cutoff`` (unix s); returns their ids."""
         with self._transaction() as db:
@@ -530,6 +613,14 @@ class _GroupCommitter:
             for _, future in batch:
                 future.set_exception(error)
             return
+        on_queued = self.store.on_queued
+        if on_queued is not None:
+            created = [outcome[0] for _, outcome in outcomes if not isinstance(outcome, BaseException) and outcome[1]]
+            if created:
+                try:
+                    on_queued(created)
+                except Exception:  # the jobs are stored: the reconciler publishes what this did not
+                    _log.exception("handing %d queued job(s) to the broker failed", len(created))
         for future, outcome in outcomes:
             if isinstance(outcome, BaseException):
                 future.set_exception(outcome)

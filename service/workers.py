@@ -40,7 +40,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 from core.errors import ForwardSolveError, SolverFaultError
 from schemas import JobStatus, LearnRequest, Scenario, ScenarioLimits
@@ -128,6 +128,16 @@ class PoolHealth:
         # One live worker still runs jobs; a replacement starting after a cancel or a recycling must
         # not flap readiness.
         return self.configured == 0 or self.alive > 0 or self.replacing_retired > 0
+
+
+class JobRunner(Protocol):
+    """What the API asks of whatever runs its jobs: this process pool, or the broker backend (service.queue)."""
+
+    def start(self) -> None: ...
+    def stop(self) -> None: ...
+    def notify(self) -> None: ...
+    def stop_run(self, claim: str) -> bool: ...
+    def health(self) -> PoolHealth: ...
 
 
 class _Throttled:
@@ -595,6 +605,8 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *, on_stall:
         else:
             status = "succeeded"
         outcome = job_outcome(result.status)
+    except RunStopped:
+        return Outcome(status="cancelled", solve_s=None, run_s=time.perf_counter() - started)
     except Exception as exc:  # a job's failure is data for the client, not a crash of the worker
         _log.warning("job %s failed", job.id, exc_info=True)
         problem = failure(exc, job_id=job.id)
@@ -649,8 +661,16 @@ def _store_outcome(store: JobStore, job: ClaimedJob, ending: _Ending, on_stall: 
         return stored, next_job
 
 
+class RunStopped(Exception):
+    """The job is no longer this run's (cancelled, timed out or re-queued in the store): the learn stops."""
+
+
 class _ProgressReporter:
-    """core.learn's progress callback, written to the store at most every _PROGRESS_INTERVAL_S."""
+    """core.learn's progress callback, written to the store at most every _PROGRESS_INTERVAL_S.
+
+    It is also where a learn sees the store's cancellation flag: a report the store refuses (the job
+    is no longer running under this claim) raises RunStopped inside core.learn's loop.
+    """
 
     def __init__(self, store: JobStore, claim: str) -> None:
         self.store, self.claim = store, claim
@@ -663,6 +683,8 @@ class _ProgressReporter:
         if now - self._last >= _PROGRESS_INTERVAL_S:
             self._last = now
             try:
-                self.store.report_progress(self.claim, self._fraction, message)
+                still_ours = self.store.report_progress(self.claim, self._fraction, message)
             except StorageError:
-                pass  # progress is advisory: a store that cannot take it now must not fail the job
+                return  # progress is advisory: a store that cannot take it now must not fail the job
+            if not still_ours:
+                raise RunStopped(self.claim)

@@ -37,6 +37,9 @@ jobs = sa.Table(
     sa.Column("name", sa.Text),
     sa.Column("tags", sa.Text, nullable=False, server_default="[]"),
     sa.Column("outcome", sa.Text),
+    # The broker backend: when the job's message was last published, and the running worker's last heartbeat.
+    sa.Column("published_at", sa.Float(53)),
+    sa.Column("heartbeat_at", sa.Float(53)),
     sqlite_autoincrement=True,
 )
 

@@ -178,7 +178,7 @@ def test_a_store_made_before_names_and_outcomes_gains_them_with_outcomes_of_fini
         db.exec_driver_sql("DROP TABLE job_tags")
         for index in ("jobs_by_name", "jobs_by_outcome"):
             db.exec_driver_sql(f"DROP INDEX {index}")
-        for column in ("name", "tags", "outcome"):
+        for column in ("name", "tags", "outcome", "published_at", "heartbeat_at"):
             db.exec_driver_sql(f"ALTER TABLE jobs DROP COLUMN {column}")
         db.exec_driver_sql("UPDATE alembic_version SET version_num = '0001'")
         for job_id, kind, status, result in (("a", "solve", "succeeded", {"status": "infeasible"}),

@@ -1,0 +1,22 @@
+"""The cluster tests run in .ci/run's long pass, against the machine's real PostgreSQL and RabbitMQ."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.cluster.cluster import Cluster, cluster
+
+# Short leases so that a vanished worker is noticed within seconds (the defaults are 2 s and 15 s).
+FAST_LEASES = {"KEEPOUT_HEARTBEAT_S": "0.5", "KEEPOUT_LEASE_S": "4", "KEEPOUT_REPUBLISH_AFTER_S": "10"}
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if "tests/cluster/" in str(item.fspath):
+            item.add_marker(pytest.mark.reliability)
+
+
+@pytest.fixture
+def fresh_cluster(tmp_path) -> Cluster:
+    with cluster(tmp_path, **FAST_LEASES) as running:
+        yield running

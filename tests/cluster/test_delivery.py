@@ -1,0 +1,99 @@
+"""The broker backend end to end: API replicas and Celery workers sharing PostgreSQL and RabbitMQ.
+
+Checked by the store's own records (attempts, statuses, outcomes) and by each worker's task log, not
+by durations: every wait is a generous timeout that fails naming what did not happen.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import time
+from datetime import datetime
+
+import sqlalchemy as sa
+
+from service.queue.app import TASK_NAME, make_app
+from service.settings import Settings
+from tests.builders import paper_scenario
+from tests.service.server import API_KEY, submit, wait_for
+from tests.service.test_durability import assert_finished_with_a_result, long_learn
+
+EVENT_TIMEOUT_S = 90.0
+
+
+def attempts(cluster, job_id: str) -> int:
+    engine = sa.create_engine(cluster.env["KEEPOUT_DATABASE_URL"])
+    with engine.connect() as db:
+        value = db.execute(sa.text("SELECT attempts FROM jobs WHERE id = :id"), {"id": job_id}).scalar_one()
+    engine.dispose()
+    return value
+
+
+def task_results(worker_log: str, job_id: str) -> list[str]:
+    """What each run of the job's task returned, from the worker's log."""
+    return re.findall(rf"keepout\.run\[{job_id}\] succeeded in [0-9.e-]+s: '([^']*)'", worker_log)
+
+
+def test_any_replica_answers_for_jobs_run_by_workers_and_a_duplicate_message_runs_nothing(fresh_cluster):
+    first, second = fresh_cluster.server(), fresh_cluster.server()
+    worker = fresh_cluster.worker()
+    with first.client(api_key=API_KEY) as via_first, second.client(api_key=API_KEY) as via_second:
+        job = submit(via_first, "/v1/solve?name=routed&tag=cluster", paper_scenario())
+        done = wait_for(via_second, job["id"], timeout=EVENT_TIMEOUT_S)
+        assert_finished_with_a_result(via_second, done)
+        assert (done["name"], done["tags"], done["outcome"]) == ("routed", ["cluster"], "solved")
+        # The same message again, as a broker redelivering it or a reconciler repeating it would send it.
+        app = make_app(Settings(**{"broker_url": fresh_cluster.env["KEEPOUT_BROKER_URL"],
+                                   "database_url": fresh_cluster.env["KEEPOUT_DATABASE_URL"]}))
+        app.send_task(TASK_NAME, args=[job["id"]], task_id=job["id"], queue="keepout.small")
+        deadline = time.monotonic() + EVENT_TIMEOUT_S
+        while len(task_results(worker.log(), job["id"])) < 2:
+            assert time.monotonic() < deadline, f"the duplicate message was not consumed:\n{worker.log()[-3000:]}"
+            time.sleep(0.1)
+        assert task_results(worker.log(), job["id"]) == ["succeeded", "skipped: the job is succeeded"]
+        assert attempts(fresh_cluster, job["id"]) == 1, "run once"
+        assert via_first.get(done["links"]["result"]).json() == via_second.get(done["links"]["result"]).json()
+
+
+def test_a_cancelled_learn_stops_by_the_flag_in_the_store(fresh_cluster):
+    api = fresh_cluster.server()
+    worker = fresh_cluster.worker()
+    with api.client(api_key=API_KEY) as client:
+        learn = long_learn()
+        learn["learn"]["max_iterations"] = 100_000  # far longer than the test: only the cancel ends it
+        job = submit(client, "/v1/learn", learn)["id"]
+        deadline = time.monotonic() + EVENT_TIMEOUT_S
+        while client.get(f"/v1/jobs/{job}").json()["progress"] <= 0:
+            assert time.monotonic() < deadline, "the learn never reported progress"
+            time.sleep(0.1)
+        pool_processes = worker.children()
+        assert client.delete(f"/v1/jobs/{job}").json()["status"] == "cancelled"
+        deadline = time.monotonic() + EVENT_TIMEOUT_S
+        while task_results(worker.log(), job) != ["cancelled"]:
+            assert time.monotonic() < deadline, f"the learn did not stop:\n{worker.log()[-3000:]}"
+            time.sleep(0.1)
+        assert client.get(f"/v1/jobs/{job}").json()["status"] == "cancelled"
+        time.sleep(3)  # past the revoke backstop's delay: it must not have killed anything
+        assert worker.children() == pool_processes, "the flag stopped the run: no process was killed"
+
+
+def test_kill9_of_a_worker_running_a_learn_delivers_it_again_and_it_succeeds(fresh_cluster):
+    api = fresh_cluster.server()
+    doomed = fresh_cluster.worker(queues="big")
+    with api.client(api_key=API_KEY) as client:
+        job = submit(client, "/v1/learn", long_learn())["id"]
+        wait_for(client, job, ("running",), timeout=EVENT_TIMEOUT_S)
+        assert f"keepout.run[{job}] received" in doomed.log()
+        os.killpg(doomed.process.pid, signal.SIGKILL)  # the worker's main process and its pool, at once
+        doomed.process.wait(timeout=10)
+        killed_at = time.time()
+        rescuer = fresh_cluster.worker(queues="big")
+        done = wait_for(client, job, timeout=EVENT_TIMEOUT_S)
+        assert_finished_with_a_result(client, done)
+        # Delivered again (by the broker, and maybe by the reconciler too): run once more, the rest skipped.
+        results = task_results(rescuer.log(), job)
+        assert results.count("succeeded") == 1 and all(r.startswith("skipped") for r in results if r != "succeeded"), results
+        assert attempts(fresh_cluster, job) == 2, "run again once, after the kill"
+        assert datetime.fromisoformat(done["started_at"]).timestamp() > killed_at, done
