@@ -1,4 +1,4 @@
-"""The keepout command: solve, learn, export, serve and experiment.
+"""The keepout command: solve, learn, export, serve, worker and experiment.
 
 Exit codes: 0 solved (or learned), 3 infeasible, 2 invalid input (with the field path), 1 anything else.
 """
