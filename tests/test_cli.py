@@ -81,7 +81,7 @@ def test_version_and_plain_text_help():
 
     completed = run_cli("--version")
     assert completed.returncode == 0 and completed.stdout.strip() == f"keepout {package_version()}"
-    for command in ((), ("solve",), ("learn",), ("export",), ("serve",)):
+    for command in ((), ("solve",), ("learn",), ("export",), ("serve",), ("worker",), ("experiment",)):
         text = run_cli(*command, "--help").stdout
         assert text.startswith("usage: keepout") and "``" not in text and ":class:" not in text, command
 
