@@ -21,7 +21,7 @@ from service.settings import Settings
 from tests.builders import modified, paper_scenario
 from tests.core.test_frames import independent_ric_to_inertial
 from tests.service.scenarios import infeasible_scenario, paper_learn_request, slow_scenario
-from tests.service.server import submit, wait_for
+from tests.service.server import API_KEY, submit, wait_for
 
 STATE_TOLERANCE_KM = 1e-9
 INERTIAL_TOLERANCE_KM = 1e-6
@@ -37,7 +37,7 @@ def _dated(scenario: dict, **changes) -> dict:
 @pytest.fixture(scope="module")
 def solved(server):
     """A 3D solve with an epoch and a chief orbit: (scenario, job, result)."""
-    with server.client(api_key="test-key-0123456789") as client:
+    with server.client(api_key=API_KEY) as client:
         scenario = _dated(_spatial_paper())
         job = wait_for(client, submit(client, "/v1/solve", scenario)["id"], timeout=180.0)
         assert job["status"] == "succeeded", job
@@ -81,10 +81,10 @@ def test_relative_oem_parses_back_with_the_results_states_and_the_required_field
     assert "CREATION_DATE" in message.header
     (segment,) = message.segments
     assert all(key in segment.metadata for key in REQUIRED_METADATA)
-    meta = {key: str(segment.metadata._fields[key]) for key in REQUIRED_METADATA}
-    assert meta["OBJECT_NAME"] == "r1" and meta["CENTER_NAME"] == "ISS"
+    meta = segment.metadata
+    assert (meta["OBJECT_NAME"], meta["OBJECT_ID"], meta["CENTER_NAME"]) == ("r1", "r1", "ISS")
     assert meta["REF_FRAME"] == "RIC" and meta["TIME_SYSTEM"] == "UTC"
-    assert meta["START_TIME"].startswith("2026-03-01T12:00:00") and meta["STOP_TIME"].startswith("2026-03-01T12:03:40")
+    assert (meta["START_TIME"].isot, meta["STOP_TIME"].isot) == ("2026-03-01T12:00:00.000000", "2026-03-01T12:03:40.000000")
     robot = result["robots"][0]
     states = list(segment.states)
     assert len(states) == len(result["times_s"])
