@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -74,8 +75,9 @@ def _solve_summary(result: Any) -> str:
     lines = [f"status: {result.status}", f"message: {result.message}"]
     if result.robots:
         residual = "n/a" if d.kkt_residual is None else f"{d.kkt_residual:.1e}"
+        planar = "" if d.min_planar_separation_m is None else f" (x-y: {_metres(d.min_planar_separation_m)})"
         lines.append(f"objective {_significant(d.objective, 6)} | KKT residual {residual} | min separation "
-                     f"{_metres(d.min_separation_m)} | solver {d.solver} | {d.solve_ms:.0f} ms")
+                     f"{_metres(d.min_separation_m)}{planar} | solver {d.solver} | {d.solve_ms:.0f} ms")
         for robot in result.robots:
             end = ", ".join(_millimetres(v) for v in robot.positions_m[-1])
             lines.append(f"  {robot.id}: ends at ({end}) m" + ("" if robot.goal_miss_m is None else
@@ -224,6 +226,11 @@ def main(argv: list[str] | None = None) -> int:
         return args.handler(args)
     except KeyboardInterrupt:
         return _fail(EXIT_FAULT, "interrupted")
+    except BrokenPipeError:
+        # The reader went away (keepout solve X.json | head): no traceback. As Python's docs advise, stdout
+        # goes to devnull so that the final flush cannot fail again, and the exit code says output was lost.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_FAULT
 
 
 if __name__ == "__main__":

@@ -126,3 +126,9 @@ def test_export_writes_each_format_and_refuses_what_the_scenario_lacks(tmp_path)
     undated_chief = _written(tmp_path, "c.json", {**scenario, "epoch_utc": "2026-03-01T12:00:00Z"})
     refused = run_cli("export", str(result_path), "--scenario", str(undated_chief), "--format", "czml", "-o", str(tmp_path / "x"))
     assert refused.returncode == 2 and ": chief:" in refused.stderr and not (tmp_path / "x").exists()
+
+
+def test_a_reader_that_goes_away_gets_no_traceback():
+    completed = subprocess.run(f"{sys.executable} -m service.cli solve {EXAMPLES / '3d_2robot.json'} | head -1",
+                               shell=True, capture_output=True, text=True, timeout=120)
+    assert completed.stdout == "status: solved\n" and "Traceback" not in completed.stderr, completed.stderr
