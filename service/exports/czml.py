@@ -26,7 +26,10 @@ def czml_document(plan: Plan) -> str:
     epochs = plan.epochs("CZML")
     orbit = plan.chief_orbit("CZML")
     times = plan.times_s
-    start, stop = (epoch.to_datetime(timezone=UTC) for epoch in (epochs[0], epochs[-1]))
+    try:
+        start, stop = (epoch.to_datetime(timezone=UTC) for epoch in (epochs[0], epochs[-1]))
+    except ValueError as error:  # czml3 dates are datetimes, which have no second 60
+        raise plan.inside_leap_second("CZML", str(epochs[0].isot), str(epochs[-1].isot)) from error
     span = TimeInterval(start=start, end=stop)
     degree = min(_INTERPOLATION_DEGREE, len(times) - 1)
     document = Packet(id="document", name=plan.scenario.name or plan.label, version="1.0",

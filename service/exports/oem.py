@@ -53,13 +53,15 @@ def chief_oem(plan: Plan) -> str:
 
 def _kvn(name: str, center: str, frame: str, plan: Plan, positions_km: StateRows, velocities_km_s: StateRows) -> str:
     stamps = plan.epoch_stamps("an OEM")
-    metadata = MetaDataSection({
-        "OBJECT_NAME": name, "OBJECT_ID": name, "CENTER_NAME": center, "REF_FRAME": frame, "TIME_SYSTEM": "UTC",
-        "START_TIME": stamps[0], "STOP_TIME": stamps[-1],
-    })
+    try:
+        metadata = MetaDataSection({
+            "OBJECT_NAME": name, "OBJECT_ID": name, "CENTER_NAME": center, "REF_FRAME": frame, "TIME_SYSTEM": "UTC",
+            "START_TIME": stamps[0], "STOP_TIME": stamps[-1],
+        })
+    except ValueError as error:  # the package checks START_TIME <= STOP_TIME with datetime, which has no second 60
+        raise plan.inside_leap_second("an OEM", stamps[0], stamps[-1]) from error
     columns = (*zip(*positions_km, strict=True), *zip(*velocities_km_s, strict=True))
-    # The package formats each epoch with strftime: datetimes do it fast, astropy's Time slowly.
-    segment = EphemerisSegment(metadata, (plan.epoch_datetimes("an OEM"), *columns))
+    segment = EphemerisSegment(metadata, ([_Epoch(stamp) for stamp in stamps], *columns))
     header = HeaderSection({"CCSDS_OEM_VERS": "2.0", "CREATION_DATE": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%S"),
                             "ORIGINATOR": ORIGINATOR})
     message = OrbitEphemerisMessage(header, [segment])
@@ -67,6 +69,16 @@ def _kvn(name: str, center: str, frame: str, plan: Plan, positions_km: StateRows
         path = Path(folder) / "plan.oem"
         message.save_as(path, file_format="kvn")
         return path.read_text()
+
+
+class _Epoch(str):
+    """An epoch already written as OEM wants it: the package formats each epoch by calling its strftime.
+
+    A string keeps UTC's second 60 (23:59:60.5 inside a leap second), which datetime cannot hold.
+    """
+
+    def strftime(self, _format: str) -> str:
+        return str(self)
 
 
 def _header_comments(plan: Plan, frame: str) -> list[str]:

@@ -10,7 +10,6 @@ from __future__ import annotations
 import re
 import warnings
 from dataclasses import dataclass
-from datetime import datetime
 from functools import cached_property
 
 from astropy.time import Time, TimeDelta
@@ -75,16 +74,14 @@ class Plan:
 
     @cached_property
     def _stamps(self) -> list[str]:
-        return list(self._epochs.isot)
+        return [str(stamp) for stamp in self._epochs.isot]
 
-    def epoch_datetimes(self, format_name: str) -> list[datetime]:
-        """The epochs as naive UTC datetimes (a state inside a leap second has none: datetime has no second 60)."""
-        self.require_epoch(format_name)
-        return self._datetimes
+    def inside_leap_second(self, format_name: str, *stamps: str) -> ExportUnavailable:
+        """The refusal of a file whose library cannot write a second 60 where it needs an ordinary date."""
+        return ExportUnavailable(
+            f"{format_name} cannot start or end inside a leap second ({', '.join(stamps)}): shift epoch_utc",
+            field=self.prefix + "epoch_utc")
 
-    @cached_property
-    def _datetimes(self) -> list[datetime]:
-        return list(self._epochs.to_datetime())
 
     def require_epoch(self, format_name: str) -> None:
         if self.scenario.epoch_utc is None:

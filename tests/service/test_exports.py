@@ -252,10 +252,10 @@ def test_the_epoch_and_chief_are_refused_with_their_field_paths(client):
     assert rows[0]["epoch_utc"] == "2026-03-01T12:00:00.000000Z"
 
 
-def _plan_with_ids(*ids: str):
+def _plan_with_ids(*ids: str, epoch: str = EPOCH):
     from service.exports import plan_from_files
 
-    scenario = modified(paper_scenario(), epoch_utc=EPOCH)
+    scenario = modified(paper_scenario(), epoch_utc=epoch)
     for robot, robot_id in zip(scenario["robots"], ids, strict=True):
         robot["id"] = robot_id
     scenario["hyperplanes"] = []
@@ -280,3 +280,18 @@ def test_robot_ids_cannot_forge_oem_lines_or_escape_the_zip():
     with pytest.raises(ExportUnavailable) as refused:
         export(_plan_with_ids("r1", "r2"), "csv", robot="r1")
     assert refused.value.field == "robot"
+
+
+def test_epochs_count_the_leap_second_at_the_end_of_2016():
+    from service.exports import ExportUnavailable, export
+
+    # 2016-12-31T23:59:60 was UTC's last leap second: 10 s after 23:59:50 is 23:59:60, 15 s after is 00:00:04.
+    plan = _plan_with_ids("r1", "r2", epoch="2016-12-31T23:59:50Z")
+    rows = list(csv.DictReader(io.StringIO(export(plan, "csv").content.decode())))
+    assert [row["epoch_utc"] for row in rows[:4]] == ["2016-12-31T23:59:50.000000Z", "2016-12-31T23:59:55.000000Z",
+                                                        "2016-12-31T23:59:60.000000Z", "2017-01-01T00:00:04.000000Z"]
+    oem_text = export(plan, "oem", robot="r1").content.decode()
+    assert "\n2016-12-31T23:59:60.000000 " in oem_text and "STOP_TIME = 2017-01-01T00:03:29.000000" in oem_text
+    with pytest.raises(ExportUnavailable) as refused:
+        export(_plan_with_ids("r1", "r2", epoch="2016-12-31T23:56:20Z"), "oem")  # its last state, 220 s on, is 23:59:60
+    assert refused.value.field == "epoch_utc" and "leap second" in refused.value.detail
