@@ -4,7 +4,8 @@ A rerun ``RecordingStream`` leaves ~0.4-1 MB behind in the process that made it,
 so a long-lived worker writing one per job grew without bound. Here each recording is made by a
 fresh ``python -m service.recording`` that exits when the file is whole; the API serves the file
 from then on. At most ``MAX_CONCURRENT_RENDERS`` run at once, and one job is rendered once even if
-many clients ask for it together.
+many clients ask for it together. An infeasible job's render also solves its least-violating plan to
+draw it (one soft solve), within the same timeout.
 """
 
 from __future__ import annotations

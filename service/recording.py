@@ -48,7 +48,6 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 import core
-from core.forward.diagnosis import GOAL_MISS_TOLERANCE_M
 from core.geometry import SceneFrame, SceneGeometry, goal_distances_m, observed_tracks, scene_frame, scene_geometry, thrust_levels_n
 from schemas import Demonstration, Diagnostics, LearnRequest, LearnResult, Scenario, SolveResult
 from service.recorder import PARTIAL_SUFFIX
@@ -84,7 +83,7 @@ def write_solve_recording(path: Path, job_id: str, scenario: Scenario, result: S
         if soft.robots:
             drawn, note = soft, "The scene shows the least-violating plan (what `?soft=true` returns); violated rows in red."
     frame = scene_frame(scenario, drawn if drawn.robots else None)
-    with _recording(path, job_id, _blueprint(scenario, frame, learn=False)) as rec:
+    with _recording(path, job_id, _blueprint(scenario, drawn, frame, learn=False)) as rec:
         _log_scene(rec, scenario, drawn, frame)
         _log_panels(rec, scenario, drawn)
         _log_summary(rec, scenario, drawn, frame, headline=f"{result.status}: {drawn.message}", note=note)
@@ -96,7 +95,7 @@ def write_learn_recording(path: Path, job_id: str, request: LearnRequest, result
     trajectory = result.trajectory or SolveResult(status="failed", message=result.message,
                                                   diagnostics=Diagnostics(solver=None, solve_ms=0.0))
     frame = scene_frame(scenario, trajectory if trajectory.robots else None)
-    with _recording(path, job_id, _blueprint(scenario, frame, learn=True)) as rec:
+    with _recording(path, job_id, _blueprint(scenario, trajectory, frame, learn=True)) as rec:
         _log_scene(rec, scenario, trajectory, frame)
         _log_panels(rec, scenario, trajectory)
         _log_learning(rec, demonstrations, trajectory, result)
@@ -104,7 +103,7 @@ def write_learn_recording(path: Path, job_id: str, request: LearnRequest, result
                    f"ρ {p.koz_radius_m:.4g} m{_interval(p.koz_radius_ci95)}" for p in result.hyperplanes]
         fit = f"fit RMS {result.fit_rms_m:.3g} m over the observed steps" if result.fit_rms_m is not None else ""
         _log_summary(rec, scenario, trajectory, frame, headline=f"learn {result.status}: {result.message}",
-                     note="\n".join(["**Learned** (95% intervals):", *(f"- {line}" for line in learned), fit,
+                     note="\n".join(["**Learned** (95% intervals):", "", *(f"- {line}" for line in learned), "", fit, "",
                                      "Grey dots: the observation; the scene is the equilibrium with the learned values."]))
 
 
@@ -131,7 +130,7 @@ class _recording:
             self.partial.unlink(missing_ok=True)
 
 
-def _blueprint(scenario: Scenario, frame: SceneFrame, *, learn: bool) -> rrb.Blueprint:
+def _blueprint(scenario: Scenario, result: SolveResult, frame: SceneFrame, *, learn: bool) -> rrb.Blueprint:
     """The scene on the left, framed on ``frame``; the summary and the plots stacked on the right."""
     if scenario.dims == 3:
         eye, target = frame.eye_m()
@@ -154,6 +153,9 @@ def _blueprint(scenario: Scenario, frame: SceneFrame, *, learn: bool) -> rrb.Blu
     horizon = rrb.TimeAxis(view_range=rrb.TimeRange(start=rrb.TimeRangeBoundary.absolute(seconds=0.0),
                                                     end=rrb.TimeRangeBoundary.absolute(seconds=scenario.steps * scenario.dt_s)))
     most_thrust = max(robot.max_thrust_n for robot in scenario.robots)
+    # From zero, so that a miss reads as a distance; a plan can move away from its goal before closing in.
+    distances = goal_distances_m(result, scenario).values() if result.robots else []
+    farthest_m = max((float(d.max()) for d in distances), default=1.0) or 1.0
     side: list[Any] = [
         rrb.TextDocumentView(origin="summary", name="Summary"),
         rrb.TimeSeriesView(origin="plots/margin", name="Margin to each hyperplane (m), 0 = binding", axis_x=horizon,
@@ -161,7 +163,7 @@ def _blueprint(scenario: Scenario, frame: SceneFrame, *, learn: bool) -> rrb.Blu
         rrb.TimeSeriesView(origin="plots/thrust", name="Thrust |u|∞ (N) against the limit", axis_x=horizon,
                            axis_y=rrb.ScalarAxis(range=(0.0, 1.15 * most_thrust)), plot_legend=rrb.PlotLegend(rrb.Corner2D.LeftBottom)),
         rrb.TimeSeriesView(origin="plots/goal_distance", name="Distance to goal (m)", axis_x=horizon,
-                           plot_legend=rrb.PlotLegend(rrb.Corner2D.RightTop)),
+                           axis_y=rrb.ScalarAxis(range=(0.0, 1.05 * farthest_m)), plot_legend=rrb.PlotLegend(rrb.Corner2D.RightTop)),
     ]
     if learn:
         side.append(rrb.BarChartView(origin="plots/loss", name="Learning loss (m²) per iteration"))
@@ -360,9 +362,10 @@ def _log_summary(rec: rr.RecordingStream, scenario: Scenario, result: SolveResul
     if note:
         lines += ["", note]
     if result.robots:
-        missed = [r for r in result.robots if r.goal_miss_m is not None and r.goal_miss_m > GOAL_MISS_TOLERANCE_M]
-        verdict = (f"**Goals: {len(missed)} of {len(result.robots)} robots end more than {GOAL_MISS_TOLERANCE_M:g} m from their goals.**"
-                   if missed else f"**Goals: every robot ends within {GOAL_MISS_TOLERANCE_M:g} m of its goal.**")
+        # The verdict with its tolerance and cause is core's, in the message above (core.forward.diagnosis,
+        # not imported here: it loads the compiled solver's modules, a third of a second per recording).
+        farthest = max(result.robots, key=lambda r: r.goal_miss_m or 0.0)
+        verdict = f"**Farthest from its goal at the end: {farthest.id}, {farthest.goal_miss_m or 0.0:.3g} m.**"
         limits = {robot.id: robot.max_thrust_n for robot in scenario.robots}
         peaks = {robot_id: float(level.max(initial=0.0)) for robot_id, level in thrust_levels_n(result).items()}
         lines += ["", verdict, "", "| robot | goal miss (m) | peak thrust / limit (N) |", "|---|---|---|"]

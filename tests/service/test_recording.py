@@ -233,13 +233,15 @@ def test_goal_distances_end_at_goal_miss_and_the_reference_example_reports_its_m
             assert distances[-1] == pytest.approx(robot.goal_miss_m, abs=TOL_M)
             assert f"| {robot.id} | {robot.goal_miss_m:.3g} |" in read_text(entities)
     _, paper_result, paper_entities, _ = paper
-    assert "every robot ends within 1 m of its goal" in read_text(paper_entities)
+    assert "Goals missed" not in read_text(paper_entities)
     _, result, entities, _ = six  # 1 N on 100 kg cannot cover 200 m in 150 s
-    misses = [r.goal_miss_m for r in result.robots]
-    assert min(misses) > 50.0, misses
+    misses = {r.id: r.goal_miss_m for r in result.robots}
+    assert min(misses.values()) > 50.0, misses
     text = read_text(entities)
-    assert "Goals: 6 of 6 robots end more than 1 m from their goals" in text
-    assert "thrust-limited" in result.message and result.message in text, "the verdict's cause is in the summary"
+    assert f"Goals missed by more than {GOAL_TOL_M:g} m" in text and "thrust-limited" in text, "the verdict, with its cause"
+    assert result.message in text
+    worst = max(misses, key=misses.get)
+    assert f"Farthest from its goal at the end: {worst}, {misses[worst]:.3g} m." in text
 
 
 def test_3d_scene_has_a_triad_translucent_planes_and_cylinders(tmp_path):
