@@ -174,7 +174,7 @@ def test_csv_round_trips(client, solved):
 
 def test_a_plan_without_epoch_or_chief_is_refused_naming_the_field(client):
     job = wait_for(client, submit(client, "/v1/solve", paper_scenario())["id"], timeout=180.0)
-    assert job["status"] == "succeeded"
+    assert job["status"] == "succeeded", job
     for format, field in (("oem", "epoch_utc"), ("czml", "epoch_utc"), ("oem-inertial", "epoch_utc")):
         response = _export(client, job["id"], format)
         assert response.status_code == 422, (format, response.text)
@@ -184,14 +184,15 @@ def test_a_plan_without_epoch_or_chief_is_refused_naming_the_field(client):
     assert rows and all(row["epoch_utc"] == "" for row in rows), "CSV needs no epoch"
     dated = wait_for(client, submit(client, "/v1/solve", modified(paper_scenario(), epoch_utc=EPOCH,
                                                                   chief={"name": "ISS"}))["id"], timeout=180.0)
-    assert _export(client, dated["id"], "oem").status_code == 200, "a relative OEM needs no orbit"
+    relative = _export(client, dated["id"], "oem")
+    assert relative.status_code == 200, ("a relative OEM needs no orbit", dated, relative.text)
     for format in ("oem-inertial", "czml"):
         response = _export(client, dated["id"], format)
-        assert response.status_code == 422
+        assert response.status_code == 422, (format, response.text)
         assert [error["field"] for error in response.json()["errors"]] == ["chief.inclination_deg"]
     undated = wait_for(client, submit(client, "/v1/solve", modified(paper_scenario(), epoch_utc=EPOCH))["id"], timeout=180.0)
     response = _export(client, undated["id"], "oem-inertial")
-    assert response.status_code == 422 and response.json()["errors"][0]["field"] == "chief"
+    assert response.status_code == 422 and response.json()["errors"][0]["field"] == "chief", (undated, response.text)
     bad = _export(client, job["id"], "kml")
     assert bad.status_code == 422 and bad.json()["errors"][0]["field"] == "format"
     assert _export(client, job["id"], "oem", robot="r9").status_code == 422
