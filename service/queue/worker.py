@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 
 from service.queue.app import LANES, make_app, queue_name
@@ -26,7 +27,8 @@ def run(*, queues: list[str] | None = None, concurrency: int | None = None) -> i
     prefetch = 1 if "big" in lanes else _SMALL_PREFETCH
     argv = ["worker", "--loglevel", settings.log_level.upper(), "-Q", ",".join(queue_name(lane) for lane in lanes),
             "--prefetch-multiplier", str(prefetch), "-O", "fair", "--without-gossip", "--without-mingle",
-            "-n", f"keepout-{'-'.join(lanes)}@%h.%i"]
+            # One node name per worker process on a host: two with the same name cannot share the broker.
+            "-n", f"keepout-{'-'.join(lanes)}-{os.getpid()}@%h"]
     if concurrency is not None:
         argv += ["--concurrency", str(concurrency)]
     app.worker_main(argv)

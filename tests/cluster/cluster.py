@@ -106,7 +106,8 @@ class Cluster:
 
     def worker(self, *, queues: str = "small,big", concurrency: int = 1) -> Worker:
         index = len(self.workers)
-        worker = Worker(env={**self.env, "KEEPOUT_DATA_DIR": str(self.root / f"worker{index}")},
+        # At info: readiness ("ready.") and each task's outcome are read from the worker's log.
+        worker = Worker(env={**self.env, "KEEPOUT_DATA_DIR": str(self.root / f"worker{index}"), "KEEPOUT_LOG_LEVEL": "info"},
                         log_path=self.root / f"worker{index}.log", queues=queues, concurrency=concurrency).start()
         self.workers.append(worker)
         return worker

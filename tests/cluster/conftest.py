@@ -7,7 +7,7 @@ import pytest
 from tests.cluster.cluster import Cluster, cluster
 
 # Short leases so that a vanished worker is noticed within seconds (the defaults are 2 s and 15 s).
-FAST_LEASES = {"KEEPOUT_HEARTBEAT_S": "0.5", "KEEPOUT_LEASE_S": "4", "KEEPOUT_REPUBLISH_AFTER_S": "10"}
+FAST_LEASES = {"KEEPOUT_HEARTBEAT_S": "0.5", "KEEPOUT_LEASE_S": "8", "KEEPOUT_REPUBLISH_AFTER_S": "10"}
 
 
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
