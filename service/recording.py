@@ -227,6 +227,20 @@ def _log_scene(rec: rr.RecordingStream, scenario: Scenario, result: SolveResult,
         for robot in scenario.robots:
             rec.log(f"world/robots/{robot.id}", points([robot.position_m], colors=[_colour(colours[robot.id])], labels=[robot.id],
                                                        radii=[-5.0], **order.get("robot", {})), static=True)
+        starts = {robot.id: robot.position_m for robot in scenario.robots}
+        radii: dict[str, set[float]] = {}
+        for couple in scenario.hyperplanes:
+            radii.setdefault(couple.obstacle, set()).add(couple.koz_radius_m)
+        for obstacle, rhos in radii.items():
+            if three_d:
+                height = float(frame.upper_m[2] - frame.lower_m[2])
+                zone: Any = rr.Cylinders3D(centers=[starts[obstacle]] * len(rhos), radii=sorted(rhos), lengths=[height] * len(rhos),
+                                           colors=[_colour(colours[obstacle], _CYLINDER_ALPHA)], line_radii=[_THIN],
+                                           fill_mode=rr.components.FillMode.TransparentFillMajorWireframe)
+            else:
+                zone = rr.Ellipses2D(centers=[starts[obstacle]] * len(rhos), half_sizes=[[rho, rho] for rho in sorted(rhos)],
+                                     colors=[_faded(colours[obstacle], _ZONE)], line_radii=[_LINE], **order["zone"])
+            rec.log(f"world/koz/{obstacle}", zone, static=True)
         return
 
     geometry = scene_geometry(result)

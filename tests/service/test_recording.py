@@ -304,6 +304,22 @@ def test_a_start_inside_a_zone_is_still_drawn(tmp_path):
     assert {"/world/robots/r1", "/world/robots/r2", "/world/koz/r2", "/summary"} <= entities.keys()
 
 
+def test_a_result_without_any_plan_shows_the_starts_and_each_obstacles_zone_there(tmp_path):
+    spec = Scenario.model_validate(infeasible_scenario())
+    failed = core.solve(spec).model_copy(update={"status": "failed", "robots": [], "message": "no path answered"})
+    path = tmp_path / "failed.rrd"
+    write_solve_recording(path, "failed", spec, failed)
+    entities = read_recording(path)
+    for robot in spec.robots:
+        assert entities[f"/world/robots/{robot.id}"].static["Points2D:positions"] == [robot.position_m]
+    (couple,) = spec.hyperplanes
+    zone = entities[f"/world/koz/{couple.obstacle}"].static
+    start = next(r.position_m for r in spec.robots if r.id == couple.obstacle)
+    assert zone["Ellipses2D:centers"] == [start] and zone["Ellipses2D:half_sizes"] == [[couple.koz_radius_m] * 2]
+    assert not any(p.startswith("/plots/") for p in entities), "no plan, no plots"
+    assert read_text(entities).startswith("**failed: no path answered**")
+
+
 def test_a_learn_recording_shows_the_observation_the_fit_and_the_loss(tmp_path):
     request = LearnRequest.model_validate(example("learn_paper_noisy"))
     result = core.learn(request)
