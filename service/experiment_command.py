@@ -7,9 +7,11 @@ from __future__ import annotations
 
 import argparse
 import os
+import signal
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 from pydantic import TypeAdapter, ValidationError
 
@@ -60,7 +62,7 @@ def request_from(args: argparse.Namespace) -> dict:
 
 def run_command(args: argparse.Namespace) -> int:
     from core.experiments.run import run_experiment
-    from service.cli import EXIT_FAULT, EXIT_INVALID, EXIT_OK, format_validation_error
+    from service.cli import EXIT_FAULT, EXIT_INVALID, EXIT_OK, format_validation_error  # here: cli imports this module
 
     try:
         config = TypeAdapter(ExperimentRequest).validate_python(request_from(args))
@@ -86,20 +88,44 @@ def run_command(args: argparse.Namespace) -> int:
         sys.stderr.write(f"\r{bar} " if end == "\r" else f"{bar}\n")
         sys.stderr.flush()
 
-    try:
-        run = run_experiment(config, workers=max(1, args.workers), progress=progress)
-    except KeyboardInterrupt:
-        print("\ninterrupted", file=sys.stderr)
-        return EXIT_FAULT
+    stop = _InterruptToStop()
+    with stop:
+        run = run_experiment(config, workers=max(1, args.workers), progress=progress, should_stop=stop.requested)
     if sys.stderr.isatty():
         sys.stderr.write("\n")
     written = run.write(folder)
     for name, (scenario, result) in run.recordings.items():
         written.append(_record(folder / f"{name}.rrd", scenario, result))
-    print(f"{run.kind}: {run.trials_done}/{run.trials_total} trials in {run.elapsed_s:.1f} s")
+    stopped = " (stopped by Ctrl-C: the trials done are kept)" if run.cancelled else ""
+    print(f"{run.kind}: {run.trials_done}/{run.trials_total} trials in {run.elapsed_s:.1f} s{stopped}")
     for path in written:
         print(f"  wrote {path}")
-    return EXIT_OK
+    return EXIT_FAULT if run.cancelled else EXIT_OK
+
+
+class _InterruptToStop:
+    """The first Ctrl-C asks the run to stop after the trials that are running (their rows are kept and
+    written); a second one interrupts at once."""
+
+    def __init__(self) -> None:
+        self._requested = False
+        self._previous: Any = None
+
+    def requested(self) -> bool:
+        return self._requested
+
+    def _handle(self, signum: int, frame: Any) -> None:
+        if self._requested:
+            raise KeyboardInterrupt
+        self._requested = True
+        print("\nstopping after the running trials (Ctrl-C again to quit now)", file=sys.stderr)
+
+    def __enter__(self) -> _InterruptToStop:
+        self._previous = signal.signal(signal.SIGINT, self._handle)
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        signal.signal(signal.SIGINT, self._previous)
 
 
 def _record(path: Path, scenario: dict, result) -> Path:

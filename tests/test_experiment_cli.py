@@ -30,3 +30,24 @@ def test_bad_experiment_input_names_the_field(tmp_path, capsys):
     assert main(["experiment", "noise", "--trials", "100000", "-o", str(tmp_path)]) == EXIT_INVALID
     assert "trials_per_level" in capsys.readouterr().err
     assert not any(tmp_path.iterdir())
+
+
+def test_ctrl_c_stops_after_the_running_trials_and_keeps_them(tmp_path):
+    import signal
+    import subprocess
+    import sys
+
+    command = [sys.executable, "-m", "service.cli", "experiment", "velocity", "--robots", "2", "--levels", "0.3",
+               "--trials", "200", "--workers", "1", "-o", str(tmp_path)]
+    process = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    assert process.stderr is not None
+    first = process.stderr.readline()  # the first progress line: a trial has finished
+    assert "trials" in first, first
+    process.send_signal(signal.SIGINT)
+    out, err = process.communicate(timeout=120)
+    assert process.returncode == 1, err
+    assert "stopped by Ctrl-C" in out and "stopping after the running trials" in err
+    with open(tmp_path / "trials.csv") as handle:
+        rows = list(csv.DictReader(handle))
+    assert 1 <= len(rows) < 200
+    assert [int(r["trial"]) for r in rows] == list(range(len(rows)))  # the first trials, none cut in half

@@ -8,6 +8,7 @@ same root seed gives the same trials whatever the order or the number of process
 from __future__ import annotations
 
 import multiprocessing
+import signal
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
@@ -55,7 +56,8 @@ def run_trials(function: Callable[[Any, Trial], dict], config: Any, trials: Sequ
                 progress(len(rows), len(trials))
         return [rows[i] for i in sorted(rows)], stopped
     # spawn, not fork: the caller may hold threads (a server) or solver state that must not be copied.
-    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=_leave_interrupts_to_the_parent) as pool:
         pending: dict[Future, int] = {}
         queue = list(enumerate(trials))
         queue.reverse()
@@ -75,3 +77,9 @@ def run_trials(function: Callable[[Any, Trial], dict], config: Any, trials: Sequ
                     if future.cancel():
                         pending.pop(future)
     return [rows[i] for i in sorted(rows)], stopped
+
+
+def _leave_interrupts_to_the_parent() -> None:
+    """In a trial process: Ctrl-C reaches the whole process group, and only the parent decides what it
+    means (stop after the running trials), so a trial is never cut in half."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
