@@ -159,7 +159,11 @@ def test_the_2d_axes_are_annotated_y_up_and_the_bounds_hold_every_start_and_goal
         grid = entities["/world/frame/grid"].static["LineStrips2D:strips"]
         vertical = sorted(a[0] for a, b in grid if a[0] == b[0])
         spacing = set(np.round(np.diff(vertical), 9))
-        assert len(vertical) >= 3 and len(spacing) == 1 and f"Grid {spacing.pop():g} m" in read_text(entities)
+        assert len(vertical) >= 3 and len(spacing) == 1
+        step = spacing.pop()
+        mantissa = step / 10 ** math.floor(math.log10(step))
+        assert mantissa in (pytest.approx(1), pytest.approx(2), pytest.approx(5)), f"a 1-2-5 grid, not {step}"
+        assert f"Grid {step:g} m" in read_text(entities) and f"grid {step:g} m" in scene_name(path)
         (bounds,) = [v["VisualBounds2D:range"][0] for v in views(path).values() if "VisualBounds2D:range" in v]
         side = max(bounds["x_range"][1] - bounds["x_range"][0], bounds["y_range"][1] - bounds["y_range"][0])
         for robot in scenario.robots:
@@ -167,6 +171,11 @@ def test_the_2d_axes_are_annotated_y_up_and_the_bounds_hold_every_start_and_goal
                 # The view's y range is in the flipped space: a point at y is shown at -y.
                 assert bounds["x_range"][0] + 0.05 * side < x < bounds["x_range"][1] - 0.05 * side
                 assert bounds["y_range"][0] + 0.05 * side < -y < bounds["y_range"][1] - 0.05 * side
+
+
+def scene_name(path: Path) -> str:
+    (scene,) = [v for v in views(path).values() if v["ViewBlueprint:class_identifier"] == ["2D"]]
+    return scene["ViewBlueprint:display_name"][0]
 
 
 def read_text(entities: dict[str, Entity]) -> str:
