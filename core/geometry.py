@@ -11,7 +11,7 @@ Also here, for the panels beside the scene: each couple's margin ``n_k . (p_ego 
 step, each robot's distance to its goal and its thrust against the per-axis limit (``|u_k|_inf``), and
 the frame a view looks at (bounds padded around everything drawn, a 1-2-5 grid).
 
-The normals are not ``core.kkt.hyperplane_normals``: that needs a ``GameShape`` and ``GameParameters``
+The normals are not ``core.forward.acceptance.hyperplane_normals``: that needs a ``GameShape`` and ``GameParameters``
 built from a Scenario, takes alpha from the initial states, and for a learn job the scenario holds the
 initial guess, not the learned rotation rate. A result carries its own alpha and omega; they are used.
 """
