@@ -275,6 +275,10 @@ def test_3d_scene_has_a_triad_translucent_planes_and_cylinders(tmp_path):
         assert np.allclose((corners[:, :2] - obstacle[k, :2]) @ normal, report.koz_radius_m, atol=1e-9)
         assert np.ptp(corners[:, 2]) > 2 * report.koz_radius_m
     assert entities["/world/koz/r2"].static["Cylinders3D:radii"] == [report.koz_radius_m]
+    # The margin is planar in 3D too: the zone is a cylinder along z.
+    margins = scalars(entities["/plots/margin/r1-r2"])
+    expected = expected_margins(scenario, result, "r1", "r2", report.koz_radius_m, report.rotation_rate_rad_s)
+    assert np.allclose(margins, expected[1:], atol=TOL_M) and margins.min() == pytest.approx(report.min_margin_m, abs=TOL_M)
 
 
 def test_an_infeasible_job_is_drawn_with_its_least_violating_plan_and_the_violations_marked(tmp_path):
