@@ -71,6 +71,12 @@ def _kvn(name: str, center: str, frame: str, plan: Plan, positions_km: StateRows
         return path.read_text()
 
 
+def _printable(text: str, limit: int = 80) -> str:
+    """Free text for a COMMENT line: a newline in a scenario's name must not start a line of its own."""
+    cleaned = "".join(character if " " <= character <= "~" else " " for character in text).strip()
+    return cleaned if len(cleaned) <= limit else cleaned[: limit - 3] + "..."
+
+
 class _Epoch(str):
     """An epoch already written as OEM wants it: the package formats each epoch by calling its strftime.
 
@@ -83,8 +89,8 @@ class _Epoch(str):
 
 def _header_comments(plan: Plan, frame: str) -> list[str]:
     scenario, result = plan.scenario, plan.result
-    lines = [f"Keepout {package_version()} plan {plan.label}" + (f" ({scenario.name})" if scenario.name else "")
-             + f": status {result.status}"]
+    named = f" ({_printable(scenario.name)})" if scenario.name else ""
+    lines = [f"Keepout {package_version()} plan {_printable(plan.label)}{named}: status {result.status}"]
     if frame == "RIC":
         lines.append(f"REF_FRAME RIC: the Hill frame of the chief {plan.chief_name} (x radial, y along-track, "
                      f"z cross-track; circular orbit at {scenario.orbit.altitude_km:g} km), defined in {ICD}")

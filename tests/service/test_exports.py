@@ -281,6 +281,12 @@ def test_robot_ids_cannot_forge_oem_lines_or_escape_the_zip():
     with pytest.raises(ExportUnavailable) as refused:
         export(_plan_with_ids("r1", "r2"), "csv", robot="r1")
     assert refused.value.field == "robot"
+    named = _plan_with_ids("r1", "r2")
+    named.scenario.name = "crossing\nMETA_START\nOBJECT_NAME = forged"
+    text = export(named, "oem", robot="r1").content.decode()
+    lines = text.splitlines()
+    assert lines.count("META_START") == 1 and "OBJECT_NAME = forged" not in lines
+    assert "(crossing META_START OBJECT_NAME = forged)" in text
 
 
 def test_epochs_count_the_leap_second_at_the_end_of_2016():
