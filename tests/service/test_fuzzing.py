@@ -29,11 +29,16 @@ _JOB_ANSWER = re.compile(r"request method=(GET|DELETE) path=/v1/jobs/[0-9a-f-]{3
 
 
 def test_schemathesis_finds_no_failure_and_reaches_accepted_jobs(tmp_path):
+    server = Server(data_dir=tmp_path / "data", workers=2, env={"KEEPOUT_API_KEY": API_KEY, "KEEPOUT_LOG_LEVEL": "info"})
+    fuzz(server, tmp_path)
+
+
+def fuzz(server: Server, tmp_path: Path) -> None:
+    """Start ``server`` (an API key, logging at info), run schemathesis against it, stop it; fail on any finding."""
     try:
         import schemathesis  # noqa: F401
     except ImportError:  # not a skip: this suite is part of CI
         pytest.fail("schemathesis is not installed: pip install 'schemathesis>=4.32'")
-    server = Server(data_dir=tmp_path / "data", workers=2, env={"KEEPOUT_API_KEY": API_KEY, "KEEPOUT_LOG_LEVEL": "info"})
     server.start()
     try:
         run = subprocess.run(
