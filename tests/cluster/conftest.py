@@ -10,12 +10,6 @@ from tests.cluster.cluster import Cluster, cluster
 FAST_LEASES = {"KEEPOUT_HEARTBEAT_S": "0.5", "KEEPOUT_LEASE_S": "8", "KEEPOUT_REPUBLISH_AFTER_S": "10"}
 
 
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    for item in items:
-        if "tests/cluster/" in str(item.fspath):
-            item.add_marker(pytest.mark.reliability)
-
-
 @pytest.fixture
 def fresh_cluster(tmp_path) -> Cluster:
     with cluster(tmp_path, **FAST_LEASES) as running:

@@ -12,6 +12,7 @@ import signal
 import time
 from datetime import datetime
 
+import pytest
 import sqlalchemy as sa
 
 from service.queue.app import TASK_NAME, make_app
@@ -19,6 +20,9 @@ from service.settings import Settings
 from tests.builders import paper_scenario
 from tests.service.server import API_KEY, submit, wait_for
 from tests.service.test_durability import assert_finished_with_a_result, long_learn
+
+# Long checks against the real servers: .ci/run's long pass (pytest -m reliability).
+pytestmark = pytest.mark.reliability
 
 EVENT_TIMEOUT_S = 90.0
 

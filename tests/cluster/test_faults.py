@@ -24,6 +24,9 @@ from tests.cluster.cluster import cluster
 from tests.cluster.conftest import FAST_LEASES
 from tests.service.server import API_KEY, submit, wait_for
 
+# Long checks against the real servers: .ci/run's long pass (pytest -m reliability).
+pytestmark = pytest.mark.reliability
+
 EVENT_TIMEOUT_S = 120.0
 LOAD_JOBS, LOAD_CLIENTS = 1000, 20
 LOAD_TIMEOUT_S = 300.0
@@ -57,7 +60,10 @@ def _rabbitmq(command: str) -> None:
 
 
 def _postgres(command: str) -> None:
-    subprocess.run(["pg_ctlcluster", "15", "main", command], check=True, capture_output=True, timeout=120)
+    """pg_ctlcluster on the cluster serving port 5432 (Debian's tools; the version is read, not assumed)."""
+    clusters = subprocess.run(["pg_lsclusters", "--no-header"], check=True, capture_output=True, text=True, timeout=30).stdout
+    version, name = next(line.split()[:2] for line in clusters.splitlines() if line.split()[2] == "5432")
+    subprocess.run(["pg_ctlcluster", version, name, command], check=True, capture_output=True, timeout=120)
 
 
 def test_broker_restart_with_jobs_queued_and_submitted_meanwhile_completes_them_all(tmp_path):
@@ -180,4 +186,4 @@ def _servers_left_running():
     yield
     # Whatever a test did, the shared servers are running afterwards.
     subprocess.run(["rabbitmqctl", "start_app"], capture_output=True, timeout=120)
-    subprocess.run(["pg_ctlcluster", "15", "main", "start"], capture_output=True, timeout=120)
+    subprocess.run(["service", "postgresql", "start"], capture_output=True, timeout=120)
