@@ -7,9 +7,10 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
-JobKind = Literal["solve", "learn"]
+JobKind = Literal["solve", "learn", "experiment"]
 JobStatus = Literal["queued", "running", "succeeded", "failed", "cancelled"]
-# What a finished job's result says: a solve's own status; a learn that produced values is "solved".
+# What a finished job's result says: a solve's own status; a learn that produced values, or an
+# experiment that ran its trials, is "solved".
 JobOutcome = Literal["solved", "infeasible", "failed"]
 # A job's name and tags are free text a person chooses, bounded so that listings stay small.
 JOB_NAME_MAX_CHARS = 200
@@ -21,6 +22,9 @@ class JobLinks(BaseModel):
     self: str
     result: str
     recording: str
+    artifacts: dict[str, str] | None = Field(None, description=(
+        "An experiment job's files, name -> URL (GET /v1/jobs/{id}/artifacts/{name}), once it has finished or was "
+        "cancelled with trials done; null otherwise, and for solve and learn jobs."))
 
 
 class Job(BaseModel):
@@ -31,12 +35,13 @@ class Job(BaseModel):
     message: str = ""
     cost: int = Field(0, ge=0, description=(
         "Estimated cost in robot-couple-steps (robots x couples x steps, times the expected forward solves "
-        "of a learn job): big jobs run in their own lane, and the run's timeout grows with it."))
+        "of a learn job, summed over an experiment's trials): big jobs run in their own lane, and the run's timeout grows with it."))
     name: str | None = Field(None, max_length=JOB_NAME_MAX_CHARS, description="The name given at submission (?name=).")
     tags: list[str] = Field(default_factory=list, max_length=MAX_TAGS, description="The tags given at submission (?tag=, repeated).")
     outcome: JobOutcome | None = Field(None, description=(
         "Once finished: 'solved' or 'infeasible' as the solve's result says ('solved' for a learn that produced "
-        "values), 'failed' for a failed job; null while queued or running, and for a cancelled job."))
+        "values and for an experiment that ran its trials), 'failed' for a failed job; null while queued or running, "
+        "and for a cancelled job."))
     created_at: datetime
     started_at: datetime | None = None
     finished_at: datetime | None = None

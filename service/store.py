@@ -38,7 +38,7 @@ from service.problems import failure_message
 from service.storage import migrate
 from service.storage.engine import IMMEDIATE, Synchronous, open_engine, sqlite_url
 from service.storage.errors import StorageError
-from service.storage.tables import idempotency, job_tags, jobs
+from service.storage.tables import artifacts, idempotency, job_tags, jobs
 
 __all__ = ["StorageError"]  # re-exported: what callers catch
 
@@ -54,7 +54,7 @@ _CLAIM_LOCK_KEY = 0x6B65_6570_6F75_7402
 _SUBMIT_LOCK_KEY = 0x6B65_6570_6F75_7403
 
 _JOB_COLUMNS = (jobs.c.id, jobs.c.kind, jobs.c.status, jobs.c.progress, jobs.c.message, jobs.c.created_at,
-                jobs.c.started_at, jobs.c.finished_at, jobs.c.cost, jobs.c.name, jobs.c.tags, jobs.c.outcome)
+                jobs.c.started_at, jobs.c.finished_at, jobs.c.cost, jobs.c.name, jobs.c.tags, jobs.c.outcome, jobs.c.artifacts)
 _N_JOB_COLUMNS = len(_JOB_COLUMNS)
 _RUNNING = jobs.c.status == "running"
 _log = logging.getLogger("keepout.store")
@@ -127,6 +127,23 @@ class StoredRecording:
 
 
 @dataclass(frozen=True)
+class Artifact:
+    """A file an experiment job produced (CSV, PNG, JSON, a recording), stored with the job."""
+
+    name: str
+    media_type: str
+    content: bytes
+
+
+@dataclass(frozen=True)
+class StoredArtifact:
+    """What GET .../artifacts/{name} needs: the job, and the artifact (None when the job has none of that name)."""
+
+    job: Job
+    artifact: Artifact | None
+
+
+@dataclass(frozen=True)
 class Cancelled:
     job: Job
     previous: JobStatus
@@ -144,7 +161,8 @@ def _job(row: Row | tuple) -> Job:
         id=job_id, kind=row[1], status=row[2], progress=row[3], message=row[4],
         created_at=_datetime(row[5]), started_at=_datetime(row[6]), finished_at=_datetime(row[7]), cost=row[8],
         name=row[9], tags=json.loads(row[10]) if row[10] else [], outcome=row[11],
-        links=JobLinks(self=base, result=f"{base}/result", recording=f"{base}/recording.rrd"),
+        links=JobLinks(self=base, result=f"{base}/result", recording=f"{base}/recording.rrd",
+                       artifacts={name: f"{base}/artifacts/{name}" for name in json.loads(row[12])} if row[12] else None),
     )
 
 
@@ -176,6 +194,12 @@ def _fail(db: Connection, where: sa.ColumnElement[bool], problem: dict[str, Any]
     return db.execute(jobs.update().where(_RUNNING, where).values(
         status="failed", outcome="failed", finished_at=time.time(), message=failure_message(problem),
         problem=json.dumps(problem))).rowcount
+
+
+def _insert_artifacts(db: Connection, job_id: str, files: list[Artifact]) -> None:
+    db.execute(artifacts.insert(), [{"job_id": job_id, "name": f.name, "media_type": f.media_type, "content": f.content}
+                                    for f in files])
+    db.execute(jobs.update().where(jobs.c.id == job_id).values(artifacts=json.dumps([f.name for f in files])))
 
 
 def _advisory_lock(db: Connection, key: int) -> None:
@@ -318,6 +342,17 @@ class JobStore:
             row = db.execute(sa.select(*_JOB_COLUMNS, jobs.c.request, jobs.c.result).where(jobs.c.id == job_id)).first()
         return None if row is None else StoredRecording(_job(row), *row[_N_JOB_COLUMNS:])
 
+    def artifact(self, job_id: str, name: str) -> StoredArtifact | None:
+        """The job and its artifact ``name`` in one query; None if there is no such job."""
+        joined = jobs.outerjoin(artifacts, sa.and_(artifacts.c.job_id == jobs.c.id, artifacts.c.name == name))
+        query = sa.select(*_JOB_COLUMNS, artifacts.c.media_type, artifacts.c.content).select_from(joined).where(jobs.c.id == job_id)
+        with self._read() as db:
+            row = db.execute(query).first()
+        if row is None:
+            return None
+        media_type, content = row[_N_JOB_COLUMNS:]
+        return StoredArtifact(_job(row), None if media_type is None else Artifact(name, media_type, bytes(content)))
+
     def cancel(self, job_id: str) -> Cancelled | None:
         """Queued or running -> cancelled at once. None if there is no such job."""
         with self._transaction() as db:
@@ -385,27 +420,43 @@ class JobStore:
                               .values(progress=min(max(fraction, 0.0), 1.0), message=message)).rowcount == 1
 
     def finish(self, claim: str, status: JobStatus, message: str, *, result: str | None = None,
-               problem: dict[str, Any] | None = None, outcome: JobOutcome | None = None) -> bool:
-        """Record the end of a run; False when the job is no longer this run's (cancelled meanwhile)."""
+               problem: dict[str, Any] | None = None, outcome: JobOutcome | None = None,
+               artifacts: list[Artifact] | None = None) -> bool:
+        """Record the end of a run (with an experiment's ``artifacts``); False when the job is no longer
+        this run's (cancelled meanwhile)."""
         with self._transaction() as db:
-            return self._finish(db, claim, status, message, result, problem, outcome)
+            return self._finish(db, claim, status, message, result, problem, outcome, artifacts)
 
     def finish_and_claim(self, claim: str, status: JobStatus, message: str, *, worker: str, lanes: Lanes | None,
                          result: str | None = None, problem: dict[str, Any] | None = None,
-                         outcome: JobOutcome | None = None) -> tuple[bool, ClaimedJob | None]:
+                         outcome: JobOutcome | None = None, artifacts: list[Artifact] | None = None) -> tuple[bool, ClaimedJob | None]:
         """``finish`` this run and ``claim`` the worker's next job in one transaction: one commit per job, not two."""
         with self._transaction() as db:
-            stored = self._finish(db, claim, status, message, result, problem, outcome)
+            stored = self._finish(db, claim, status, message, result, problem, outcome, artifacts)
             return stored, self._claim(db, worker, lanes)
 
     @staticmethod
     def _finish(db: Connection, claim: str, status: JobStatus, message: str, result: str | None,
-                problem: dict[str, Any] | None, outcome: JobOutcome | None) -> bool:
+                problem: dict[str, Any] | None, outcome: JobOutcome | None, files: list[Artifact] | None = None) -> bool:
         if outcome is None and status == "failed":
             outcome = "failed"
-        return db.execute(jobs.update().where(jobs.c.claim == claim, _RUNNING).values(
+        row = db.execute(jobs.update().where(jobs.c.claim == claim, _RUNNING).values(
             status=status, progress=1, message=message, finished_at=time.time(), result=result,
-            problem=None if problem is None else json.dumps(problem), outcome=outcome)).rowcount == 1
+            problem=None if problem is None else json.dumps(problem), outcome=outcome).returning(jobs.c.id)).first()
+        if row is not None and files:
+            _insert_artifacts(db, row[0], files)
+        return row is not None
+
+    def keep_cancelled_run(self, claim: str, message: str, *, result: str, artifacts: list[Artifact]) -> bool:
+        """Store what a cancelled experiment run did before it stopped (its trials done): the job stays
+        cancelled and serves them. False when the job is no longer this run's cancelled job (deleted,
+        failed by a timeout, or kept already)."""
+        with self._transaction() as db:
+            row = db.execute(jobs.update().where(jobs.c.claim == claim, jobs.c.status == "cancelled", jobs.c.result.is_(None))
+                             .values(message=message, result=result).returning(jobs.c.id)).first()
+            if row is not None and artifacts:
+                _insert_artifacts(db, row[0], artifacts)
+            return row is not None
 
     # --- the supervisor side ------------------------------------------------------------------
 

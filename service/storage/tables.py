@@ -40,6 +40,8 @@ jobs = sa.Table(
     # The broker backend: when the job's message was last published, and the running worker's last heartbeat.
     sa.Column("published_at", sa.Float(53)),
     sa.Column("heartbeat_at", sa.Float(53)),
+    # An experiment job's artifact names (JSON list), written with its artifacts: its links list them.
+    sa.Column("artifacts", sa.Text),
     sqlite_autoincrement=True,
 )
 
@@ -55,6 +57,16 @@ job_tags = sa.Table(
     "job_tags", metadata,
     sa.Column("job_id", sa.Text, sa.ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True),
     sa.Column("tag", sa.Text, primary_key=True),
+)
+
+# An experiment job's files (CSV, PNG, JSON, its plan's recording), in the store so any API replica
+# serves them; deleted with their job.
+artifacts = sa.Table(
+    "artifacts", metadata,
+    sa.Column("job_id", sa.Text, sa.ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True),
+    sa.Column("name", sa.Text, primary_key=True),
+    sa.Column("media_type", sa.Text, nullable=False),
+    sa.Column("content", sa.LargeBinary, nullable=False),
 )
 
 sa.Index("jobs_by_status", jobs.c.status, jobs.c.seq)

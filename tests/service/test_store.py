@@ -175,10 +175,11 @@ def test_a_store_made_before_names_and_outcomes_gains_them_with_outcomes_of_fini
     path = tmp_path / "before-labels.sqlite3"
     store = JobStore(path, synchronous="NORMAL")
     with store.engine.begin() as db:  # back to revision 0001: what a store of the previous release holds
-        db.exec_driver_sql("DROP TABLE job_tags")
+        for table in ("job_tags", "artifacts"):
+            db.exec_driver_sql(f"DROP TABLE {table}")
         for index in ("jobs_by_name", "jobs_by_outcome"):
             db.exec_driver_sql(f"DROP INDEX {index}")
-        for column in ("name", "tags", "outcome", "published_at", "heartbeat_at"):
+        for column in ("name", "tags", "outcome", "published_at", "heartbeat_at", "artifacts"):
             db.exec_driver_sql(f"ALTER TABLE jobs DROP COLUMN {column}")
         db.exec_driver_sql("UPDATE alembic_version SET version_num = '0001'")
         for job_id, kind, status, result in (("a", "solve", "succeeded", {"status": "infeasible"}),
