@@ -8,6 +8,8 @@ from schemas.learn import (
     LearnRequest,
     LearnResult,
     LearnSettings,
+    NoiseModel,
+    NoiseReport,
     Observation,
     ObservedRobot,
 )
@@ -26,6 +28,8 @@ __all__ = [
     "LearnResult",
     "LearnSettings",
     "LearnedHyperplane",
+    "NoiseModel",
+    "NoiseReport",
     "Observation",
     "ObservedRobot",
     "Problem",

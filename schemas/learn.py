@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, JsonValue, field_validator, model_validator
 
@@ -45,6 +45,40 @@ def _learning_rates_schema(schema: dict[str, Any]) -> None:
             option["additionalProperties"] = {"type": "number", "exclusiveMinimum": 0}
 
 
+NoiseKind = Literal["full_state", "positions_only"]
+# A standard deviation: one number for every axis, or one per axis (dims numbers).
+StandardDeviation = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+
+
+class NoiseModel(StrictModel):
+    """The observation's errors: independent zero-mean Gaussians, one standard deviation per component."""
+
+    kind: NoiseKind = Field("full_state", description=(
+        "full_state (the paper's): every observed position (m) and velocity (m/s) component carries noise; "
+        "positions_only: observed velocities are not used."))
+    position_sd_m: StandardDeviation | list[StandardDeviation] | None = Field(None, description=(
+        "Known noise sd of each position component, in m: one for every axis, or one per axis. Unset: one unknown sd "
+        "shared by every used component (m and m/s alike), estimated from the fit."))
+    velocity_sd_m_s: StandardDeviation | list[StandardDeviation] | None = Field(None, description=(
+        "Known noise sd of each velocity component, in m/s (full_state only; given together with position_sd_m)."))
+
+    @model_validator(mode="after")
+    def _check_pairing(self) -> NoiseModel:
+        errors = FieldErrors("NoiseModel")
+        if self.kind == "positions_only" and self.velocity_sd_m_s is not None:
+            errors.add(("velocity_sd_m_s",), "unused", "positions_only does not use velocities: leave velocity_sd_m_s out", self.velocity_sd_m_s)
+        elif self.kind == "full_state" and (self.position_sd_m is None) != (self.velocity_sd_m_s is None):
+            missing = "velocity_sd_m_s" if self.velocity_sd_m_s is None else "position_sd_m"
+            errors.add((missing,), "missing", "full_state needs position_sd_m and velocity_sd_m_s together (their ratio weighs "
+                       "positions against velocities), or neither", None)
+        errors.raise_if_any()
+        return self
+
+    @property
+    def known(self) -> bool:
+        return self.position_sd_m is not None
+
+
 class LearnSettings(StrictModel):
     parameters: list[LearnableParameter] = Field(default_factory=lambda: list(DEFAULT_PARAMETERS), min_length=1, description=(
         "What to learn: rotation_rate (omega, rad/s), koz_radius (rho, m), initial_state (positions m, velocities m/s)."))
@@ -58,6 +92,8 @@ class LearnSettings(StrictModel):
     tolerance: float = Field(1e-6, gt=0.0, description="auto: stop when the relative step falls below this; adam (when set): when ||grad loss|| does.")
     learning_rates: dict[str, float] | None = Field(None, description="adam only; keys rotation_rate, koz_radius, initial_state.",
                                                     json_schema_extra=_learning_rates_schema)
+    noise: NoiseModel = Field(default_factory=NoiseModel, description=(
+        "The noise model, i.e. the weights of the maximum-likelihood fit (docs/estimation.md); default full_state, sd unknown."))
 
     @model_validator(mode="after")
     def _check_learning_rates(self) -> LearnSettings:
@@ -138,6 +174,12 @@ class LearnRequest(StrictModel):
                 ("learn", "parameters"), "nothing_to_learn",
                 f"{sorted(wants_planes)} need at least one hyperplane couple, and no scenario has one", self.learn.parameters,
             )
+        dims = {d.scenario.dims for d in self.all_demonstrations()}
+        for field in ("position_sd_m", "velocity_sd_m_s"):
+            sd = getattr(self.learn.noise, field)
+            if isinstance(sd, list) and {len(sd)} != dims:
+                errors.add(("learn", "noise", field), "wrong_length",
+                           f"one sd per axis: expected {sorted(dims)[0]} numbers (the scenario's dims), got {len(sd)}", sd)
         errors.raise_if_any()
 
     def all_demonstrations(self) -> list[Demonstration]:
@@ -205,16 +247,39 @@ class LearnedHyperplane(BaseModel):
     koz_radius_m: float = Field(description="Learned rho, in m.")
     rotation_rate_ci95: list[float] | None = Field(None, description="95% interval [low, high] of omega, in rad/s.")
     koz_radius_ci95: list[float] | None = Field(None, description="95% interval [low, high] of rho, in m.")
+    rotation_rate_crb_sd_rad_s: float | None = Field(None, description=(
+        "Local Cramer-Rao standard deviation of omega at the estimate, at the noise sd used: the least an unbiased "
+        "estimator could reach with these data, linearized there, in rad/s."))
+    koz_radius_crb_sd_m: float | None = Field(None, description="Local Cramer-Rao standard deviation of rho at the estimate, in m.")
+
+
+class NoiseReport(BaseModel):
+    kind: NoiseKind = Field(description="The noise model used (see NoiseModel).")
+    source: Literal["given", "estimated"] = Field(description=(
+        "given: the request's sds; estimated: sqrt(weighted residual / (observations - parameters)) at the fit."))
+    position_sd_m: list[float] = Field(description="The noise sd of each position axis the intervals and bounds use, in m.")
+    velocity_sd_m_s: list[float] | None = Field(None, description="The same for each velocity axis, in m/s (full_state).")
+    fit_test: Literal["chi_square", "f_against_dynamics_fit"] | None = Field(None, description=(
+        "How the fit was tested against the noise floor: chi-square of the weighted residual (sd given), or an F "
+        "test against the best fit the dynamics allow without the game (sd estimated); null when the data allow no test."))
+    fit_p_value: float | None = Field(None, description=(
+        "Probability of a fit at least this poor if the model and the noise level hold; below 1e-3 the status is poor_fit."))
 
 
 class LearnDiagnostics(BaseModel):
     learn_ms: float = Field(description="Wall time of the whole learn, in ms.")
     forward_solves: int = Field(description="Forward equilibria solved while learning.")
     degenerate_rows: int = Field(description="Binding rows with a near-zero multiplier at the answer (one-sided derivative).")
+    interval_method: Literal["gauss_newton", "valley_posterior"] | None = Field(None, description=(
+        "How the 95% intervals were formed: the Gauss-Newton covariance where the linearization holds over the interval, "
+        "else the quantiles of the flat-prior posterior along the omega-rho valley; null without intervals."))
+    noise: NoiseReport | None = Field(None, description="The noise level behind the intervals and bounds, and the fit's test against it.")
 
 
 class LearnResult(BaseModel):
-    status: Literal["converged", "max_iterations", "failed"] = Field(description="How learning stopped.")
+    status: Literal["converged", "max_iterations", "poor_fit", "failed"] = Field(description=(
+        "How learning stopped; poor_fit: the fit is far above the noise floor the data imply (a wrong basin or a wrong "
+        "model), so no interval is given."))
     message: str = Field(description="For people: what was learned, or why not.")
     hyperplanes: list[LearnedHyperplane] = Field(default_factory=list, description="The learned values of each learned couple.")
     initial_state: dict[str, dict[str, list[float]]] | None = Field(

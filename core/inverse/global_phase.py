@@ -8,6 +8,13 @@ plane binds somewhere (otherwise rho would not be identifiable). So for each cou
 is the largest radius the data allow, and the truth lies on, or for noisy data near, that curve.
 Scanning omega along it turns the 2-D multi-modal search into a 1-D one, and it costs no forward
 solve to find where the curve is positive. Only a handful of candidates are then solved.
+
+The curve is a lower envelope: each of its pieces is one step k of closest approach, and the loss
+along a piece has one well (where that step alone binds), separated from the next piece's by the
+alias where two steps bind. So the candidates are the pieces themselves (their midpoints; and their
+quarter points too when the search is widened), not an even spread of omega, whose spacing can
+step over the truth's piece. Where the data miss a step, the curve cannot see a contact there; the
+widened search fills the missing steps with a fit's equilibrium and scans again.
 """
 
 from __future__ import annotations
@@ -16,9 +23,13 @@ import numpy as np
 
 from core.inverse.problem import MIN_KOZ_RADIUS_M, InverseProblem
 
-# Fine grid on which rho_max is evaluated (numpy only), and how many of its feasible points are solved.
+# Fine grid on which rho_max is evaluated (numpy only), and how many of its feasible points each
+# per-couple sweep solves.
 CURVE_POINTS = 801
 CANDIDATES = 12
+# The diagonal scan solves one point per piece of the curve (three when widened), for at most this
+# many pieces (the paper scenario's curve has about 20).
+MAX_PIECES = 40
 # Passes of the per-couple (coordinate-wise) scans when several omegas are learned.
 COORDINATE_SWEEPS = 3
 # Golden-section steps that refine each couple's omega below the grid's spacing (a kink of the
@@ -30,26 +41,43 @@ SMOOTHING_HALF_WIDTH = 3
 TURNS = 2.0
 
 
-def _contact_radius(problem: InverseProblem, theta: np.ndarray, omegas: np.ndarray) -> dict[int, np.ndarray]:
+def _contact_radius(problem: InverseProblem, theta: np.ndarray, omegas: np.ndarray,
+                    fill: list[np.ndarray] | None = None) -> dict[int, np.ndarray]:
     """rho_max per theta index of the couple's radius (or of its rate, when the radius is not learned)
     on the omega grid; NaN where no data."""
-    curves: dict[int, np.ndarray] = {}
-    for demo in problem.demos:
+    return {key: curve for key, (curve, _) in _contact_curves(problem, theta, omegas, fill).items()}
+
+
+def _contact_curves(problem: InverseProblem, theta: np.ndarray, omegas: np.ndarray,
+                    fill: list[np.ndarray] | None = None) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """(rho_max, the step of closest approach that sets it) per key on the omega grid.
+
+    ``fill``: per demonstration, states (N, K+1, 2*dims) that stand in for unobserved positions.
+    """
+    curves: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for d, demo in enumerate(problem.demos):
         params = demo.params_at(theta)
         alphas = params.initial_angles(demo.shape)
         steps = np.arange(1, demo.shape.steps + 1)
+        positions = demo.observed[..., :2]
+        if fill is not None:
+            positions = np.where(np.isnan(positions), fill[d][..., :2], positions)
         for c, (ego, obstacle) in enumerate(demo.shape.couples):
             if c not in demo.rho_of and c not in demo.omega_of:
                 continue
-            relative = _smoothed(demo.observed[ego, :, :2] - demo.observed[obstacle, :, :2])[1:]
+            relative = _smoothed(positions[ego] - positions[obstacle])[1:]
             seen = ~np.isnan(relative).any(axis=1)
             if not seen.any():
                 continue
             angles = alphas[c] + omegas[:, None] * steps[None, seen] * params.dt_s
             reach = np.cos(angles) * relative[seen, 0] + np.sin(angles) * relative[seen, 1]
             key = demo.rho_of[c] if c in demo.rho_of else demo.omega_of[c]
-            curve = reach.min(axis=1)
-            curves[key] = np.fmin(curves.get(key, curve), curve)
+            curve, contact = reach.min(axis=1), steps[seen][reach.argmin(axis=1)]
+            if key in curves:
+                lower = curves[key][0] <= curve
+                curve = np.where(lower, curves[key][0], curve)
+                contact = np.where(lower, curves[key][1], contact + 10_000 * d)  # steps of distinct demonstrations differ
+            curves[key] = (curve, contact)
     return curves
 
 
@@ -76,8 +104,13 @@ def _smoothed(relative: np.ndarray) -> np.ndarray:
     return out
 
 
-def scan_start(problem: InverseProblem, theta: np.ndarray, loss_at_theta: float) -> list[tuple[float, np.ndarray]]:
-    """theta and the contact-curve candidates, as (loss, theta) sorted best first (unsolved ones left out)."""
+def scan_start(problem: InverseProblem, theta: np.ndarray, loss_at_theta: float, *,
+               fill: list[np.ndarray] | None = None, wide: bool = False) -> list[tuple[float, np.ndarray]]:
+    """theta and the contact-curve candidates, as (loss, theta) sorted best first (unsolved ones left out).
+
+    ``fill`` stands in for unobserved positions (see _contact_curves); ``wide`` adds each piece's
+    quarter points to its midpoint.
+    """
     omega_idx = sorted({t for demo in problem.demos for t in demo.omega_of.values()})
     rho_idx = sorted({t for demo in problem.demos for t in demo.rho_of.values()})
     scored = [(loss_at_theta, np.array(theta))]
@@ -89,14 +122,17 @@ def scan_start(problem: InverseProblem, theta: np.ndarray, loss_at_theta: float)
     omegas = np.linspace(-limit, limit, CURVE_POINTS) if omega_idx else np.array([np.nan])
     candidates = []
     if omega_idx:
-        curves = _contact_radius(problem, theta, omegas)
+        with_steps = _contact_curves(problem, theta, omegas, fill)
+        curves = {key: curve for key, (curve, _) in with_steps.items()}
+        feasible, labels = [], []
         for j, omega in enumerate(omegas):
             trial = np.array(theta)
             trial[omega_idx] = omega
             radii = {key: curve[j] for key, curve in curves.items()}
-            if not _place_radii(problem, trial, radii, rho_idx):
-                continue
-            candidates.append(trial)
+            if _place_radii(problem, trial, radii, rho_idx):
+                feasible.append(trial)
+                labels.append((j, tuple(int(contact[j]) for _, contact in with_steps.values())))
+        candidates = _piece_points(feasible, labels, wide)
     else:
         curves = {}
         for t in rho_idx:
@@ -105,25 +141,36 @@ def scan_start(problem: InverseProblem, theta: np.ndarray, loss_at_theta: float)
                 for c, tt in demo.rho_of.items():
                     if tt == t:
                         own = np.array([demo.params_at(theta).rotation_rate[c]])
-                        curve = _contact_radius(problem, theta, own).get(t)
+                        curve = _contact_radius(problem, theta, own, fill).get(t)
                         if curve is not None:
                             curves[t] = np.fmin(curves.get(t, curve), curve)
         trial = np.array(theta)
         if _place_radii(problem, trial, {k: v[0] for k, v in curves.items()}, rho_idx):
             candidates.append(trial)
 
-    scored += _solved(problem, _spread(candidates))
+    scored += _solved(problem, candidates)
     if len(omega_idx) > 1:
         scored += _coordinate_sweeps(problem, _released(problem, theta, rho_idx), omegas, curves, rho_idx)
     return sorted(scored, key=lambda pair: pair[0])
 
 
-def _spread(candidates: list[np.ndarray]) -> list[np.ndarray]:
-    """At most CANDIDATES of them, evenly spread over the list (i.e. over omega)."""
-    if len(candidates) > CANDIDATES:
-        picks = np.unique(np.linspace(0, len(candidates) - 1, CANDIDATES).round().astype(int))
-        candidates = [candidates[i] for i in picks]
-    return candidates
+def _piece_points(feasible: list[np.ndarray], labels: list[tuple[int, tuple]], wide: bool) -> list[np.ndarray]:
+    """The midpoint of every piece of the curve (a run of adjacent grid points with the same steps of
+    closest approach), and its quarter points when ``wide``; at most MAX_PIECES pieces, spread."""
+    runs: list[list[int]] = []
+    for n, (j, steps) in enumerate(labels):
+        if runs and labels[runs[-1][-1]][0] == j - 1 and labels[runs[-1][-1]][1] == steps:
+            runs[-1].append(n)
+        else:
+            runs.append([n])
+    if len(runs) > MAX_PIECES:
+        runs = [runs[i] for i in np.unique(np.linspace(0, len(runs) - 1, MAX_PIECES).round().astype(int))]
+    fractions = (0.25, 0.5, 0.75) if wide else (0.5,)
+    points = []
+    for run in runs:
+        for n in sorted({run[int(round(q * (len(run) - 1)))] for q in fractions}):
+            points.append(feasible[n])
+    return points
 
 
 def _solved(problem: InverseProblem, candidates: list[np.ndarray]) -> list[tuple[float, np.ndarray]]:

@@ -1,43 +1,59 @@
-"""The inverse game job: demonstrations in, hyperplane parameters (with 95% intervals) out.
+"""The inverse game job: demonstrations in, hyperplane parameters with 95% intervals and bounds out.
 
 Methods:
-- ``adam``: the paper's Algorithm 1 (core.optimizers.adam) from the scenario's guess.
-- ``auto``: a contact-curve scan (core.contact_scan) for a start in the right basin, then
-  Levenberg–Marquardt on the implicit Jacobian (core.optimizers.levenberg_marquardt) to the
-  least-squares fit; unless the fit is exact, the answer is the flat-prior posterior mean around it
-  (core.posterior), with the posterior's equal-tailed 95% intervals.
+- ``adam``: the paper's Algorithm 1 (core.inverse.optimizers.adam) from the scenario's guess.
+- ``auto``: maximum likelihood. A contact-curve scan (core.inverse.global_phase) for a start in the
+  right basin, a short Levenberg-Marquardt race from the best candidates on the implicit Jacobian,
+  then LM to the weighted least-squares fit (the noise model's weights, core.inverse.problem).
 
-Why the posterior mean: with noise, the valley's alias minima (a different step of closest approach
-binds) are as likely as the truth's, so the least-squares fit jumps between them (median |d omega|
-7.1e-4 at sigma 5 on the paper scenario, against 4.4-4.5e-4 for the posterior mean), and its local
-curvature misses them (coverage 0.55). An exact fit (noiseless data) is reported as it is.
+Every fit is then tested against the noise floor the data imply (core.inverse.noise_floor). A poor
+fit makes `auto` widen its search (the scan again, the data's gaps filled with the fit's equilibrium,
+every piece of the curve sampled at three points); a fit still poor is reported as ``poor_fit``,
+without intervals. Otherwise each learned omega and rho gets:
 
-Otherwise (``adam``, or no posterior), intervals are Gauss–Newton: with J = dr/dtheta at the
-answer, m observed components and n learned parameters, cov = s^2 (J'J)^-1 with
-s^2 = ||r||^2 / (m - n), and the 95% interval is theta +- 1.96 sqrt(diag cov).
+- its local Cramer-Rao sd at the estimate, sqrt(diag(s^2 (J'J)^-1)), s^2 = 1 when the request gives
+  the noise sds (the residual is whitened) and ||r||^2 / (m - n) otherwise;
+- a 95% interval: for an inexact `auto` fit, the equal-tailed quantiles of the flat-prior posterior
+  along the omega-rho valley (core.inverse.posterior), because the valley's alias minima (the plane
+  binding at two steps) lie within a few sd of the truth and the local curvature knows nothing of
+  them (Gauss-Newton intervals covered 78% at sigma 2); otherwise (an exact fit with the sd
+  estimated, or `adam`) the Gauss-Newton interval theta +- t_{0.975, m-n} sqrt(diag cov), with the
+  normal quantile when the sd is given.
+
+docs/estimation.md says why this estimator, and what the calibration study measured.
 """
 
 from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.stats import t as student_t
 
 from core.errors import ForwardSolveError, InvalidModelError
 from core.forward.solve import solve
 from core.inverse.global_phase import scan_start
+from core.inverse.noise_floor import FitTest, FreeFit, fit_test, free_fit
 from core.inverse.optimizers import ADAM_GRADIENT_TOLERANCE, ADAM_LEARNING_RATES, Trace, adam, levenberg_marquardt
 from core.inverse.posterior import valley_posterior
 from core.inverse.problem import Evaluation, InverseProblem
-from schemas import LearnDiagnostics, LearnedHyperplane, LearnRequest, LearnResult
+from schemas import LearnDiagnostics, LearnedHyperplane, LearnRequest, LearnResult, NoiseReport
 
 NORMAL_QUANTILE_95 = 1.959963984540054
 CONFIDENCE_LEVEL = 0.95
+# `auto`: how many times a poor fit widens the search (each: one scan and one race).
+WIDENINGS = 2
 # `auto`: how many of the best scanned points start a short LM heat, and how long each heat is.
 RACE_STARTS = 3
 RACE_ITERATIONS = 3
+# LM stops within sqrt(this) noise sds of the minimum (optimizers.levenberg_marquardt).
+NOISE_RESOLUTION = 1e-3
+# A posterior slice this many noise variances below the answer's loss is polished (and wins if lower).
+POLISH_GAIN = 0.5
+POLISH_ITERATIONS = 10
 # A fit whose RMS residual (m, m/s) is below this is exact to the forward solver's accuracy (~1e-5).
 EXACT_FIT_RMS = 1e-4
 # A parameter whose scaled Jacobian column, or whose null direction, is below this fraction of the
@@ -69,12 +85,14 @@ def learn(
     """
     request = _as_request(request)
     started = time.perf_counter()
+    progress = _monotone(progress)
     settings = request.learn
     problem = InverseProblem(request.all_demonstrations(), settings)
     try:
         start = problem.evaluate(problem.theta0)
     except ForwardSolveError as error:
         raise InvalidModelError(f"the game at the initial guess cannot be solved, so there is no gradient: {error}") from error
+    floor = _Floor(problem, settings.noise.known)
 
     if settings.method == "adam":
         rates = {**ADAM_LEARNING_RATES, **(settings.learning_rates or {})}
@@ -83,121 +101,196 @@ def learn(
         tolerance = settings.tolerance if "tolerance" in settings.model_fields_set else ADAM_GRADIENT_TOLERANCE
         trace = adam(problem, start, max_iterations=settings.max_iterations, gradient_tolerance=tolerance,
                      learning_rates=rates, progress=progress, cancel=cancel)
-        intervals = None
     else:
-        trace = _auto(problem, start, settings.max_iterations, settings.tolerance, progress, cancel)
-        intervals = _posterior_answer(problem, trace, progress)
-    _qualify_inexact_fit(problem, trace)
-    return _result(request, problem, trace, started, intervals)
+        trace = _auto(problem, start, settings.max_iterations, settings.tolerance, floor, progress, cancel)
+    report = _uncertainty(problem, trace, floor, posterior=settings.method == "auto", progress=progress)
+    return _result(request, problem, trace, started, report)
 
 
-def _qualify_inexact_fit(problem: InverseProblem, trace: Trace) -> None:
-    """A stop that is not an exact fit says its fit RMS; on noiseless-looking data it is not 'converged'.
+class _Floor:
+    """The fit test of one request, with the dynamics-only fit computed once, on first use."""
 
-    Data that obey the dynamics exactly (dynamics_misfit ~ 0) are an equilibrium's, so the truth
-    fits them exactly: an inexact fit there is a local minimum, not the answer.
-    """
-    if trace.status == "failed" or _exact_fit(problem, trace.best):
-        return
-    rms = np.sqrt(trace.best.loss / max(trace.best.residual.size, 1))
-    misfit = dynamics_misfit(problem)
-    trace.message += f"; the fit is not exact (RMS residual {rms:.3g})"
-    if trace.status == "converged" and misfit is not None and misfit <= EXACT_FIT_RMS:
-        trace.status = "max_iterations"
-        trace.message += (f", yet the observation obeys the dynamics to {misfit:.1e} (noiseless-looking), so this is "
-                          "a local minimum, not the equilibrium that produced the data")
+    def __init__(self, problem: InverseProblem, sd_given: bool) -> None:
+        self.problem, self.sd_given = problem, sd_given
+        self._free: FreeFit | None = None
 
+    def at_floor(self, evaluation: Evaluation) -> bool:
+        """Whether the fit is as good as the noise allows (not poor): where noise-level stops make sense."""
+        test = self.test(evaluation)
+        return test is None or not test.poor
 
-def dynamics_misfit(problem: InverseProblem) -> float | None:
-    """RMS of the part of x~_{k+1} - A x~_k outside range(B), over consecutive fully observed states.
-
-    ~0 for an equilibrium's trajectory (noiseless data), ~sigma for noisy data; None without such pairs.
-    """
-    parts = []
-    for demo in problem.demos:
-        a = demo.base.state_matrix
-        for i, b in enumerate(demo.base.input_matrices):
-            outside = np.eye(a.shape[0]) - b @ np.linalg.pinv(b)
-            x = demo.observed[i]
-            full = demo.mask[i].all(axis=1)
-            pairs = full[:-1] & full[1:]
-            if pairs.any():
-                jump = x[1:][pairs] - x[:-1][pairs] @ a.T
-                parts.append((jump @ outside.T).ravel())
-    if not parts:
-        return None
-    values = np.concatenate(parts)
-    return float(np.sqrt(np.mean(values**2)))
+    def test(self, evaluation: Evaluation) -> FitTest | None:
+        if _exact_fit(self.problem, evaluation):
+            return None  # at the solver's accuracy: nothing fits better
+        if not self.sd_given and self._free is None:
+            self._free = free_fit(self.problem)
+        return fit_test(self.problem, evaluation.loss, self.sd_given, self._free)
 
 
-def _auto(problem, start: Evaluation, max_iterations, tolerance, progress, cancel) -> Trace:
-    """Contact-curve scan, a short LM race from the best few candidates, and LM to convergence.
+def _auto(problem, start: Evaluation, max_iterations, tolerance, floor: _Floor, progress, cancel) -> Trace:
+    """Contact-curve scan, a short LM race from the best few candidates, LM to convergence; widened
+    (the scan again, gaps filled with the fit's equilibrium, more points per piece) while the fit is poor.
 
-    Along the omega-rho valley the loss has local minima at kinks (a different step of closest
-    approach binds) within the statistical uncertainty of each other. Which of them the race ends
-    in matters little for an inexact fit: the posterior (_posterior_answer) integrates the whole
-    valley around it. (Exploring the valley for the lowest of them first, by LM heats along the
-    principal axis, doubled the forward solves and did not move the posterior mean: median
-    |d omega| 4.4e-4 with it, 4.5e-4 without, at sigma 5 over 20 seeds.) An exact fit (loss ~ 0)
-    is globally optimal, since the loss is a sum of squares.
+    An exact fit (loss ~ 0) is globally optimal, since the loss is a sum of squares; a fit that
+    passes its test against the noise floor is as good as the data can tell (the valley's aliases
+    fit as well as the truth, and the intervals account for them).
     """
     if progress is not None:
         progress(0.0, "scanning the contact curve")
-    scored = scan_start(problem, start.theta, start.loss)
+    trace = _race(problem, _entrants(problem, start, scan_start(problem, start.theta, start.loss)),
+                  max_iterations, tolerance, floor, progress, cancel)
+    for widening in range(WIDENINGS):
+        test = floor.test(trace.best) if trace.status != "failed" else None
+        if test is None or not test.poor:
+            break
+        if progress is not None:
+            progress(0.85, f"the fit is poor (p = {test.p_value:.1g}): widening the search")
+        scored = scan_start(problem, start.theta, start.loss, fill=trace.best.states, wide=True)
+        rival = _race(problem, _entrants(problem, start, scored), max_iterations, tolerance, floor, None, cancel)
+        if rival.status == "failed" or rival.best.loss >= trace.best.loss:
+            break
+        rival.iterations += trace.iterations
+        rival.message += f" (after widening the search {widening + 1}x)"
+        trace = rival
+    if trace.best is not start and (not trace.loss_history or trace.loss_history[0] != start.loss):
+        trace.loss_history = [start.loss] + trace.loss_history
+    return trace
+
+
+def _entrants(problem: InverseProblem, start: Evaluation, scored: list[tuple[float, np.ndarray]]) -> list[Evaluation]:
     entrants = []
     for _, theta in scored[:RACE_STARTS]:
         try:
             entrants.append(start if np.array_equal(theta, start.theta) else problem.evaluate(theta))
         except ForwardSolveError:
             continue
-    if progress is not None:
-        progress(0.1, f"racing {len(entrants)} starts")
-    final = _race(problem, entrants, max_iterations, tolerance, progress, cancel)
-    if final.best is not start:
-        final.loss_history = [start.loss] + final.loss_history
-    return final
+    return entrants or [start]
 
 
-def _posterior_answer(problem: InverseProblem, trace: Trace, progress) -> np.ndarray | None:
-    """Replace an inexact least-squares fit by the posterior mean; return the posterior's 95% intervals.
+@dataclass
+class _Uncertainty:
+    """What a result says about the answer's precision (rows follow problem.entries)."""
 
-    None (the fit and its Gauss–Newton intervals stand) for a failed or exact fit, when the
-    posterior cannot be formed, or when the game at the posterior mean cannot be solved.
+    intervals: np.ndarray | None  # (n, 2), NaN rows: none
+    crb_sd: np.ndarray | None  # (n,)
+    method: str | None  # "gauss_newton" | "valley_posterior"
+    noise: NoiseReport | None
+    poor: bool
+    note: str
+
+
+def _uncertainty(problem: InverseProblem, trace: Trace, floor: _Floor, *, posterior: bool, progress) -> _Uncertainty:
+    """Noise level, fit test, Cramer-Rao sds and intervals at trace.best (module docstring).
+
+    The posterior's march along the valley also sees every slice's best fit: one lower than the
+    answer (an alias the race did not reach) is polished by LM and becomes the answer.
     """
-    fit = trace.best
-    if trace.status == "failed" or fit.jacobian is None or _exact_fit(problem, fit):
-        return None
-    if progress is not None:
-        progress(0.9, "integrating the posterior along the valley")
-    posterior = valley_posterior(problem, fit)
-    if posterior is None or not np.all(np.isfinite(posterior.mean)):
-        return None
+    if trace.status == "failed" or trace.best.jacobian is None:
+        return _Uncertainty(None, None, None, None, False, "")
+    m, n = problem.n_observations, len(trace.best.theta)
+    sd_given = floor.sd_given
+    if not sd_given and m <= n:
+        return _Uncertainty(None, None, None, None, False, "")
+    variance = lambda evaluation: 1.0 if sd_given else evaluation.loss / (m - n)
+    test = floor.test(trace.best)
+    if test is not None and test.poor:
+        best = trace.best
+        rms = np.sqrt(best.loss / max(m, 1))
+        note = (f"; the fit is far above the noise floor the data imply ({_describe_test(test)}; weighted RMS residual "
+                f"{rms:.3g}): a wrong basin or a wrong model, so no interval is given")
+        return _Uncertainty(None, _crb(problem, best, variance(best)), None,
+                            _noise_report(problem, variance(best), test), True, note)
+    intervals, method, note = None, None, ""
+    if posterior and (sd_given or not _exact_fit(problem, trace.best)):
+        if progress is not None:
+            progress(0.9, "integrating the posterior along the valley")
+        found = valley_posterior(problem, trace.best, variance(trace.best))
+        if found is not None and np.all(np.isfinite(found.mean)):
+            intervals, method = found.intervals(CONFIDENCE_LEVEL), "valley_posterior"
+            note = f"; 95% intervals from the posterior along the omega-rho valley ({len(found.weights)} slices)"
+            note += _polish(problem, trace, found.lowest, variance(trace.best), floor)
+    best = trace.best
+    s2 = variance(best)
+    test = floor.test(best)
+    crb = _crb(problem, best, s2)
+    if intervals is None and crb is not None:
+        quantile = NORMAL_QUANTILE_95 if sd_given else float(student_t.ppf(0.5 + CONFIDENCE_LEVEL / 2, m - n))
+        intervals, method = np.stack([best.theta - quantile * crb, best.theta + quantile * crb], axis=1), "gauss_newton"
+    return _Uncertainty(intervals, crb, method, _noise_report(problem, s2, test), False, note)
+
+
+def _polish(problem: InverseProblem, trace: Trace, lowest: tuple[float, np.ndarray], s2: float, floor: _Floor) -> str:
+    """LM from the posterior's lowest slice when it beats the answer by POLISH_GAIN s^2; a note if it won."""
+    loss, theta = lowest
+    if loss >= trace.best.loss - POLISH_GAIN * s2:
+        return ""
     try:
-        answer = problem.evaluate(problem.project(posterior.mean))
+        polished = levenberg_marquardt(problem, problem.evaluate(theta), max_iterations=POLISH_ITERATIONS, tolerance=1e-6,
+                                       noise_resolution=NOISE_RESOLUTION, at_noise_floor=floor.at_floor)
     except ForwardSolveError:
-        return None
-    trace.best = answer
-    trace.loss_history.append(answer.loss)
-    trace.message += (f"; reporting the posterior mean over {len(posterior.weights)} slices of the confidence "
-                      f"region's long axis (least-squares fit loss {fit.loss:.6g}, at the mean {answer.loss:.6g})")
-    return posterior.intervals(CONFIDENCE_LEVEL)
+        return ""
+    if polished.best.loss >= trace.best.loss:
+        return ""
+    before = trace.best.loss
+    trace.best = polished.best
+    trace.loss_history.append(polished.best.loss)
+    trace.iterations += polished.iterations
+    return f"; a lower fit found along the valley (loss {polished.best.loss:.6g}, was {before:.6g}) is the answer"
 
 
-def _race(problem, entrants: list[Evaluation], max_iterations, tolerance, progress, cancel) -> Trace:
+def _crb(problem: InverseProblem, evaluation: Evaluation, s2: float) -> np.ndarray | None:
+    """Cramer-Rao sds at the fit, sqrt(diag(s^2 (J'J)^-1)) over the determined parameters (NaN for the others)."""
+    covariance = _covariance(evaluation, s2, ~undetermined(problem, evaluation))
+    return None if covariance is None else np.sqrt(np.diag(covariance))
+
+
+def _describe_test(test: FitTest) -> str:
+    name = "chi-square test against the given sd" if test.test == "chi_square" else "F test against the best fit the dynamics allow"
+    return f"{name}: p = {test.p_value:.1e}"
+
+
+def _noise_report(problem: InverseProblem, s2: float, test: FitTest | None) -> NoiseReport:
+    """The sds used, per axis: the request's (s2 = 1) or the relative weights scaled by the estimate."""
+    noise = problem.settings.noise
+    dims = problem.demos[0].shape.dims
+    weights = problem.demos[0].weights[0, 0]
+    scale = float(np.sqrt(s2))
+    positions = (scale / weights[:dims]).tolist()
+    velocities = (scale / weights[dims:]).tolist() if noise.kind == "full_state" else None
+    return NoiseReport(kind=noise.kind, source="given" if noise.known else "estimated", position_sd_m=positions,
+                       velocity_sd_m_s=velocities, fit_test=test.test if test else None,
+                       fit_p_value=test.p_value if test else None)
+
+
+def _race(problem, entrants: list[Evaluation], max_iterations, tolerance, floor: _Floor, progress, cancel) -> Trace:
     """A few LM iterations from every entrant, then the leader continued to convergence."""
     heats = []
     for entrant in entrants:  # best scanned first: an exact fit ends the race, nothing can beat it
-        heats.append(levenberg_marquardt(problem, entrant, max_iterations=RACE_ITERATIONS, tolerance=tolerance, cancel=cancel))
+        heats.append(levenberg_marquardt(problem, entrant, max_iterations=RACE_ITERATIONS, tolerance=tolerance,
+                                         noise_resolution=NOISE_RESOLUTION, at_noise_floor=floor.at_floor, cancel=cancel))
         if heats[-1].status == "failed" or _exact_fit(problem, heats[-1].best):
             break
     leader = min(heats, key=lambda heat: heat.best.loss)
     if leader.status != "max_iterations":
         return leader
     final = levenberg_marquardt(problem, leader.best, max_iterations=max(max_iterations - leader.iterations, 1),
-                                tolerance=tolerance, progress=_within(progress, 0.1, 0.9), cancel=cancel)
+                                tolerance=tolerance, noise_resolution=NOISE_RESOLUTION, at_noise_floor=floor.at_floor,
+                                progress=_within(progress, 0.1, 0.9), cancel=cancel)
     final.iterations += leader.iterations
     final.loss_history = leader.loss_history + final.loss_history[1:]
     return final
+
+
+def _monotone(progress):
+    """Progress that never goes back, whichever phase reports it."""
+    if progress is None:
+        return None
+    furthest = [0.0]
+
+    def report(fraction: float, message: str) -> None:
+        furthest[0] = max(furthest[0], fraction)
+        progress(furthest[0], message)
+    return report
 
 
 def _within(progress, start: float, end: float):
@@ -277,38 +370,22 @@ def _one_sided(problem: InverseProblem, evaluation: Evaluation) -> np.ndarray:
     return flags
 
 
-def _covariance(evaluation: Evaluation, free: np.ndarray | None = None) -> np.ndarray | None:
-    """s^2 (J'J)^-1 with s^2 = ||r||^2 / (m - n) over the ``free`` columns (default all; the others are
-    NaN); None when too few observations or J'J is singular."""
-    jac, res = evaluation.jacobian, evaluation.residual
+def _covariance(evaluation: Evaluation, s2: float, free: np.ndarray) -> np.ndarray | None:
+    """s^2 (J'J)^-1 over the ``free`` columns (the others are NaN); None when J'J is singular there."""
+    jac = evaluation.jacobian
     if jac is None:
         return None
-    m, n = jac.shape
-    free = np.ones(n, dtype=bool) if free is None else free
-    k = int(free.sum())
-    if m <= k or k == 0:
+    n = jac.shape[1]
+    if not free.any():
         return None
     sub = jac[:, free]
     try:
-        inner = float(res @ res) / (m - k) * np.linalg.inv(sub.T @ sub)
+        inner = s2 * np.linalg.inv(sub.T @ sub)
     except np.linalg.LinAlgError:
         return None
     covariance = np.full((n, n), np.nan)
     covariance[np.ix_(free, free)] = inner
     return covariance
-
-
-def confidence_intervals(problem: InverseProblem, evaluation: Evaluation) -> np.ndarray | None:
-    """(n, 2) Gauss–Newton 95% intervals theta +- 1.96 sqrt(diag cov), or None (see _covariance).
-
-    Rows of undetermined parameters (see `undetermined`) are NaN: no interval.
-    """
-    covariance = _covariance(evaluation, ~undetermined(problem, evaluation))
-    if covariance is None:
-        return None
-    half = NORMAL_QUANTILE_95 * np.sqrt(np.maximum(np.diag(covariance), 0.0))
-    half[np.isnan(np.diag(covariance))] = np.nan
-    return np.stack([evaluation.theta - half, evaluation.theta + half], axis=1)
 
 
 def _describe(entry) -> str:
@@ -321,14 +398,12 @@ def _ms(started: float) -> float:
     return (time.perf_counter() - started) * 1e3
 
 
-def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, started: float,
-            intervals: np.ndarray | None = None) -> LearnResult:
-    """The contract's result at trace.best; `intervals` (n, 2) if given, else Gauss–Newton ones there."""
+def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, started: float, report: _Uncertainty) -> LearnResult:
+    """The contract's result at trace.best, with the report's intervals and bounds."""
     best = trace.best
     theta = best.theta
-    if intervals is None and best.jacobian is not None:
-        intervals = confidence_intervals(problem, best)
-    message = trace.message
+    intervals = report.intervals
+    message = trace.message + report.note
     if intervals is not None and best.jacobian is not None:
         intervals = np.array(intervals, dtype=float)
         intervals[undetermined(problem, best) | _one_sided(problem, best)] = np.nan
@@ -338,11 +413,20 @@ def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, starte
                         f"{'it' if len(blind) == 1 else 'them'} (e.g. a couple whose plane never binds)")
     index = {(e.kind, e.couple): j for j, e in enumerate(problem.entries) if e.kind != "initial_state"}
 
+    def entry_of(kind: str, couple: tuple[str, str]) -> int | None:
+        return index.get((kind, couple), index.get((kind, None)))
+
     def ci(kind: str, couple: tuple[str, str]) -> list[float] | None:
-        j = index.get((kind, couple), index.get((kind, None)))
+        j = entry_of(kind, couple)
         if j is None or intervals is None or not np.all(np.isfinite(intervals[j])):
             return None
         return intervals[j].tolist()
+
+    def crb(kind: str, couple: tuple[str, str]) -> float | None:
+        j = entry_of(kind, couple)
+        if j is None or report.crb_sd is None or not np.isfinite(report.crb_sd[j]):
+            return None
+        return float(report.crb_sd[j])
 
     hyperplanes, seen = [], set()
     for demo in problem.demos:
@@ -357,6 +441,8 @@ def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, starte
                 rotation_rate_rad_s=float(params.rotation_rate[c]), koz_radius_m=float(params.koz_radius[c]),
                 rotation_rate_ci95=ci("rotation_rate", couple) if c in demo.omega_of else None,
                 koz_radius_ci95=ci("koz_radius", couple) if c in demo.rho_of else None,
+                rotation_rate_crb_sd_rad_s=crb("rotation_rate", couple) if c in demo.omega_of else None,
+                koz_radius_crb_sd_m=crb("koz_radius", couple) if c in demo.rho_of else None,
             ))
 
     initial_state = None
@@ -376,7 +462,7 @@ def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, starte
     fit_rms = float(np.sqrt(np.mean(positions**2))) if positions.size else None
     trajectory = solve(problem.scenario_at(0, theta))
     return LearnResult(
-        status=trace.status,
+        status="poor_fit" if report.poor else trace.status,
         message=message,
         hyperplanes=hyperplanes,
         initial_state=initial_state,
@@ -385,7 +471,7 @@ def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, starte
         fit_rms_m=fit_rms,
         trajectory=trajectory,
         diagnostics=LearnDiagnostics(
-            learn_ms=_ms(started), forward_solves=problem.forward_solves, degenerate_rows=best.degenerate_rows
+            learn_ms=_ms(started), forward_solves=problem.forward_solves, degenerate_rows=best.degenerate_rows,
+            interval_method=report.method if intervals is not None else None, noise=report.noise,
         ),
     )
-

@@ -50,10 +50,20 @@ def levenberg_marquardt(
     *,
     max_iterations: int,
     tolerance: float,
+    noise_resolution: float | None = None,
+    at_noise_floor: Callable[[Evaluation], bool] | None = None,
     progress: Progress | None = None,
     cancel: Cancel | None = None,
 ) -> Trace:
     """Minimize ||r(theta)||^2 with Marquardt-scaled LM steps on the implicit Jacobian.
+
+    ``noise_resolution`` (a fraction, e.g. 1e-3): also stop once the undamped Gauss-Newton step
+    predicts a decrease below that fraction of the noise variance s^2 = ||r||^2 / (m - n), i.e. once
+    the fit is within sqrt(fraction) standard deviations of the minimum: closer is below what the
+    noise lets the data say. The same resolution ends the shrinking of rejected steps, but only
+    where ``at_noise_floor`` says the fit is as good as the noise allows (a poor fit's residual is
+    not noise: there a slow descent must go on). Noiseless data (s^2 ~ 0) keep the relative-step
+    tolerance.
 
     Step: (J'J + lambda D) delta = -J'r with D = diag(J'J) (floored so that a parameter that is
     momentarily insensitive, e.g. rho while no row binds, still gets a finite step). r(theta) is
@@ -71,6 +81,20 @@ def levenberg_marquardt(
         assert jac is not None, "the optimizers evaluate with the Jacobian"
         gradient = jac.T @ res
         normal = jac.T @ jac
+        resolution = None  # per parameter: a step this small is below what the noise resolves
+        if noise_resolution is not None and jac.shape[0] > jac.shape[1]:
+            s2 = current.loss / (jac.shape[0] - jac.shape[1])
+            predicted = _gauss_newton_decrease(normal, gradient)
+            if predicted is not None and predicted < noise_resolution * s2:
+                trace.iterations = iteration - 1
+                trace.status = "converged"
+                trace.message = f"predicted decrease {predicted:.2g} below {noise_resolution:g} of the noise variance {s2:.3g}"
+                break
+            if at_noise_floor is None or at_noise_floor(current):
+                try:
+                    resolution = np.sqrt(noise_resolution * s2 * np.maximum(np.diag(np.linalg.inv(normal)), 0.0))
+                except np.linalg.LinAlgError:
+                    resolution = None
         diag = np.diag(normal).copy()
         floor = 1e-12 * max(float(diag.max(initial=0.0)), 1e-300)
         diag = np.maximum(diag, floor)
@@ -91,8 +115,8 @@ def levenberg_marquardt(
                 accepted = True
                 break
             damping *= LM_GROW
-            if _step_ratio(problem, trial_theta - current.theta, current.theta) < tolerance:
-                break  # the step that would help is already below the resolution asked for
+            if _step_ratio(problem, trial_theta - current.theta, current.theta) < tolerance or _resolved(trial_theta - current.theta, resolution):
+                break  # the step that would help is already below the resolution asked for, or the noise's
         trace.iterations = iteration
         if not accepted:
             trace.status = "converged"
@@ -116,6 +140,18 @@ def levenberg_marquardt(
     else:
         trace.message = f"stopped after {max_iterations} iterations"
     return trace
+
+
+def _resolved(step: np.ndarray, resolution: np.ndarray | None) -> bool:
+    return resolution is not None and bool(np.all(np.abs(step) <= resolution))
+
+
+def _gauss_newton_decrease(normal: np.ndarray, gradient: np.ndarray) -> float | None:
+    """g'(J'J)^-1 g: the loss decrease the undamped Gauss-Newton step predicts."""
+    try:
+        return float(gradient @ np.linalg.solve(normal, gradient))
+    except np.linalg.LinAlgError:
+        return None
 
 
 def adam(

@@ -30,6 +30,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.interpolate import PchipInterpolator
 from scipy.optimize import brentq
 from scipy.special import ndtr
 
@@ -38,28 +39,36 @@ from core.inverse.problem import Evaluation, InverseProblem
 
 # Spacing of the slices along the principal axis, in its local standard deviations, and how far
 # the march may go. The alias minima sit ~2.5 local sd from the truth on the paper scenario.
-SLICE_SPACING_SD = 0.5
+SLICE_SPACING_SD = 1.0
 MAX_SLICES_EACH_WAY = 16
 # A direction's march stops once a slice's weight is below exp(-STOP_LOG_WEIGHT) of the best one.
 STOP_LOG_WEIGHT = 9.0
 # Gauss–Newton over the complement per slice: at most this many accepted steps (each one or two
-# forward solves with derivative), each tried whole and then shrunk; a predicted decrease below
-# CONVERGED_DECREASE s^2 needs no step, and one below TRUSTED_DECREASE s^2 is taken from the model.
-COMPLEMENT_STEPS = 3
-STEP_SHRINKS = (1.0, 0.25)
-CONVERGED_DECREASE = 0.05
+# forward solves with derivative), each tried whole and then shrunk, taken only while the model
+# predicts a decrease above TRUSTED_DECREASE s^2; below it the slice's minimum is the model's. (The
+# thrust bounds that switch every ~0.25 m of rho on the paper scenario change the curvature by ~30%
+# over a step, so a model decrease of s^2 is off by ~0.15 s^2: a 7% error in that slice's weight.)
+COMPLEMENT_STEPS = 1
+STEP_SHRINKS = (1.0, 0.5)
+# ... and a slice about to stop the march, if not trusted, gets this many more.
+STOPPING_STEPS = 3
 TRUSTED_DECREASE = 1.0
+# Cells per slice spacing of the refined mixture that the quantiles are read from (Posterior.intervals).
+REFINE = 8
 
 
 @dataclass
 class Posterior:
-    """A Gaussian mixture sum_i w_i N(means_i, covariances_i) over theta (weights sum to 1)."""
+    """A Gaussian mixture sum_i w_i N(means_i, covariances_i) over theta (weights sum to 1): slices
+    at equal steps of theta[coordinate], each the Laplace approximation over the other parameters."""
 
     weights: np.ndarray  # (S,)
     means: np.ndarray  # (S, n)
     covariances: np.ndarray  # (S, n, n)
-    spacing: np.ndarray  # (n, n): a uniform bin of the slice spacing along the axis, for quantiles
+    coordinate: int  # the parameter each slice fixes
+    step: float  # the slices' spacing in it
     evaluations: int  # forward solves spent
+    lowest: tuple[float, np.ndarray]  # the lowest slice minimum (loss, theta): the valley's best fit seen
 
     @property
     def mean(self) -> np.ndarray:
@@ -73,22 +82,48 @@ class Posterior:
     def intervals(self, level: float = 0.95) -> np.ndarray:
         """(n, 2) equal-tailed intervals of each marginal: its (1-level)/2 and (1+level)/2 quantiles.
 
-        Each slice is spread over its bin along the axis here, so that the marginal CDF
-        interpolates between slices instead of stepping. The moments need no such spread: equally
-        spaced samples of a smooth density at <= 1 sd already carry its variance (adding the bin's
-        h^2/12 overstated it by 2% on a Gaussian).
+        The moments need nothing more than the slices: equally spaced samples of a smooth density
+        carry its mean and variance. A marginal's CDF does: between slices the posterior is
+        continuous, while the slices are a comb (each has no spread in the coordinate it fixes, and
+        across a tilted valley the others' spread is narrower than the slices' spacing). So the
+        mixture is refined first (_refined): REFINE cells per slice spacing, the log weight
+        interpolated monotonically (PCHIP, exact enough for a Gaussian's parabola, no overshoot at a
+        kink), the means and variances linearly. Spreading each slice over a uniform bin instead
+        widened the 95% interval of a Gaussian by 4% at 0.7 sd spacing.
         """
         tails = ((1 - level) / 2, (1 + level) / 2)
-        return np.array([[self._quantile(j, q) for q in tails] for j in range(self.means.shape[1])])
+        weights, means, variances = self._refined()
+        return np.array([[_mixture_quantile(weights, means[:, j], variances[:, j], q) for q in tails]
+                         for j in range(self.means.shape[1])])
 
-    def _quantile(self, j: int, q: float) -> float:
-        centres = self.means[:, j]
-        sds = np.sqrt(np.maximum(self.covariances[:, j, j] + self.spacing[j, j], 0.0))
-        floor = 1e-12 * max(float(np.abs(centres).max()), 1e-300)
-        sds = np.maximum(sds, floor)
-        cdf = lambda x: float(self.weights @ ndtr((x - centres) / sds)) - q
-        lo, hi = float((centres - 10 * sds).min()), float((centres + 10 * sds).max())
-        return brentq(cdf, lo, hi, xtol=1e-12 * max(abs(lo), abs(hi), 1e-300))
+    def _refined(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(weights, means, marginal variances) of the mixture on REFINE cells per slice spacing."""
+        variances = np.array([np.diag(c) for c in self.covariances])
+        j, width = self.coordinate, self.step / REFINE
+        if len(self.weights) < 2:
+            variances[:, j] += self.step**2 / 12
+            return self.weights, self.means, variances
+        order = np.argsort(self.means[:, j])
+        t = self.means[order, j]
+        edges = np.arange(t[0] - self.step / 2, t[-1] + self.step / 2 + width / 2, width)
+        cells = (edges[:-1] + edges[1:]) / 2
+        log_weights = np.log(np.maximum(self.weights[order], np.finfo(float).tiny))
+        fine = PchipInterpolator(t, log_weights, extrapolate=True)(cells)
+        fine = np.exp(fine - fine.max())
+        means = np.column_stack([np.interp(cells, t, self.means[order, k]) for k in range(self.means.shape[1])])
+        means[:, j] = cells
+        spread = np.column_stack([np.interp(cells, t, variances[order, k]) for k in range(variances.shape[1])])
+        spread[:, j] = width**2 / 12
+        return fine / fine.sum(), means, spread
+
+
+def _mixture_quantile(weights: np.ndarray, centres: np.ndarray, variances: np.ndarray, q: float) -> float:
+    sds = np.sqrt(np.maximum(variances, 0.0))
+    floor = 1e-12 * max(float(np.abs(centres).max()), 1e-300)
+    sds = np.maximum(sds, floor)
+    cdf = lambda x: float(weights @ ndtr((x - centres) / sds)) - q
+    lo, hi = float((centres - 10 * sds).min()), float((centres + 10 * sds).max())
+    return brentq(cdf, lo, hi, xtol=1e-12 * max(abs(lo), abs(hi), 1e-300))
 
 
 @dataclass
@@ -97,71 +132,98 @@ class _Slice:
     theta: np.ndarray  # minimizer over the complement
     covariance: np.ndarray  # conditional covariance over the complement
     loss: float
+    tangent: np.ndarray  # d theta*/d theta_j: how the complement's minimizer moves along the slices
+    trusted: bool  # the minimum is the model's near its minimum, not an understated best reached
 
 
-def valley_posterior(problem: InverseProblem, fit: Evaluation) -> Posterior | None:
-    """The posterior mixture around a least-squares fit (module docstring); None when the fit
-    has no Jacobian, too few observations (m <= n) or a singular J'J."""
+def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None = None) -> Posterior | None:
+    """The posterior mixture around a least-squares fit (module docstring), at the noise variance s2
+    of the whitened residual (default: its estimate at the fit); None when the fit has no Jacobian,
+    too few observations (m <= n) or a singular J'J."""
     jac = fit.jacobian
     if jac is None:
         return None
     m, n = jac.shape
     if m <= n:
         return None
-    s2 = fit.loss / (m - n)
-    scales = problem.scales
+    s2 = fit.loss / (m - n) if s2 is None else s2
     try:
-        covariance = s2 * np.linalg.inv(jac.T @ jac) / np.outer(scales, scales)
+        covariance = s2 * np.linalg.inv(jac.T @ jac)
     except np.linalg.LinAlgError:
         return None
-    values, vectors = np.linalg.eigh(covariance)
-    if not np.all(np.isfinite(values)) or values[-1] <= 0:
+    if not np.all(np.isfinite(covariance)) or np.any(np.diag(covariance) <= 0):
         return None
-    axis = vectors[:, -1] * scales  # theta units per scaled unit along v
-    complement = vectors[:, :-1] * scales[:, None]  # columns: the rest, in theta units
-    step = SLICE_SPACING_SD * np.sqrt(values[-1])
-    width = np.outer(axis, axis) * step**2 / 12  # a slice stands for a uniform bin of width `step` along v
-
+    j = _slicing_coordinate(problem, covariance)
+    complement = np.eye(n)[:, [k for k in range(n) if k != j]]
+    step = SLICE_SPACING_SD * np.sqrt(covariance[j, j])
     solves_before = problem.forward_solves
-    centre = _slice(problem, fit, complement, s2)
+    centre = _slice(problem, fit, complement, s2, COMPLEMENT_STEPS)
     slices = [centre]
     for direction in (1.0, -1.0):
-        previous = centre
+        previous, before = centre, None
         for _ in range(MAX_SLICES_EACH_WAY):
-            theta = problem.project(previous.theta + direction * step * axis)
+            # The valley floor bends: the first slice starts along the floor's tangent at the fit, the
+            # next ones on the line through the last two minimizers (their position along theta_j is
+            # exact either way: the complement moves only the other parameters).
+            guess = previous.theta + direction * step * previous.tangent if before is None else 2 * previous.theta - before.theta
             try:
-                found = _slice(problem, problem.evaluate(theta), complement, s2)
+                found = _slice(problem, problem.evaluate(problem.project(guess)), complement, s2, COMPLEMENT_STEPS)
+                if found.log_weight < max(s.log_weight for s in slices) - STOP_LOG_WEIGHT and not found.trusted:
+                    # About to stop the march on a slice whose weight may only be understated: minimize it properly.
+                    found = _slice(problem, problem.evaluate(problem.project(found.theta)), complement, s2, STOPPING_STEPS)
             except ForwardSolveError:
                 break
             slices.append(found)
-            previous = found
+            previous, before = found, previous
             if found.log_weight < max(s.log_weight for s in slices) - STOP_LOG_WEIGHT:
                 break
     log_weights = np.array([s.log_weight for s in slices])
     weights = np.exp(log_weights - log_weights.max())
+    lowest = min(slices, key=lambda s: s.loss)
+    means = np.array([s.theta for s in slices])
     return Posterior(
         weights=weights / weights.sum(),
-        means=np.array([s.theta for s in slices]),
+        means=means,
         covariances=np.array([s.covariance for s in slices]),
-        spacing=width,
+        coordinate=j,
+        step=step,
         evaluations=problem.forward_solves - solves_before,
+        lowest=(lowest.loss, lowest.theta),
     )
 
 
-def _slice(problem: InverseProblem, evaluation: Evaluation, complement: np.ndarray, s2: float) -> _Slice:
-    """Damped Gauss–Newton over the complement from `evaluation`, then its Laplace weight.
+def _slicing_coordinate(problem: InverseProblem, covariance: np.ndarray) -> int:
+    """The parameter the slices fix: of the rotation rates (all parameters if none), the one the long
+    axis of the confidence region (in typical scales) moves most.
+
+    Why a rotation rate: the radii and initial states enter the QP's right-hand side only, so at a
+    fixed rate the equilibrium is piecewise affine in them (affine while the active set holds), each
+    slice's loss piecewise quadratic, and one Gauss-Newton step over them is exact on a piece.
+    """
+    scales = problem.scales
+    _, vectors = np.linalg.eigh(covariance / np.outer(scales, scales))
+    share = np.abs(vectors[:, -1])
+    rates = [k for k, entry in enumerate(getattr(problem, "entries", [])) if entry.kind == "rotation_rate"]
+    candidates = rates or list(range(len(share)))
+    return int(max(candidates, key=lambda k: share[k]))
+
+
+def _slice(problem: InverseProblem, evaluation: Evaluation, complement: np.ndarray, s2: float, steps: int) -> _Slice:
+    """Damped Gauss–Newton over the complement from `evaluation` (at most ``steps`` steps), then its
+    Laplace weight.
 
     The loss is piecewise smooth, so the quadratic model is trusted only near its minimum: a step
-    is tried whole, then at a quarter, and kept only if it lowers the loss; the slice's minimum is
-    the model's prediction only once the predicted decrease is below TRUSTED_DECREASE s^2, else the
+    is tried whole, then at half, and kept only if it lowers the loss; the slice's minimum is
+    the model's prediction once the predicted decrease is below TRUSTED_DECREASE s^2, else the
     best loss actually reached (which can only understate the slice's weight).
     """
     current = evaluation
+    n = len(current.theta)
     if complement.shape[1] == 0:
-        return _Slice(-current.loss / (2 * s2), current.theta, np.zeros((len(current.theta),) * 2), current.loss)
-    for _ in range(COMPLEMENT_STEPS):
+        return _Slice(-current.loss / (2 * s2), current.theta, np.zeros((n, n)), current.loss, np.zeros(n), True)
+    for _ in range(steps):
         model = _complement_model(current, complement)
-        if model is None or model[2] <= CONVERGED_DECREASE * s2:
+        if model is None or model[2] <= TRUSTED_DECREASE * s2:
             break
         for shrink in STEP_SHRINKS:
             try:
@@ -175,14 +237,21 @@ def _slice(problem: InverseProblem, evaluation: Evaluation, complement: np.ndarr
             break
     model = _complement_model(current, complement)
     if model is None:
-        return _Slice(-np.inf, current.theta, np.zeros((len(current.theta),) * 2), current.loss)
+        return _Slice(-np.inf, current.theta, np.zeros((n, n)), current.loss, np.zeros(n), False)
     inverse, delta, decrease = model
     theta, loss = current.theta, current.loss
-    if decrease <= TRUSTED_DECREASE * s2:
+    trusted = decrease <= TRUSTED_DECREASE * s2
+    if trusted:
         theta, loss = problem.project(current.theta + complement @ delta), max(loss - decrease, 0.0)
     sign, logdet = np.linalg.slogdet(inverse)
     log_weight = -loss / (2 * s2) + 0.5 * logdet if sign > 0 else -np.inf
-    return _Slice(log_weight, theta, s2 * complement @ inverse @ complement.T, loss)
+    # Along the slices, the complement's minimizer moves by -(B'J'JB)^-1 B'J'J e_j per unit of theta_j.
+    jac = current.jacobian
+    assert jac is not None  # _complement_model used it
+    axis = np.ones(n)
+    axis[complement.any(axis=1)] = 0.0
+    tangent = axis - complement @ (inverse @ ((jac @ complement).T @ (jac @ axis)))
+    return _Slice(log_weight, theta, s2 * complement @ inverse @ complement.T, loss, tangent, trusted)
 
 
 def _complement_model(evaluation: Evaluation, complement: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:

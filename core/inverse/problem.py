@@ -1,9 +1,12 @@
-"""The inverse game as a least-squares problem: learned parameters theta -> masked residual r(theta).
+"""The inverse game as a weighted least-squares problem: learned parameters theta -> whitened residual r(theta).
 
-    r(theta) = [ mask_d * (x_d(theta) - x~_d) ]_{d = demonstrations},   loss = ||r||^2
+    r(theta) = [ w_d * mask_d * (x_d(theta) - x~_d) ]_{d = demonstrations},   loss = ||r||^2
 
 x_d(theta) is demonstration d's equilibrium state trajectory (positions and velocities, k = 0..K)
-and x~_d its observation; missing steps and missing velocities are masked out. theta is shared
+and x~_d its observation; missing steps and missing velocities are masked out, and so are observed
+velocities under the positions_only noise model. w = 1/sd per component when the request gives the
+noise sds (then ||r||^2 is chi-square distributed at the truth), else 1: the paper's one unknown sd
+on every component. Minimizing the loss is then maximum likelihood (docs/estimation.md). theta is shared
 across demonstrations: a couple's (omega, rho) is matched by its (ego, obstacle) ids, and
 ``shared`` makes one (omega, rho) for every couple. A learned initial state belongs to one
 demonstration. The Jacobian dr/dtheta comes from core.sensitivity (implicit differentiation).
@@ -20,7 +23,7 @@ from core.errors import ForwardSolveError
 from core.inverse.sensitivity import solve_with_sensitivity, solved_equilibrium
 from core.model.game import GameParameters, GameShape, ParameterLayout
 from core.model.scenario import game_parameters, game_shape
-from schemas import Demonstration, LearnSettings, Scenario
+from schemas import Demonstration, LearnSettings, NoiseModel, Scenario
 
 # rho is kept positive: the schema requires it, and rho <= 0 makes the hyperplane meaningless.
 MIN_KOZ_RADIUS_M = 1e-3
@@ -50,7 +53,8 @@ class DemoModel:
     shape: GameShape
     base: GameParameters
     observed: np.ndarray  # (N, K+1, 2*dims); NaN where unobserved
-    mask: np.ndarray  # (N, K+1, 2*dims) bool
+    mask: np.ndarray  # (N, K+1, 2*dims) bool: observed and used by the noise model
+    weights: np.ndarray  # (N, K+1, 2*dims): 1/sd (sd given) or 1 (one unknown sd)
     omega_of: dict[int, int]  # couple index in this shape -> theta index
     rho_of: dict[int, int]
     initial_state_of: dict[int, int]  # flat index into initial_states -> theta index
@@ -125,6 +129,9 @@ class InverseProblem:
             scenario = demo.scenario
             shape, base = game_shape(scenario), game_parameters(scenario)
             observed, mask = _observation_arrays(scenario, demo, shape)
+            if settings.noise.kind == "positions_only":
+                mask[..., shape.dims:] = False
+            weights = _whitening(settings.noise, shape)
             omega_of, rho_of, x0_of = {}, {}, {}
             for c, plane in enumerate(scenario.hyperplanes):
                 couple = (plane.ego, plane.obstacle)
@@ -142,7 +149,7 @@ class InverseProblem:
                         # Start from the observed x_0 where there is one: it beats the scenario's guess.
                         guess = observed[i, 0, a] if mask[i, 0, a] else base.initial_states[i, a]
                         x0_of[i * nx + a] = theta_index(ThetaEntry("initial_state", None, d, robot.id, a), guess)
-            self.demos.append(DemoModel(scenario, shape, base, observed, mask, omega_of, rho_of, x0_of))
+            self.demos.append(DemoModel(scenario, shape, base, observed, mask, weights, omega_of, rho_of, x0_of))
         self.theta0 = np.array(initial, dtype=float)
         self.forward_solves = 0
 
@@ -186,10 +193,10 @@ class InverseProblem:
                 block = np.zeros((int(demo.mask.sum()), len(theta)))
                 # Several p-columns may share one theta entry (shared omega): their derivatives add.
                 np.add.at(block.T, thetas, sens.dstates_dp[demo.mask].T)
-                blocks.append(block)
+                blocks.append(block * demo.weights[demo.mask][:, None])
             else:
                 states = solved_equilibrium(demo.shape, params).states
-            residuals.append(states[demo.mask] - demo.observed[demo.mask])
+            residuals.append(demo.weights[demo.mask] * (states[demo.mask] - demo.observed[demo.mask]))
             all_states.append(states)
         return Evaluation(
             theta=np.array(theta, dtype=float),
@@ -234,6 +241,17 @@ def _observation_arrays(scenario: Scenario, demo: Demonstration, shape: GameShap
                 if row is not None:
                     observed[i, k, offset:offset + d] = row
     return observed, ~np.isnan(observed)
+
+
+def _whitening(noise: NoiseModel, shape: GameShape) -> np.ndarray:
+    """(N, K+1, 2*dims) weights: 1/sd per component when the sds are given, else ones."""
+    d = shape.dims
+    weights = np.ones((shape.n_robots, shape.steps + 1, 2 * d))
+    if noise.position_sd_m is not None:
+        weights[..., :d] = 1.0 / np.broadcast_to(np.asarray(noise.position_sd_m, dtype=float), (d,))
+    if noise.velocity_sd_m_s is not None:
+        weights[..., d:] = 1.0 / np.broadcast_to(np.asarray(noise.velocity_sd_m_s, dtype=float), (d,))
+    return weights
 
 
 def _unbound_couples(shape: GameShape, active) -> frozenset:

@@ -27,6 +27,7 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.linalg import lapack
 
 from core.errors import ForwardSolveError, SolverFaultError
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE
@@ -54,6 +55,10 @@ FIXED_THRESHOLD = 1e-3
 # Column ordering of the sparse LU: minimum degree on A'A gave the least fill (11k vs 14k for COLAMD)
 # and the fastest factorization (0.7 ms vs 1.4 ms) on the paper scenario's 917-row KKT matrix.
 ORDERING = "MMD_ATA"
+# Half bandwidth up to which the stage-interleaved KKT matrix is factorized as a band (LAPACK).
+MAX_BAND = 96
+# Relative residual a banded solve must reach on a probe right-hand side to be trusted.
+BAND_CHECK = 1e-8
 
 
 @dataclass(frozen=True)
@@ -139,12 +144,22 @@ class _QPNumbers:
     lbx: np.ndarray
     ubx: np.ndarray
     n_dynamics_rows: int
+    stage_dim: int
 
     @staticmethod
     def of(template: QPTemplate, p: np.ndarray) -> _QPNumbers:
         h, g, a, lba, _, lbx, ubx, _ = template.qp_data(p)
         g, lba, lbx, ubx = (np.asarray(v).ravel() for v in (g, lba, lbx, ubx))
-        return _QPNumbers(_scipy(h), g, _scipy(a).tocsr(), lba, lbx, ubx, template.n_dynamics_rows)
+        return _QPNumbers(_scipy(h), g, _scipy(a).tocsr(), lba, lbx, ubx, template.n_dynamics_rows, template.shape.stage_dim)
+
+    @cached_property
+    def row_stages(self) -> np.ndarray:
+        """The stage of each constraint row: that of the last variable it touches."""
+        last = np.zeros(self.a.shape[0], dtype=int)
+        lengths = np.diff(self.a.indptr)
+        filled = lengths > 0
+        last[filled] = np.maximum.reduceat(self.a.indices, self.a.indptr[:-1][filled]) if filled.any() else 0
+        return last // self.stage_dim
 
     @cached_property
     def h_triplets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -156,9 +171,12 @@ class _QPNumbers:
         coo = self.a.tocoo()
         return coo.row, coo.col, coo.data
 
+    @cached_property
+    def _hyperplane_block(self) -> sp.csr_matrix:
+        return self.a[self.n_dynamics_rows:]
+
     def hyperplane_margins(self, z: np.ndarray) -> np.ndarray:
-        d = self.n_dynamics_rows
-        return self.a[d:] @ z - self.lba[d:]
+        return self._hyperplane_block @ z - self.lba[self.n_dynamics_rows:]
 
 
 @dataclass
@@ -232,12 +250,11 @@ def _solve_on_active_set(qp: _QPNumbers, hyperplane_rows, boxes, sides) -> _Acti
     c_cols = np.concatenate([a[1][keep], boxes])
     c_vals = np.concatenate([a[2][keep], np.ones(len(boxes))])
     h = qp.h_triplets
-    kkt = sp.csc_matrix(
-        (np.concatenate([h[2], c_vals, c_vals]),
-         (np.concatenate([h[0], n + c_rows, c_cols]), np.concatenate([h[1], c_cols, n + c_rows]))),
-        shape=(n + m, n + m),
-    )
-    solve, regularized = _factorize(kkt, n, m)
+    triplets = (np.concatenate([h[0], n + c_rows, c_cols]), np.concatenate([h[1], c_cols, n + c_rows]),
+                np.concatenate([h[2], c_vals, c_vals]))
+    order = np.lexsort((np.r_[np.zeros(n), np.ones(m)],
+                        np.concatenate([np.arange(n) // qp.stage_dim, qp.row_stages[rows], boxes // qp.stage_dim])))
+    solve, regularized = _factorize(triplets, n, m, order)
     bounds = np.where(np.asarray(sides) > 0, qp.ubx[boxes], qp.lbx[boxes])
     w = solve(np.concatenate([-qp.g, qp.lba[rows], bounds]))
     lam_a = np.zeros(qp.a.shape[0])
@@ -247,17 +264,47 @@ def _solve_on_active_set(qp: _QPNumbers, hyperplane_rows, boxes, sides) -> _Acti
     return _ActiveSolve(rows, boxes, np.asarray(sides, dtype=float), solve, regularized, w[:n], lam_a, lam_x)
 
 
-def _factorize(kkt: sp.csc_matrix, n: int, m: int) -> tuple[Callable[[np.ndarray], np.ndarray], bool]:
-    """One sparse LU of the KKT matrix, as a solve function, and whether it had to be regularized."""
+def _factorize(triplets: tuple[np.ndarray, np.ndarray, np.ndarray], n: int, m: int,
+               order: np.ndarray) -> tuple[Callable[[np.ndarray], np.ndarray], bool]:
+    """One LU of the KKT matrix (given as row, column, value triplets), as a solve function, and
+    whether it had to be regularized.
+
+    ``order`` interleaves each stage's variables with the rows that end in it, which puts the matrix
+    in a band about a stage wide (16 on the paper scenario's 955 rows): LAPACK's banded LU then
+    factorizes it with no fill-reducing ordering, in a fraction of a general sparse LU's time.
+    Wider bands (many robots or couples) and singular matrices go to SuperLU.
+    """
+    rows, cols, vals = triplets
+    size = n + m
+    position = np.empty(size, dtype=int)
+    position[order] = np.arange(size)
+    prow, pcol = position[rows], position[cols]
+    band = int(np.abs(prow - pcol).max(initial=0))
+    if band <= MAX_BAND:
+        storage = np.zeros((3 * band + 1, size))
+        storage[2 * band + prow - pcol, pcol] = vals  # the blocks' triplets never repeat an entry
+        factors, pivots, info = lapack.dgbtrf(storage, band, band)
+
+        def banded(rhs: np.ndarray) -> np.ndarray:
+            solution, _ = lapack.dgbtrs(factors, band, band, rhs[order], pivots)
+            return solution[position]
+        # A nearly singular matrix (dependent binding rows) factorizes with a tiny pivot instead of
+        # failing: check a solve, as SuperLU's result is checked below.
+        probe = np.ones(size)
+        if info == 0:
+            product = np.bincount(rows, weights=vals * banded(probe)[cols], minlength=size)
+            if np.linalg.norm(product - probe) <= BAND_CHECK * np.linalg.norm(probe):
+                return banded, False
+    kkt = sp.csc_matrix((vals, (rows, cols)), shape=(size, size))
     try:
         lu = spla.splu(kkt, permc_spec=ORDERING)
-        if np.all(np.isfinite(lu.solve(np.ones(kkt.shape[0])))):
+        if np.all(np.isfinite(lu.solve(np.ones(size)))):
             return lu.solve, False
     except RuntimeError:  # "Factor is exactly singular": the binding rows are dependent
         pass
     # A quasi-definite shift -delta*I on the multiplier block picks a least-norm multiplier and
     # leaves dz exact as delta -> 0 when the dependent rows are consistent.
-    delta = DUAL_REGULARIZATION * max(float(abs(kkt).max()), 1.0)
+    delta = DUAL_REGULARIZATION * max(float(np.abs(vals).max(initial=0.0)), 1.0)
     shift = sp.block_diag([sp.csc_matrix((n, n)), -delta * sp.identity(m)], format="csc")
     return spla.splu((kkt + shift).tocsc(), permc_spec=ORDERING).solve, True
 
@@ -334,12 +381,18 @@ def equilibrium_sensitivity(equilibrium: Equilibrium, columns: np.ndarray | slic
             f"KKT residual {equilibrium.kkt.residual:.2e} > {ACCEPTANCE_TOLERANCE:.0e})"
         )
     template = build_template(shape)
-    columns = np.arange(template.layout.size)[columns] if isinstance(columns, slice) else np.asarray(columns, dtype=int)
     p = equilibrium.params.pack(template.layout)
     qp = _QPNumbers.of(template, p)
     active, confirmed = _settle_active_set(qp, sol, rule)
-    degenerate_rows, degenerate_boxes = _degenerate(qp, active)
+    return _derivative(equilibrium, template, p, qp, active, confirmed, columns)
 
+
+def _derivative(equilibrium: Equilibrium, template: QPTemplate, p: np.ndarray, qp: _QPNumbers, active: _ActiveSolve,
+                confirmed: bool, columns: np.ndarray | slice) -> Sensitivity:
+    """dz/dp on a settled active set, with the factorization that solved it (equilibrium_sensitivity)."""
+    shape = equilibrium.shape
+    columns = np.arange(template.layout.size)[columns] if isinstance(columns, slice) else np.asarray(columns, dtype=int)
+    degenerate_rows, degenerate_boxes = _degenerate(qp, active)
     jacobians = sensitivity_for(shape).parameter_jacobians(tuple(int(c) for c in columns))
     dgrad_dp, dc_dp, dub_dp = (np.asarray(ca.densify(m)) for m in jacobians(active.z, p, active.lam_a))
     # A bound row z_i - s*u_max(p) = 0 differentiates to -s * d u_max/dp; the RHS is minus that.

@@ -32,8 +32,6 @@ RHO_TOLERANCE_M = 0.5
 # 0.64 m: held to about twice those. The guess is 0.007 rad/s and 10 m from the truth, so neither
 # bound can pass if the parameters do not move.
 REFERENCE_TOLERANCES = {"auto": (1e-6, 1e-3), "adam": (2.5e-4, 1.5)}
-# A sigma-5 fit: about the median |d omega| of `auto` at that noise (noise study), half the alias's.
-NOISY_OMEGA_TOLERANCE = 5e-4
 
 
 def paper_request(observation: dict | None = None, **learn) -> dict:
@@ -80,23 +78,26 @@ def test_auto_result_carries_intervals_trajectory_and_diagnostics(paper_auto):
     assert paper_auto.initial_state is None
 
 
-def test_auto_averages_the_alias_fits_of_noisy_data():
+def test_auto_reports_the_fit_with_posterior_intervals_that_hold_the_aliases():
     """sigma 5, noise-study seed 10: the least-squares fit is an alias (omega 0.0160, rho 24.7, where
-    the plane binds at two steps), whose Gauss–Newton interval excludes the truth. `auto` reports the
-    flat-prior posterior mean instead: nearer the truth, with intervals that hold it."""
+    the plane binds at two steps). `auto` reports the fit itself (maximum likelihood), with the valley
+    posterior's intervals, which reach over the valley's other minima and so hold the truth too."""
     result = core.learn(paper_request(observation_of(paper_scenario(), noise_m=5.0, seed=10)))
     omega, rho = learned(result)
     plane = result.hyperplanes[0]
-    assert abs(omega - PAPER_TRUTH[0]) < NOISY_OMEGA_TOLERANCE, (omega, rho, result.message)
+    assert result.loss_history[-1] == min(result.loss_history)  # the fit, not a mean away from it
+    assert abs(omega - 0.016) < 2e-4, (omega, rho, result.message)
+    assert result.diagnostics.interval_method == "valley_posterior"
     assert plane.rotation_rate_ci95[0] <= PAPER_TRUTH[0] <= plane.rotation_rate_ci95[1]
     assert plane.koz_radius_ci95[0] <= PAPER_TRUTH[1] <= plane.koz_radius_ci95[1]
-    assert result.loss_history[-1] > min(result.loss_history)  # the mean, not the least-squares fit
-    assert "posterior mean" in result.message
+    assert plane.rotation_rate_ci95[0] <= omega <= plane.rotation_rate_ci95[1]
 
 
 def test_adam_runs_the_papers_algorithm_and_lowers_the_loss():
     result = core.learn(paper_request(method="adam", max_iterations=30))  # the paper's 30 gradient steps
-    assert result.status in ("max_iterations", "converged"), result.message
+    # 30 steps from the guess do not fit noiseless data: far above their noise floor, so no interval.
+    assert result.status == "poor_fit", result.message
+    assert result.hyperplanes[0].rotation_rate_ci95 is None
     assert result.iterations == 30 and len(result.loss_history) == 31
     assert result.loss_history[-1] < 0.5 * result.loss_history[0]
     assert learned(result) != PAPER_GUESS
@@ -138,18 +139,20 @@ def _shifted_starts(scenario: dict) -> dict:
 
 
 def test_two_demonstrations_share_parameters_better_than_either_alone():
-    """Noisy data (sigma 3, full state): the joint fit is nearer the truth than each single fit,
-    in the Mahalanobis-like error (d omega / 1e-3)^2 + (d rho / 1 m)^2, and its intervals are tighter."""
+    """Noisy data (sigma 3, full state): the joint fit's Cramér–Rao sds and intervals are tighter than
+    either single fit's (the Fisher informations add), and the joint estimate is within its intervals."""
     first, second = paper_scenario(), _shifted_starts(paper_scenario())
     demo = lambda truth, seed: {"scenario": with_hyperplanes(truth, *PAPER_GUESS),
                                 "observation": observation_of(truth, noise_m=3.0, seed=seed)}
     a, b = demo(first, 1), demo(second, 101)
     alone = [core.learn(a), core.learn(b)]
     joint = core.learn({"demonstrations": [a, b]})
-    error = lambda r: ((learned(r)[0] - PAPER_TRUTH[0]) / 1e-3) ** 2 + (learned(r)[1] - PAPER_TRUTH[1]) ** 2
     width = lambda r: r.hyperplanes[0].rotation_rate_ci95[1] - r.hyperplanes[0].rotation_rate_ci95[0]
-    assert error(joint) < min(error(r) for r in alone)
+    bound = lambda r: r.hyperplanes[0].rotation_rate_crb_sd_rad_s
+    assert bound(joint) < min(bound(r) for r in alone)
     assert width(joint) < min(width(r) for r in alone)
+    plane = joint.hyperplanes[0]
+    assert plane.rotation_rate_ci95[0] <= PAPER_TRUTH[0] <= plane.rotation_rate_ci95[1]
     assert len(joint.hyperplanes) == 1  # the couple (r1, r2) is matched by ids across demonstrations
 
 
@@ -263,12 +266,14 @@ def test_auto_recovers_a_distinct_rate_per_couple():
 
 def test_an_inexact_fit_of_noiseless_data_is_not_reported_converged(monkeypatch):
     """Without the global phase, LM from the guess stalls in a local minimum of noiseless data."""
-    monkeypatch.setattr(core.inverse.learn, "scan_start", lambda problem, theta, loss: [(loss, theta)])
+    monkeypatch.setattr(core.inverse.learn, "scan_start", lambda problem, theta, loss, **widened: [(loss, theta)])
     truth = _distinct_rates_truth()
     result = core.learn({"scenario": with_hyperplanes(truth, *PAPER_GUESS), "observation": observation_of(truth)})
     assert result.fit_rms_m > 0.1  # the stall this test is about
-    assert result.status != "converged", result.message
-    assert "not exact" in result.message and "RMS" in result.message
+    assert result.status == "poor_fit", result.message
+    assert "far above the noise floor" in result.message and "RMS" in result.message
+    assert result.diagnostics.noise.fit_p_value < 1e-3
+    assert all(p.rotation_rate_ci95 is None and p.koz_radius_ci95 is None for p in result.hyperplanes)
 
 
 def test_a_radius_the_data_cannot_determine_gets_no_interval():
