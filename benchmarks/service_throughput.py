@@ -1,6 +1,7 @@
 """End-to-end throughput of ``keepout serve``: paper-scenario solve jobs with recordings available.
 
     python benchmarks/service_throughput.py [--runs 5] [--jobs 1000] [--workers 2] [--connections 32]
+    python benchmarks/service_throughput.py --setups embedded,celery-1,celery-2,celery-2-batch8 [--runs 3] [--jobs 500]
 
 Starts a real server on a free port with a temporary data directory (recordings on: each is rendered
 on its first download), measures a bare ``core.solve`` of the same scenario in this process, then
@@ -15,6 +16,13 @@ jobs/s per load (first job accepted to last job finished), p50/p99 submit-to-don
 min-max spread over the loads. Also: CPU per job of the API process, the workers and this client;
 each worker's resident memory after the warm-up and after every load (over 5,000 jobs with the
 defaults); and the first download of a few recordings (rendered then).
+
+With ``--setups``, the same loads on several set-ups started side by side, interleaved (one load on
+each in turn, ``--runs`` rounds), so every set-up is measured against the others under the same
+machine load: ``embedded`` (SQLite and ``--workers`` pool processes), and ``celery-N[-batchB]``: one
+API process (``--workers 0``) on a fresh PostgreSQL schema and RabbitMQ vhost, N ``keepout worker``
+processes of one pool process each on the small lane, and B small jobs per message. Completion is
+watched on ``keepout_jobs`` (read from the store at each scrape), which every set-up serves.
 """
 
 from __future__ import annotations
@@ -23,16 +31,20 @@ import argparse
 import asyncio
 import json
 import os
+import re
 import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import ExitStack, contextmanager
 from datetime import datetime
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from tests.cluster.cluster import cluster  # noqa: E402  (fresh PostgreSQL schema and RabbitMQ vhost, as the tests)
 from tests.service.server import Server  # noqa: E402  (the same real-server harness as the tests)
 
 WATCH_INTERVAL_S = 0.1
@@ -90,9 +102,10 @@ class Connection:
 
 
 def finished_runs(metrics_text: str) -> dict[str, float]:
+    """Solve jobs by status, as the store holds them (the API's own run counters miss Celery workers' runs)."""
     counts: dict[str, float] = {}
     for line in metrics_text.splitlines():
-        if line.startswith('keepout_jobs_finished_total{kind="solve"'):
+        if line.startswith('keepout_jobs{kind="solve"'):
             status = line.split('status="', 1)[1].split('"', 1)[0]
             counts[status] = float(line.rsplit(" ", 1)[1])
     return counts
@@ -185,6 +198,48 @@ def spread(values: list[float], digits: int = 0) -> str:
     return f"{statistics.median(values):.{digits}f} (min {min(values):.{digits}f}, max {max(values):.{digits}f})"
 
 
+@contextmanager
+def started(setup: str, root: Path, workers: int, env: dict[str, str]) -> Iterator[Server]:
+    """A running set-up (see the module's docstring), stopped afterwards; yields its API server."""
+    if setup == "embedded":
+        server = Server(data_dir=root / setup, workers=workers, env=env).start()
+        try:
+            yield server
+        finally:
+            server.stop()
+        return
+    match = re.fullmatch(r"celery-(\d+)(?:-batch(\d+))?", setup)
+    if match is None:
+        raise SystemExit(f"unknown set-up {setup!r}: embedded, or celery-N[-batchB]")
+    with cluster(root / setup, **env, KEEPOUT_BATCH_SIZE=match.group(2) or "1") as running:
+        server = running.server()
+        for _ in range(int(match.group(1))):
+            running.worker(queues="small", concurrency=1)
+        yield server
+
+
+def compare(args: argparse.Namespace, body: bytes, env: dict[str, str]) -> int:
+    setups = args.setups.split(",")
+    rates: dict[str, list[float]] = {setup: [] for setup in setups}
+    p99s: dict[str, list[float]] = {setup: [] for setup in setups}
+    with tempfile.TemporaryDirectory(prefix="keepout-bench-") as tmp, ExitStack() as stack:
+        servers = {setup: stack.enter_context(started(setup, Path(tmp), args.workers, env)) for setup in setups}
+        for server in servers.values():
+            asyncio.run(run_load(server.port, body, 100, args.connections))  # warm-up: templates, caches, connections
+        for run in range(args.runs):
+            for setup, server in servers.items():  # interleaved: each round loads every set-up in turn
+                latencies_s, elapsed_s, _ = asyncio.run(run_load(server.port, body, args.jobs, args.connections))
+                rates[setup].append(args.jobs / elapsed_s)
+                p99s[setup].append(1e3 * percentile(latencies_s, 0.99))
+                print(f"round {run + 1} {setup}: {rates[setup][-1]:.0f} jobs/s, p99 {p99s[setup][-1]:.0f} ms", flush=True)
+    baseline = statistics.median(rates[setups[0]])
+    print(f"\n{args.runs} rounds x {args.jobs} jobs per set-up, {len(os.sched_getaffinity(0))} cores shared by everything")
+    print(f"{'set-up':<18}{'jobs/s median (min-max)':<28}{'p99 ms median (min-max)':<28}{'vs ' + setups[0]}")
+    for setup in setups:
+        print(f"{setup:<18}{spread(rates[setup]):<28}{spread(p99s[setup]):<28}{statistics.median(rates[setup]) / baseline:.2f}x")
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=5, help="loads, one after the other, on the same server")
@@ -192,16 +247,19 @@ def main() -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--connections", type=int, default=32)
     parser.add_argument("--recordings", type=int, default=3, help="recordings downloaded (rendered) after the loads")
+    parser.add_argument("--setups", default=None, help="compare set-ups, interleaved: embedded,celery-1,celery-2,celery-2-batch8")
     args = parser.parse_args()
 
     cores = len(os.sched_getaffinity(0))  # what this process (and the server it starts) may run on
     scenario = json.loads((ROOT / "examples" / "paper_2robot.json").read_text())
     body = json.dumps(scenario).encode()
+    # One client submits every job: the per-client limit would refuse most of them.
+    env = {"KEEPOUT_RECORDINGS": "true", "KEEPOUT_API_KEY": "", "KEEPOUT_MAX_ACTIVE_JOBS_PER_CLIENT": "0",
+           "KEEPOUT_LOG_LEVEL": os.environ.get("KEEPOUT_LOG_LEVEL", "info")}
+    if args.setups:
+        return compare(args, body, env)
     bare_ms = bare_solve_ms(scenario, repeats=200)
     with tempfile.TemporaryDirectory(prefix="keepout-bench-") as tmp:
-        # One client submits every job: the per-client limit would refuse most of them.
-        env = {"KEEPOUT_RECORDINGS": "true", "KEEPOUT_API_KEY": "", "KEEPOUT_MAX_ACTIVE_JOBS_PER_CLIENT": "0",
-               "KEEPOUT_LOG_LEVEL": os.environ.get("KEEPOUT_LOG_LEVEL", "info")}
         server = Server(data_dir=Path(tmp) / "data", workers=args.workers, env=env).start()
         try:
             asyncio.run(run_load(server.port, body, 50 * args.workers, args.connections))  # warm-up: templates, caches

@@ -16,6 +16,8 @@ from kombu import Queue
 from service.settings import Settings
 
 TASK_NAME = "keepout.run"
+# Several small jobs in one message (KEEPOUT_BATCH_SIZE): each is still claimed, run and stored on its own.
+BATCH_TASK_NAME = "keepout.run_batch"
 # Queues by lane (service.store.Lanes): big jobs (learns, long horizons) apart, so small solves never wait behind them.
 LANES = ("small", "big")
 QUEUE_PREFIX = "keepout."
@@ -61,4 +63,5 @@ def make_app(settings: Settings) -> Celery:
     from service.queue import task
 
     app.task(name=TASK_NAME, bind=True, acks_late=True, reject_on_worker_lost=True)(task.run)
+    app.task(name=BATCH_TASK_NAME, bind=True, acks_late=True, reject_on_worker_lost=True)(task.run_batch)
     return app

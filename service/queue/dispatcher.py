@@ -25,13 +25,14 @@ import logging
 import queue
 import threading
 import time
+import uuid
 from dataclasses import dataclass
 
 from schemas import Job
 from service.logs import job_event
 from service.metrics import Metrics
 from service.problems import JobTimedOut, WorkerCrashed, failure
-from service.queue.app import TASK_NAME, lane_of, make_app, queue_name
+from service.queue.app import BATCH_TASK_NAME, TASK_NAME, lane_of, make_app, queue_name
 from service.settings import Settings
 from service.store import JobStore, StorageError
 from service.workers import PoolHealth
@@ -125,13 +126,14 @@ class CeleryDispatcher:
         published: list[str] = []
         try:
             with self.app.producer_or_acquire() as producer:
-                for message in messages:
-                    self.app.send_task(
-                        TASK_NAME, args=[message.job_id], task_id=message.job_id, producer=producer,
-                        queue=queue_name(lane_of(message.cost, self.settings)),
-                        # The hard limit is a backstop above the run's own timeout, which the reconciler enforces.
-                        time_limit=self.settings.timeout_s(message.cost) + 4 * self.settings.lease_s)
-                    published.append(message.job_id)
+                for lane, ids, cost in self._messages_by_lane(messages):
+                    if len(ids) == 1:
+                        self.app.send_task(TASK_NAME, args=[ids[0]], task_id=ids[0], producer=producer, queue=queue_name(lane),
+                                           time_limit=self._hard_limit_s(cost))
+                    else:
+                        self.app.send_task(BATCH_TASK_NAME, args=[ids], task_id=f"batch-{uuid.uuid4()}", producer=producer,
+                                           queue=queue_name(lane), time_limit=self._hard_limit_s(cost))
+                    published += ids
         except Exception as error:  # every broker client error means: publish later
             if self._broker_ok:
                 _log.warning("publishing to the broker failed (%s): %d job(s) wait for the reconciler",
@@ -145,6 +147,25 @@ class CeleryDispatcher:
             self.store.mark_published(published)
         except StorageError as error:  # they stay unpublished in the store: published again, harmlessly
             _log.warning("could not mark %d published job(s): %s", len(published), error)
+
+    def _messages_by_lane(self, messages: list[_Message]) -> list[tuple[str, list[str], int]]:
+        """(lane, job ids, summed cost) per message: big jobs one each, small ones KEEPOUT_BATCH_SIZE at a time."""
+        out: list[tuple[str, list[str], int]] = []
+        small: list[_Message] = []
+        for message in messages:
+            if lane_of(message.cost, self.settings) == "big" or self.settings.batch_size == 1:
+                out.append((lane_of(message.cost, self.settings), [message.job_id], message.cost))
+            else:
+                small.append(message)
+        size = self.settings.batch_size
+        for start in range(0, len(small), size):
+            chunk = small[start:start + size]
+            out.append(("small", [m.job_id for m in chunk], sum(m.cost for m in chunk)))
+        return out
+
+    def _hard_limit_s(self, cost: int) -> float:
+        # A backstop above the run's own timeout, which the reconciler enforces.
+        return self.settings.timeout_s(cost) + 4 * self.settings.lease_s
 
     def _reconcile(self) -> None:
         now = time.time()

@@ -70,6 +70,19 @@ class _Heartbeat(threading.Thread):
 
 def run(task: Any, job_id: str) -> str:
     """The ``keepout.run`` task: returns what happened, for Celery's log."""
+    return _run_one(task, job_id, retry_when_leased=True)
+
+
+def run_batch(task: Any, job_ids: list[str]) -> str:
+    """The ``keepout.run_batch`` task: small jobs one after the other, each claimed and stored on its own.
+
+    A job of the batch still leased by a vanished worker is left to the reconciler (the lease re-queues
+    it), rather than holding back the rest of the batch.
+    """
+    return "; ".join(f"{job_id}: {_run_one(task, job_id, retry_when_leased=False)}" for job_id in job_ids)
+
+
+def _run_one(task: Any, job_id: str, *, retry_when_leased: bool) -> str:
     process = _this_process()
     settings = get_settings()
     redelivered = bool((task.request.delivery_info or {}).get("redelivered"))
@@ -78,10 +91,11 @@ def run(task: Any, job_id: str) -> str:
                                       max_attempts=settings.max_attempts)
         current = None if job is not None else process.store.get(job_id)
     except StorageError as error:
-        # Not run: the message comes back later (and the reconciler publishes the job again anyway).
+        # Not run: the message comes back later (a batch's finished jobs are then skipped), and the
+        # reconciler publishes the job again anyway.
         raise task.retry(countdown=settings.lease_s, max_retries=None, exc=error) from error
     if job is None:
-        if redelivered and current is not None and current.status == "running":
+        if retry_when_leased and redelivered and current is not None and current.status == "running":
             # Delivered again because the worker that had it vanished, but its lease has not lapsed
             # yet: come back once it has, and take the job over then.
             raise task.retry(countdown=settings.lease_s, max_retries=3)

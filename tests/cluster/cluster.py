@@ -24,7 +24,7 @@ from tests.service.databases import postgres_schema
 from tests.service.server import API_KEY, ROOT, Server
 
 RABBITMQ_URL = os.environ.get("KEEPOUT_TEST_RABBITMQ_URL", "amqp://guest:guest@127.0.0.1:5672")
-WORKER_READY_TIMEOUT_S = 60.0
+WORKER_READY_TIMEOUT_S = 180.0  # a fresh install compiles the kernels before the worker is ready
 
 
 def _rabbitmqctl(*args: str) -> None:
@@ -122,6 +122,7 @@ class Cluster:
 @contextmanager
 def cluster(root: Path, **settings: str) -> Iterator[Cluster]:
     """A fresh store and broker; the API processes and workers the test starts are stopped at the end."""
+    root.mkdir(parents=True, exist_ok=True)
     with postgres_schema() as database_url, rabbitmq_vhost() as broker_url:
         env = {"KEEPOUT_API_KEY": API_KEY, "KEEPOUT_DATABASE_URL": database_url, "KEEPOUT_BROKER_URL": broker_url,
                "KEEPOUT_LOG_LEVEL": "info", **settings}
