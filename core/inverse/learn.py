@@ -48,7 +48,7 @@ CONFIDENCE_LEVEL = 0.95
 WIDENINGS = 2
 # `auto`: how many of the best scanned points start a short LM heat, and how long each heat is.
 RACE_STARTS = 3
-RACE_ITERATIONS = 3
+RACE_ITERATIONS = 2
 # LM stops within sqrt(this) noise sds of the minimum (optimizers.levenberg_marquardt).
 NOISE_RESOLUTION = 1e-3
 # A posterior slice this many noise variances below the answer's loss is polished (and wins if lower).
