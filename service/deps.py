@@ -20,10 +20,12 @@ from dataclasses import dataclass
 from typing import Annotated, Any, TypeVar
 
 from fastapi import Depends, Header, Path, Request
-from pydantic import BaseModel, ValidationError
+from fastapi.exceptions import RequestValidationError
+from pydantic import BaseModel, TypeAdapter, ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from schemas import Job, LearnRequest, Scenario
+from schemas.experiment import ExperimentRequest
 from schemas.job import JOB_NAME_MAX_CHARS, MAX_TAGS, TAG_PATTERN
 from service.cost import estimate
 from service.metrics import Metrics
@@ -38,7 +40,7 @@ from service.problems import (
 )
 from service.recorder import Recorder
 from service.settings import Settings
-from service.store import JobStore, Labels, StoredOutcome, StoredRecording
+from service.store import JobStore, Labels, StoredArtifact, StoredOutcome, StoredRecording
 from service.workers import JobRunner
 
 _Model = TypeVar("_Model", bound=BaseModel)
@@ -127,7 +129,7 @@ def _key_identity(key: str) -> str:
     return "key:" + hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
-JobIdDep = Annotated[str, Path(description="The job id returned by POST /v1/solve or /v1/learn.")]
+JobIdDep = Annotated[str, Path(description="The job id returned by POST /v1/solve, /v1/learn or /v1/experiments.")]
 
 
 def found(value: _Found | None, job_id: str) -> _Found:
@@ -151,9 +153,18 @@ def get_recording(job_id: JobIdDep, store: StoreDep) -> StoredRecording:
     return found(store.recording_of(job_id), job_id)
 
 
+ArtifactNameDep = Annotated[str, Path(pattern=r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$",
+                                      description="An artifact's file name, as links.artifacts lists it (e.g. trials.csv).")]
+
+
+def get_artifact(job_id: JobIdDep, name: ArtifactNameDep, store: StoreDep) -> StoredArtifact:
+    return found(store.artifact(job_id, name), job_id)
+
+
 JobDep = Annotated[Job, Depends(get_job)]
 OutcomeDep = Annotated[StoredOutcome, Depends(get_outcome)]
 RecordingDep = Annotated[StoredRecording, Depends(get_recording)]
+ArtifactDep = Annotated[StoredArtifact, Depends(get_artifact)]
 IdempotencyKeyDep = Annotated[
     str | None,
     Header(alias="Idempotency-Key", min_length=1, max_length=255,
@@ -270,5 +281,32 @@ async def learn_submission(request: Request) -> Submission:
     return await _submission(request, LearnRequest)
 
 
+_EXPERIMENT = TypeAdapter(ExperimentRequest)
+
+
+# pydantic reports a missing or unknown discriminator at the body's root: it is the field `kind` that is wrong.
+_KIND_ERRORS = ("union_tag_invalid", "union_tag_not_found")
+
+
+def _validated_experiment(raw: bytes) -> tuple[str, int]:
+    try:
+        validated = _EXPERIMENT.validate_json(raw)
+    except ValidationError as error:
+        refused = invalid_request(error)
+        raise RequestValidationError([{**item, "loc": ("body", "kind")} if item.get("type") in _KIND_ERRORS else item
+                                      for item in refused.errors()]) from error
+    # levels_preset is spent once it has set noise_levels_m (the two together are refused).
+    return validated.model_dump_json(exclude_none=True, exclude={"levels_preset"}), estimate(validated)
+
+
+async def experiment_submission(request: Request) -> Submission:
+    settings: Settings = request.app.state.settings
+    raw = await raw_body(request, settings)
+    # In the thread pool: the first experiment's cost estimate imports the set-ups (and numpy).
+    canonical, cost = await run_in_threadpool(_validated_experiment, raw)
+    return Submission(canonical=canonical, cost=cost, client=client_identity(request, settings), labels=labels(request))
+
+
 SolveSubmission = Annotated[Submission, Depends(solve_submission)]
 LearnSubmission = Annotated[Submission, Depends(learn_submission)]
+ExperimentSubmission = Annotated[Submission, Depends(experiment_submission)]

@@ -13,7 +13,8 @@ from pydantic.json_schema import models_json_schema
 from starlette.middleware.trustedhost import TrustedHostMiddleware
 
 from schemas import LearnRequest, Problem, Scenario
-from service.api.routes import exports, health, jobs, metrics
+from schemas.experiment import ExperimentResult, GeneralizeExperiment, NoiseExperiment, ThreeDExperiment, VelocityExperiment
+from service.api.routes import experiments, exports, health, jobs, metrics
 from service.logs import RequestLog
 from service.metrics import Metrics
 from service.problems import EVERY_OPERATION, documented
@@ -26,7 +27,8 @@ from service.workers import JobRunner, WorkerPool
 
 # Components the routes refer to by $ref although FastAPI does not see them as parameters:
 # bodies validated by hand (to pass limits as context) and problem documents.
-_EXTRA_SCHEMAS = (Scenario, LearnRequest, Problem)
+_EXTRA_SCHEMAS = (Scenario, LearnRequest, Problem, NoiseExperiment, VelocityExperiment, GeneralizeExperiment, ThreeDExperiment,
+                  ExperimentResult)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -69,7 +71,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_methods=["GET", "POST", "DELETE"],
                            allow_headers=["Authorization", "X-API-Key", "Content-Type", "Idempotency-Key"])
     app.add_middleware(RequestLog)  # outermost: also logs what the host check and CORS refuse
-    for module in (jobs, exports, health, metrics):
+    for module in (jobs, experiments, exports, health, metrics):
         app.include_router(module.router)
     app.openapi = lambda: _openapi(app)  # type: ignore[method-assign]  # FastAPI's documented way to extend it
     return app
@@ -126,6 +128,8 @@ def _openapi(app: FastAPI) -> dict:
         for name in ("HTTPValidationError", "ValidationError"):
             schemas.pop(name, None)
         _state_configured_limits(schemas, app.state.settings)
+        for name in experiments.EXPERIMENT_MODELS:  # `kind` picks the study: it has a default, but must be sent
+            schemas[name].setdefault("required", []).append("kind")
         _query_parameters_are_never_null(document)
         if app.state.settings.api_key is not None:
             _declare_security(document)

@@ -140,6 +140,7 @@ class StoredArtifact:
     """What GET .../artifacts/{name} needs: the job, and the artifact (None when the job has none of that name)."""
 
     job: Job
+    name: str
     artifact: Artifact | None
 
 
@@ -351,7 +352,7 @@ class JobStore:
         if row is None:
             return None
         media_type, content = row[_N_JOB_COLUMNS:]
-        return StoredArtifact(_job(row), None if media_type is None else Artifact(name, media_type, bytes(content)))
+        return StoredArtifact(_job(row), name, None if media_type is None else Artifact(name, media_type, bytes(content)))
 
     def cancel(self, job_id: str) -> Cancelled | None:
         """Queued or running -> cancelled at once. None if there is no such job."""

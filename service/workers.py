@@ -4,7 +4,8 @@ Processes, not threads: a segfault or a hang inside a solver kills or blocks one
 API. Each worker keeps core's per-shape templates warm across jobs. The supervisor (a thread of the
 API process) replaces workers that exit, fails runs that exceed their timeout (it grows with the
 job's cost estimate, capped by ``job_timeout_s``), and stops a cancelled run by killing its worker
-(SIGKILL: immediate) and starting a replacement.
+(SIGKILL: immediate) and starting a replacement; a cancelled experiment instead stops by itself after
+its current trial, keeping the trials done, and is killed only if it has not within a grace.
 
 Lanes: a job whose cost estimate reaches ``big_job_cost`` is claimed only while fewer than
 ``big_lane_workers`` such jobs run, so with two or more workers a small job never waits behind big
@@ -42,20 +43,27 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any, Protocol
 
+from pydantic import TypeAdapter
+
 from core.errors import ForwardSolveError, SolverFaultError
 from schemas import JobStatus, LearnRequest, Scenario, ScenarioLimits
+from schemas.experiment import ExperimentRequest
 from schemas.job import JobOutcome
+from service.cost import Experiment
 from service.lock import DatabasePoolLock
 from service.logs import job_event
 from service.metrics import Metrics
 from service.problems import JobTimedOut, WorkerCrashed, failure, failure_message
 from service.recorder import PARTIAL_SUFFIX, recording_path
 from service.settings import Settings
-from service.store import ClaimedJob, JobStore, Lanes, StorageError
+from service.store import Artifact, ClaimedJob, JobStore, Lanes, StorageError
 
 _IDLE_POLL_S = 0.5
 _PROGRESS_INTERVAL_S = 0.25
 _SUPERVISE_TICK_S = 0.2
+# A cancelled experiment stops by itself after its current trial and stores the trials done; its
+# worker is killed only if it has not finished the run this long after the cancel.
+EXPERIMENT_STOP_GRACE_S = 30.0
 _HOUSEKEEPING_INTERVAL_S = 60.0
 # A store that cannot be written is retried after this, doubling up to the maximum.
 _STORAGE_RETRY_FIRST_S = 0.1
@@ -78,13 +86,16 @@ class WorkerConfig:
     lanes: Lanes | None = None
     max_jobs: int = 0
     max_rss_mb: float = 0.0
+    recordings: bool = True  # an experiment's plan recording is rendered with its run
+    recording_timeout_s: float = 120.0
 
     @classmethod
     def of(cls, settings: Settings) -> WorkerConfig:
         return cls(database_url=settings.store_url, data_dir=settings.data_dir, limits=settings.limits, log_level=settings.log_level,
                    shape_cache_mb=settings.shape_cache_mb,
                    lanes=Lanes(big_cost=settings.big_job_cost, big_slots=settings.big_lane_workers),
-                   max_jobs=settings.worker_max_jobs, max_rss_mb=settings.worker_max_rss_mb)
+                   max_jobs=settings.worker_max_jobs, max_rss_mb=settings.worker_max_rss_mb,
+                   recordings=settings.recordings, recording_timeout_s=settings.recording_timeout_s)
 
 
 @dataclass
@@ -94,6 +105,7 @@ class _Run:
     kind: str
     started: float  # monotonic
     timeout_s: float | None  # None while the worker waits for the store to take the finished run
+    stop_by: float | None = None  # monotonic: a cancelled experiment's worker is killed if still running it then
 
 
 @dataclass
@@ -107,6 +119,14 @@ class _Worker:
     stop_reason: str | None = None  # set when the supervisor kills it on purpose, or it retires
     cancelled_claim: str | None = None  # cancelled before its "started" message was read: kill when it is
     after_retirement: bool = False  # started for a worker that retired: readiness need not drop meanwhile
+
+    def stop_if_running(self, claim: str) -> bool:
+        """A cancel: kill the run now, or, for an experiment (which stops by itself and keeps its trials),
+        at the end of its grace if it is still running; call with the pool's lock held."""
+        if self.current is not None and self.current.claim == claim and self.current.kind == "experiment":
+            self.current.stop_by = time.monotonic() + EXPERIMENT_STOP_GRACE_S
+            return True
+        return self.kill_if_running(claim, "cancel")
 
     def kill_if_running(self, claim: str, reason: str) -> bool:
         """Kill the process if its run in progress is ``claim``; call with the pool's lock held."""
@@ -235,7 +255,7 @@ class WorkerPool:
             worker = next((w for w in self._workers.values() if w.name == name), None)
             if worker is None:
                 return False
-            if worker.kill_if_running(claim, "cancel"):
+            if worker.stop_if_running(claim):
                 return True
             worker.cancelled_claim = claim
         return False
@@ -328,7 +348,7 @@ class WorkerPool:
             with self._lock:
                 worker.current = _Run(claim, job_id, job_kind, time.monotonic(), self.settings.timeout_s(cost))
                 if worker.cancelled_claim == claim:
-                    worker.kill_if_running(claim, "cancel")
+                    worker.stop_if_running(claim)
             job_event("running", job_id, kind=job_kind, cost=cost, wait_s=max(0.0, time.time() - created_at),
                       worker=worker.name)
         elif kind == "stalled":
@@ -420,6 +440,11 @@ class WorkerPool:
 
     def _enforce_timeouts(self) -> None:
         now = time.monotonic()
+        with self._lock:
+            for worker in self._workers.values():
+                run = worker.current
+                if run is not None and run.stop_by is not None and now > run.stop_by:
+                    worker.kill_if_running(run.claim, "cancel")
         with self._lock:
             overdue = [(w, w.current) for w in self._workers.values()
                        if w.current is not None and w.current.timeout_s is not None and now - w.current.started > w.current.timeout_s]
@@ -559,9 +584,14 @@ class Outcome:
     next_job: ClaimedJob | None = None  # claimed in the commit that stored this run (see claim_next)
 
 
-def _parsed(job: ClaimedJob, context: dict[str, Any]) -> Scenario | LearnRequest:
+_EXPERIMENT = TypeAdapter(ExperimentRequest)
+
+
+def _parsed(job: ClaimedJob, context: dict[str, Any]) -> Scenario | LearnRequest | Experiment:
     if job.kind == "solve":
         return Scenario.model_validate_json(job.request, context=context)
+    if job.kind == "experiment":
+        return _EXPERIMENT.validate_json(job.request)
     # A request may be stored with explicit nulls for the sources it leaves out (as requests were
     # canonicalised before nulls were refused): left out is what they meant.
     request = {name: value for name, value in json.loads(job.request).items() if value is not None}
@@ -585,26 +615,38 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *, on_stall:
     solve_s: float | None = None
     result_json: str | None = None
     problem: dict[str, Any] | None = None
+    experiment = None
     context = {"limits": config.limits}
     try:
         model = _parsed(job, context)
         began = time.perf_counter()
-        if isinstance(model, Scenario):
-            result = core.solve(model, soft=bool(job.options.get("soft", False)))
-        else:
-            from core import learn  # lazily: learning pulls in more of core than solving does
+        if isinstance(model, Scenario | LearnRequest):
+            if isinstance(model, Scenario):
+                result = core.solve(model, soft=bool(job.options.get("soft", False)))
+            else:
+                from core import learn  # lazily: learning pulls in more of core than solving does
 
-            result = learn(model, progress=_ProgressReporter(store, job.claim))
-        solve_s = time.perf_counter() - began
-        result_json = result.model_dump_json()
-        message = result.message
-        if result.status == "failed":
-            status = "failed"
-            # A failed result is an answer from core: stored with core's own error class for its cause.
-            problem = failure(SolverFaultError(result.message) if job.kind == "solve" else ForwardSolveError(result.message))
+                result = learn(model, progress=_ProgressReporter(store, job.claim))
+            solve_s = time.perf_counter() - began
+            result_json = result.model_dump_json()
+            message = result.message
+            if result.status == "failed":
+                status = "failed"
+                # A failed result is an answer from core: stored with core's own error class for its cause.
+                problem = failure(SolverFaultError(result.message) if job.kind == "solve" else ForwardSolveError(result.message))
+            else:
+                status = "succeeded"
+            outcome = job_outcome(result.status)
         else:
-            status = "succeeded"
-        outcome = job_outcome(result.status)
+            from service import experiment_jobs  # lazily: it imports core's experiments
+
+            experiment = experiment_jobs.run(model, _ProgressReporter(store, job.claim), recordings=config.recordings,
+                                             recording_timeout_s=config.recording_timeout_s)
+            solve_s = time.perf_counter() - began
+            if experiment.cancelled:  # stopped by a cancel: the trials done are kept on the cancelled job
+                experiment_jobs.keep_cancelled(store, job, experiment)
+                return Outcome(status="cancelled", solve_s=solve_s, run_s=time.perf_counter() - started)
+            result_json, message, status, outcome = experiment.result_json, experiment.message, "succeeded", "solved"
     except RunStopped:
         return Outcome(status="cancelled", solve_s=None, run_s=time.perf_counter() - started)
     except Exception as exc:  # a job's failure is data for the client, not a crash of the worker
@@ -612,8 +654,12 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *, on_stall:
         problem = failure(exc, job_id=job.id)
         status, message, outcome = "failed", failure_message(problem), "failed"
     worker = claim_next() if claim_next is not None else None
-    stored, next_job = _store_outcome(store, job, _Ending(status, message, result_json, problem, outcome), on_stall,
-                                      worker, config.lanes)
+    ending = _Ending(status, message, result_json, problem, outcome, experiment.artifacts if experiment is not None else None)
+    stored, next_job = _store_outcome(store, job, ending, on_stall, worker, config.lanes)
+    if not stored and experiment is not None:  # cancelled after its last trial: all of them are kept
+        from service import experiment_jobs
+
+        experiment_jobs.keep_cancelled(store, job, experiment)
     return Outcome(status=status if stored else "cancelled", solve_s=solve_s, run_s=time.perf_counter() - started,
                    next_job=next_job)
 
@@ -635,13 +681,15 @@ class _Ending:
     result: str | None
     problem: dict[str, Any] | None
     outcome: JobOutcome
+    artifacts: list[Artifact] | None = None  # an experiment's files
 
 
 def _store_outcome(store: JobStore, job: ClaimedJob, ending: _Ending, on_stall: Callable[[], None] | None,
                    worker: str | None, lanes: Lanes | None) -> tuple[bool, ClaimedJob | None]:
     delay_s = _STORAGE_RETRY_FIRST_S
     storage = _Throttled(_log)
-    fields: dict[str, Any] = {"result": ending.result, "problem": ending.problem, "outcome": ending.outcome}
+    fields: dict[str, Any] = {"result": ending.result, "problem": ending.problem, "outcome": ending.outcome,
+                              "artifacts": ending.artifacts}
     while True:
         try:
             if worker is None:

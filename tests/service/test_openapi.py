@@ -38,7 +38,7 @@ def test_every_request_body_has_an_example_the_service_accepts_and_runs(client):
     document = client.get("/openapi.json").json()
     bodies = {operation["operationId"]: operation["requestBody"]["content"]["application/json"]
               for _, _, operation in _operations(document) if "requestBody" in operation}
-    assert set(bodies) == {"submit_solve", "submit_learn"}
+    assert set(bodies) == {"submit_solve", "submit_learn", "submit_experiment"}
     solve, learn = bodies["submit_solve"]["example"], bodies["submit_learn"]["example"]
     Scenario.model_validate(solve)
     LearnRequest.model_validate(learn)
@@ -50,6 +50,8 @@ def test_every_request_body_has_an_example_the_service_accepts_and_runs(client):
         assert job["status"] == "succeeded", job
     (plane,) = client.get(job["links"]["result"]).json()["hyperplanes"]
     assert abs(plane["rotation_rate_rad_s"] - 0.015) < 1e-4 and abs(plane["koz_radius_m"] - 30.0) < 0.1
+    experiment = wait_for(client, submit(client, "/v1/experiments", bodies["submit_experiment"]["example"])["id"], timeout=60.0)
+    assert experiment["status"] == "succeeded" and "trials.csv" in experiment["links"]["artifacts"], experiment
 
 
 def test_the_schema_states_the_constraints_the_service_enforces(client):

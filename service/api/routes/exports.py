@@ -67,6 +67,8 @@ def export_job(stored: RecordingDep,
         raise JobCancelled(f"job {job.id} was cancelled; it has no plan")
     if job.status == "failed":
         raise ExportUnavailable(f"job {job.id} failed ({job.message[:200]}); it has no plan to export")
+    if job.kind == "experiment":
+        raise ExportUnavailable(f"job {job.id} is an experiment: its plans are among its artifacts (links.artifacts, e.g. plan.csv)")
     exported = export(plan_of_job(job.kind, stored.request, stored.result, label=job.id), format, robot)
     return Response(exported.content, media_type=exported.media_type,
                     headers={"Content-Disposition": f'attachment; filename="{exported.filename}"'})

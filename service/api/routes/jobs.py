@@ -1,4 +1,4 @@
-"""Solve and learn jobs: submit, look up, list, fetch the result or recording, cancel."""
+"""Solve and learn jobs: submit, look up, list, fetch the result or recording, cancel (experiments: routes/experiments.py)."""
 
 from __future__ import annotations
 
@@ -9,7 +9,9 @@ from fastapi import APIRouter, Depends, Query, Response
 from fastapi.responses import FileResponse
 
 from schemas import Job, JobKind, JobPage, JobStatus, LearnRequest, LearnResult, Scenario, SolveResult
+from schemas.experiment import ExperimentResult
 from schemas.job import JOB_NAME_MAX_CHARS, TAG_PATTERN, JobOutcome
+from service.artifacts import artifact_response
 from service.deps import (
     LABEL_PARAMETERS,
     IdempotencyKeyDep,
@@ -57,7 +59,7 @@ _JOB_LINKS = {
     "PurgeJob": {"operationId": "cancel_job", "parameters": {**_JOB_ID, "purge": True},
                  "description": "Cancel the job and delete it with its result."},
 }
-_SUBMIT_RESPONSES = {
+SUBMIT_RESPONSES = {
     202: {"description": "Accepted: the queued job; `Location` points at it.", "links": _JOB_LINKS},
     **documented(408, 415),
     429: {**documented(429)[429], "headers": _RETRY_AFTER},
@@ -72,7 +74,7 @@ def _body_schema(model: type, description: str, example: dict) -> dict:
                 "schema": {"$ref": f"#/components/schemas/{model.__name__}"}, "example": example}}}}
 
 
-async def _accept(kind: JobKind, submission: Submission, options: dict, key: str | None, services: ServicesDep) -> Response:
+async def accept_submission(kind: JobKind, submission: Submission, options: dict, key: str | None, services: ServicesDep) -> Response:
     store, metrics = services.store, services.metrics
     try:
         # The group commit's future, awaited: the event loop serves others while the batch commits.
@@ -102,21 +104,21 @@ async def _accept(kind: JobKind, submission: Submission, options: dict, key: str
 
 
 @router.post("/solve", status_code=202, response_model=Job, operation_id="submit_solve",
-             summary="Queue a forward solve of a scenario", responses=_SUBMIT_RESPONSES,
+             summary="Queue a forward solve of a scenario", responses=SUBMIT_RESPONSES,
              openapi_extra=_body_schema(Scenario, "The scenario; the example is the paper's two-robot crossing.",
                                         PAPER_SCENARIO))
 async def submit_solve(submission: SolveSubmission, services: ServicesDep, idempotency_key: IdempotencyKeyDep = None,
                        soft: Annotated[bool, Query(description="If infeasible, return the least-violating plan.")] = False) -> Response:
-    return await _accept("solve", submission, {"soft": soft}, idempotency_key, services)
+    return await accept_submission("solve", submission, {"soft": soft}, idempotency_key, services)
 
 
 @router.post("/learn", status_code=202, response_model=Job, operation_id="submit_learn",
-             summary="Queue learning hyperplane parameters from observed trajectories", responses=_SUBMIT_RESPONSES,
+             summary="Queue learning hyperplane parameters from observed trajectories", responses=SUBMIT_RESPONSES,
              openapi_extra=_body_schema(LearnRequest, "Observed trajectories and what to learn; the example learns "
                                         "the paper's (omega, rho) from its observed crossing.", PAPER_LEARN_REQUEST))
 async def submit_learn(submission: LearnSubmission, services: ServicesDep,
                        idempotency_key: IdempotencyKeyDep = None) -> Response:
-    return await _accept("learn", submission, {}, idempotency_key, services)
+    return await accept_submission("learn", submission, {}, idempotency_key, services)
 
 
 @router.get("/jobs", response_model=JobPage, operation_id="list_jobs", summary="A page of jobs, newest first")
@@ -140,10 +142,11 @@ def get_job(job: JobDep) -> Job:
 
 
 @router.get("/jobs/{job_id}/result", operation_id="get_job_result", summary="The result of a finished job",
-            response_model=SolveResult | LearnResult)
+            response_model=SolveResult | LearnResult | ExperimentResult)
 def get_job_result(outcome: OutcomeDep) -> Response:
     job = outcome.job
-    if job.status == "succeeded":
+    # A cancelled experiment keeps the trials it did: its partial result is served (cancelled: true).
+    if job.status == "succeeded" or (job.status == "cancelled" and outcome.result is not None):
         return Response(outcome.result, media_type="application/json")
     if job.status == "failed" and outcome.problem is not None:
         raise JobFailed(outcome.problem)
@@ -157,10 +160,12 @@ def get_job_result(outcome: OutcomeDep) -> Response:
                 200: {"description": "The Rerun recording (.rrd), rendered on the first download", "content": {
                     "application/octet-stream": {}}},
                 503: {"description": "The recording could not be rendered now"}})
-async def get_job_recording(stored: RecordingDep, settings: SettingsDep, recorder: RecorderDep) -> FileResponse:
+async def get_job_recording(stored: RecordingDep, settings: SettingsDep, recorder: RecorderDep, store: StoreDep) -> Response:
     job = stored.job
     if job.status in ACTIVE:
         raise JobNotFinished(f"job {job.id} is {job.status}; its recording can be rendered once it finishes")
+    if job.kind == "experiment":  # rendered with the run (generalize, 3d), kept among its artifacts
+        return artifact_response(found(store.artifact(job.id, "plan.rrd"), job.id))
     if not settings.recordings:
         raise NotFound("recordings are turned off on this server (KEEPOUT_RECORDINGS=false)")
     if job.status != "succeeded" or stored.result is None:
