@@ -49,11 +49,12 @@ SOLVED, MAX_ITERATIONS, NUMERICAL_FAILURE = 0, 1, 2
 # Once everything else has converged it is evaluated in twice the working precision, and it counts
 # as converged when within FLOOR_FACTOR of the error a double-precision evaluation makes of it: the
 # precision to which any check in double precision can see it.
-FLOOR_FACTOR = 10.0
-# An iterate within STALL_FACTOR of every tolerance whose next Newton step is no longer finite or is
-# blocked below BLOCKED_STEP by the boundary counts as solved (rounding, not progress, then decides
-# the step); the independent KKT check has the last word.
-STALL_FACTOR, BLOCKED_STEP = 100.0, 0.1
+FLOOR_FACTOR = 2.0
+# When the Newton step is no longer finite, is blocked below BLOCKED_STEP by the boundary once an
+# iterate came within STALL_FACTOR of every tolerance, or the iterations run out, the best iterate that
+# came within STALL_FACTOR counts as solved (rounding, not progress, then decides the steps); the
+# independent KKT check has the last word.
+STALL_FACTOR, BLOCKED_STEP = 1e3, 0.1
 # Each kind of complementarity (hyperplane rows, thrust bounds) is driven towards its own target no
 # lower than TARGET_FLOOR times its tolerance: further down, the barrier terms ~lam^2/(s*lam) only
 # cost precision in the value Hessians (rounding in P - g'g grows with them) and gain nothing.
@@ -62,7 +63,7 @@ TARGET_FLOOR = 0.1
 # tolerance (targets floored SHARP lower): a row binding with a zero multiplier then shows margin and
 # multiplier (each ~sqrt of their product) ~1e-7 of their scales, below core/inverse/sensitivity.py's
 # DEGENERACY_LEVEL. Where the directions lose accuracy first (long horizons), the converged iterate stands.
-SHARP, SHARPENING_ITERATIONS = 1e-4, 4
+SHARP, SHARPENING_ITERATIONS = 1e-4, 8
 # A corrector whose error in stationarity exceeds REFINEMENT_THRESHOLD times the residual it corrects is
 # refined on the same factorization, at most MAX_REFINEMENTS times.
 MAX_REFINEMENTS, REFINEMENT_THRESHOLD = 2, 1e-3
@@ -71,6 +72,17 @@ MAX_REFINEMENTS, REFINEMENT_THRESHOLD = 2, 1e-3
 # zero slack at the solution and a start far from it costs iterations (a floor of 1.0 takes about
 # 1.5 times as many on the reference set-ups).
 INITIAL_ROW_SLACK = 0.1
+# Mehrotra's second-order term can hold an iterate in place: a row whose affine step overshoots its
+# boundary (1 + sqrt 5)/2 times blocks that step at its inverse, and the term then cancels the row's
+# whole decrease; or iterates cycle. An iterate whose worst residual is not below PROGRESS times the
+# least one so far gets a corrector without the term, a plain Newton step towards the target.
+PROGRESS = 0.9
+# Gondzio's centrality correctors: while the step is shorter than 1, up to MAX_CENTRALITY_CORRECTORS
+# corrections aim every s*lam at [CENTRALITY_LOW, CENTRALITY_HIGH] times its target at a longer trial
+# step (CENTRALITY_STRETCH times the step, plus CENTRALITY_REACH); one is kept only if it lengthens the
+# step by CENTRALITY_GAIN of what it aimed for.
+MAX_CENTRALITY_CORRECTORS, CENTRALITY_LOW, CENTRALITY_HIGH = 2, 0.1, 10.0
+CENTRALITY_STRETCH, CENTRALITY_REACH, CENTRALITY_GAIN = 1.5, 0.1, 0.1
 
 # The entry points, callable from Python.
 _jit = njit(cache=True, nogil=True, error_model="numpy")
@@ -106,7 +118,9 @@ Workspace = namedtuple("Workspace", (
     # per robot: its thrust terms' scale, and stationarity and complementarity of its bounds
     "robot_scale", "robot_dual", "robot_gap",
     # the converged iterate, kept while sharpening
-    "kept_x", "kept_u", "kept_h", "kept_lo", "kept_hi"))
+    "kept_x", "kept_u", "kept_h", "kept_lo", "kept_hi",
+    # the direction before a centrality corrector, back if the corrector does not lengthen the step
+    "saved_dx", "saved_du", "saved_ds_h", "saved_dl_h", "saved_ds_lo", "saved_dl_lo", "saved_ds_hi", "saved_dl_hi"))
 
 
 # --- small dense pieces ----------------------------------------------------------------------------
@@ -201,7 +215,10 @@ def _allocate(steps, n_x, n_u, n_c, n_robots):
         dy=np.zeros((steps + 2, n_x)), cx=np.zeros(states), cu=np.zeros(controls),
         robot_scale=np.zeros(n_robots), robot_dual=np.zeros(n_robots), robot_gap=np.zeros(n_robots),
         kept_x=np.zeros(states), kept_u=np.zeros(controls), kept_h=np.zeros(rows), kept_lo=np.zeros(controls),
-        kept_hi=np.zeros(controls))
+        kept_hi=np.zeros(controls),
+        saved_dx=np.zeros(states), saved_du=np.zeros(controls), saved_ds_h=np.zeros(rows), saved_dl_h=np.zeros(rows),
+        saved_ds_lo=np.zeros(controls), saved_dl_lo=np.zeros(controls), saved_ds_hi=np.zeros(controls),
+        saved_dl_hi=np.zeros(controls))
 
 
 # --- the steps of an iteration ---------------------------------------------------------------------
@@ -522,12 +539,45 @@ def _add_stage_hessian(p, k, q_diag, couples, normals, sigma_h, nxr):
 
 
 @_internal
-def _direction(data, ws, corrector, target_h, target_u, nxr, d):
+def _direction(data, ws, corrector, cross_weight, target_h, target_u, nxr, d):
     """The Newton direction (dx, du, ds, dlam) towards s*lam = target on the stored factorization; for the
-    corrector, s*lam + ds_aff*dlam_aff = target (the affine step's second-order term, from ds, dl as they
-    stand). Returns whether du is finite, and whether the corrector's error in stationarity came below
-    REFINEMENT_THRESHOLD of the residual it corrects within MAX_REFINEMENTS refinements."""
-    _newton_rhs(data, ws, corrector, target_h, target_u, nxr)
+    corrector, s*lam + cross_weight ds_aff*dlam_aff = target (the affine step's second-order term, from
+    ds, dl as they stand). Returns whether du is finite, and whether the
+    corrector's error in stationarity came below REFINEMENT_THRESHOLD of the residual it corrects
+    within MAX_REFINEMENTS refinements."""
+    _complementarity_gaps(ws, cross_weight, target_h, target_u)
+    return _solve_direction(data, ws, corrector, nxr, d)
+
+
+@_internal
+def _centrality_correction(data, ws, trial, target_h, target_u, nxr, d):
+    """Gondzio's centrality corrector: the direction changed so that, at step ``trial``, every s*lam comes
+    within [CENTRALITY_LOW, CENTRALITY_HIGH] times its kind's target (products far below it block the
+    step at the boundary; products far above it lag and stall convergence). Same returns as _direction."""
+    _centrality_gaps(ws.s_h, ws.lam_h, ws.ds_h, ws.dl_h, ws.c_h, trial, target_h, 1)
+    _centrality_gaps(ws.s_lo, ws.lam_lo, ws.ds_lo, ws.dl_lo, ws.c_lo, trial, target_u, 0)
+    _centrality_gaps(ws.s_hi, ws.lam_hi, ws.ds_hi, ws.dl_hi, ws.c_hi, trial, target_u, 0)
+    return _solve_direction(data, ws, True, nxr, d)
+
+
+@_inlined
+def _centrality_gaps(s, lam, ds, dl, gaps, trial, target, first):
+    """gaps -= t - v, v = (s + trial ds)(lam + trial dl), t = v clipped to [LOW, HIGH] * target; the
+    decrease asked of a large v is at most HIGH * target (Gondzio 1996)."""
+    low, high = CENTRALITY_LOW * target, CENTRALITY_HIGH * target
+    for k in range(first, s.shape[0]):
+        for i in range(s.shape[1]):
+            v = (s[k, i] + trial * ds[k, i]) * (lam[k, i] + trial * dl[k, i])
+            if v < low:
+                gaps[k, i] -= low - v
+            elif v > high:
+                gaps[k, i] -= max(high - v, -high)
+
+
+@_inlined
+def _solve_direction(data, ws, refine, nxr, d):
+    """The direction for the gaps c in ws (lam ds + s dlam = -c), refined when ``refine``."""
+    _reduced_gradients(data, ws, nxr)
     dx, du = ws.dx, ws.du
     accurate = True
     for refinement in range(MAX_REFINEMENTS + 1):
@@ -541,7 +591,7 @@ def _direction(data, ws, corrector, target_h, target_u, nxr, d):
                 for i in range(ws.dx.shape[1]):
                     ws.dx[k + 1, i] += dx[k + 1, i]
         _inequality_steps(data, ws, nxr)
-        if not corrector:
+        if not refine:
             break
         error, residual = _stationarity_error(data, ws, nxr, d)
         if not error > REFINEMENT_THRESHOLD * residual:
@@ -557,17 +607,31 @@ def _direction(data, ws, corrector, target_h, target_u, nxr, d):
 
 
 @_inlined
-def _newton_rhs(data, ws, corrector, target_h, target_u, nxr):
-    """c = s*lam (+ ds*dlam) - target per row, and the reduced gradients q_rhs = D'(c_h/s_h + sigma_h r_h)
-    in x, r_rhs = r_u + (c_lo/s_lo + sigma_lo r_lo) - (c_hi/s_hi + sigma_hi r_hi) in u.
+def _complementarity_gaps(ws, cross_weight, target_h, target_u):
+    """c = s*lam + cross_weight ds*dlam - target per row."""
+    s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
+    ds_h, dl_h, ds_lo, dl_lo, ds_hi, dl_hi = ws.ds_h, ws.dl_h, ws.ds_lo, ws.dl_lo, ws.ds_hi, ws.dl_hi
+    c_h, c_lo, c_hi = ws.c_h, ws.c_lo, ws.c_hi
+    for k in range(1, s_h.shape[0]):
+        for c in range(s_h.shape[1]):
+            c_h[k, c] = s_h[k, c] * lam_h[k, c] + cross_weight * ds_h[k, c] * dl_h[k, c] - target_h
+    for k in range(s_lo.shape[0]):
+        for i in range(s_lo.shape[1]):
+            c_lo[k, i] = s_lo[k, i] * lam_lo[k, i] + cross_weight * ds_lo[k, i] * dl_lo[k, i] - target_u
+            c_hi[k, i] = s_hi[k, i] * lam_hi[k, i] + cross_weight * ds_hi[k, i] * dl_hi[k, i] - target_u
+
+
+@_inlined
+def _reduced_gradients(data, ws, nxr):
+    """From the gaps c: q_rhs = D'(c_h/s_h + sigma_h r_h) in x, r_rhs = r_u + (c_lo/s_lo + sigma_lo r_lo)
+    - (c_hi/s_hi + sigma_hi r_hi) in u.
 
     Stationarity in x holds by construction (r_x = 0), so only the rows enter q_rhs.
     """
     normals, couples = data.normals, data.couples
-    s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
+    s_h, s_lo, s_hi = ws.s_h, ws.s_lo, ws.s_hi
     r_u, r_h, r_lo, r_hi = ws.r_u, ws.r_h, ws.r_lo, ws.r_hi
     sigma_h, sigma_lo, sigma_hi = ws.sigma_h, ws.sigma_lo, ws.sigma_hi
-    ds_h, dl_h, ds_lo, dl_lo, ds_hi, dl_hi = ws.ds_h, ws.dl_h, ws.ds_lo, ws.dl_lo, ws.ds_hi, ws.dl_hi
     c_h, c_lo, c_hi, q_rhs, r_rhs = ws.c_h, ws.c_lo, ws.c_hi, ws.q_rhs, ws.r_rhs
     steps, n_x = q_rhs.shape[0] - 1, q_rhs.shape[1]
     n_u, n_c = r_rhs.shape[1], couples.shape[0]
@@ -575,8 +639,6 @@ def _newton_rhs(data, ws, corrector, target_h, target_u, nxr):
         for i in range(n_x):
             q_rhs[k, i] = 0.0
         for c in range(n_c):
-            cross = ds_h[k, c] * dl_h[k, c] if corrector else 0.0
-            c_h[k, c] = s_h[k, c] * lam_h[k, c] + cross - target_h
             weight = c_h[k, c] / s_h[k, c] + sigma_h[k, c] * r_h[k, c]
             ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
             for j in range(2):
@@ -584,10 +646,6 @@ def _newton_rhs(data, ws, corrector, target_h, target_u, nxr):
                 q_rhs[k, obstacle + j] -= normals[k, c, j] * weight
     for k in range(steps):
         for i in range(n_u):
-            cross_lo = ds_lo[k, i] * dl_lo[k, i] if corrector else 0.0
-            cross_hi = ds_hi[k, i] * dl_hi[k, i] if corrector else 0.0
-            c_lo[k, i] = s_lo[k, i] * lam_lo[k, i] + cross_lo - target_u
-            c_hi[k, i] = s_hi[k, i] * lam_hi[k, i] + cross_hi - target_u
             r_rhs[k, i] = (r_u[k, i] + c_lo[k, i] / s_lo[k, i] + sigma_lo[k, i] * r_lo[k, i]
                            - c_hi[k, i] / s_hi[k, i] - sigma_hi[k, i] * r_hi[k, i])
 
@@ -777,6 +835,38 @@ def _take_step(data, ws, alpha, nxr, d):
 
 
 @_internal
+def _centre(data, ws, alpha, target_h, target_u, nxr, d):
+    """Centrality correctors on the direction in ws while they lengthen its step ``alpha``; returns the step."""
+    for _ in range(MAX_CENTRALITY_CORRECTORS):
+        if alpha >= 1.0:
+            break
+        trial = min(1.0, CENTRALITY_STRETCH * alpha + CENTRALITY_REACH)
+        _swap_direction(ws, True)
+        finite, _ = _centrality_correction(data, ws, trial, target_h, target_u, nxr, d)
+        corrected = _step_length(ws) if finite else 0.0
+        if corrected < alpha + CENTRALITY_GAIN * (trial - alpha):
+            _swap_direction(ws, False)
+            break
+        alpha = corrected
+    return alpha
+
+
+@_internal
+def _swap_direction(ws, save):
+    """The direction into the saved_* arrays (``save``), or back from them."""
+    pairs = ((ws.dx, ws.saved_dx), (ws.du, ws.saved_du), (ws.ds_h, ws.saved_ds_h), (ws.dl_h, ws.saved_dl_h),
+             (ws.ds_lo, ws.saved_ds_lo), (ws.dl_lo, ws.saved_dl_lo), (ws.ds_hi, ws.saved_ds_hi),
+             (ws.dl_hi, ws.saved_dl_hi))
+    for current, saved in pairs:
+        for k in range(current.shape[0]):
+            for i in range(current.shape[1]):
+                if save:
+                    saved[k, i] = current[k, i]
+                else:
+                    current[k, i] = saved[k, i]
+
+
+@_internal
 def _keep(ws):
     """The iterate's states, controls and multipliers into the kept_* arrays."""
     for k in range(ws.u.shape[0]):
@@ -844,6 +934,10 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
 
     status, iterations = MAX_ITERATIONS, max_iterations
     exact, target_floor, sharpening, converged_at = False, TARGET_FLOOR, False, 0
+    # The kept iterate: the converged one while sharpening, before that the best one within STALL_FACTOR
+    # of every tolerance, which is the answer if precision runs out first (the independent KKT check
+    # has the last word).
+    least_worst, kept_measure, kept_at = np.inf, np.inf, -1
     for iteration in range(max_iterations + 1):
         scale_x = _costates(data, ws, nxr)
         finite, mu_h, mu_u, worst, relative_dual, scale_x, scale_u = _residuals(
@@ -856,41 +950,47 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
             # Only stationarity is left: judge it, and aim the next step at it, evaluated exactly.
             exact = True
             relative_dual, at_floor = _exact_stationarity(data, ws, nxr, d)
+        measure = max(worst, relative_dual / dual_tolerance)
         if worst <= 1.0 and (relative_dual <= dual_tolerance or at_floor):
             if sharpening:
-                status, iterations = SOLVED, iteration
+                status, iterations, kept_at = SOLVED, iteration, -1
                 break
             # Converged. Keep this iterate, and try a few more iterations towards SHARP complementarity.
-            status, iterations, converged_at = SOLVED, iteration, iteration
             _keep(ws)
-            sharpening, target_floor = True, SHARP * TARGET_FLOOR
+            status, iterations, converged_at, kept_at = SOLVED, iteration, iteration, iteration
+            sharpening, target_floor, least_worst = True, SHARP * TARGET_FLOOR, np.inf
+        elif not sharpening and measure <= STALL_FACTOR and measure < kept_measure:
+            _keep(ws)
+            kept_measure, kept_at = measure, iteration
         if sharpening and iteration - converged_at >= SHARPENING_ITERATIONS:
             break
-        nearly_converged = max(worst, relative_dual / dual_tolerance) <= STALL_FACTOR
+        stalled, least_worst = worst > PROGRESS * least_worst, min(worst, least_worst)
         if iteration == max_iterations:
             break
 
         _barrier_weights(ws)
         _factorize(data, ws, nxr, d)
         # Predictor (affine scaling, target mu = 0), then the corrector on the same factorization.
-        finite, _ = _direction(data, ws, False, 0.0, 0.0, nxr, d)
+        finite, _ = _direction(data, ws, False, 0.0, 0.0, 0.0, nxr, d)
         if finite:
-            target_h, target_u = _centring_target(ws, _step_length(ws), mu_h, mu_u)
-            finite, _ = _direction(data, ws, True, max(target_h, target_floor * tolerance * scale_x),
-                                   max(target_u, target_floor * tolerance * scale_u), nxr, d)
+            affine_step = _step_length(ws)
+            target_h, target_u = _centring_target(ws, affine_step, mu_h, mu_u)
+            target_h = max(target_h, target_floor * tolerance * scale_x)
+            target_u = max(target_u, target_floor * tolerance * scale_u)
+            finite, _ = _direction(data, ws, True, 0.0 if stalled else 1.0, target_h, target_u, nxr, d)
         alpha = _step_length(ws) if finite else 0.0
-        if sharpening and (not finite or alpha < BLOCKED_STEP):
-            break  # precision has run out: the converged iterate stands
-        if not finite or (nearly_converged and alpha < BLOCKED_STEP):
-            # The barrier terms (~1/mu) outgrew double precision (a non-finite or blocked step): keep
-            # the current iterate, which counts as solved if it is within STALL_FACTOR of every tolerance.
-            status, iterations = (SOLVED if nearly_converged else NUMERICAL_FAILURE), iteration
+        if finite:
+            alpha = _centre(data, ws, alpha, target_h, target_u, nxr, d)
+        if not finite or (kept_at >= 0 and alpha < BLOCKED_STEP):
+            # The barrier terms (~1/mu) outgrew double precision (a non-finite or blocked step).
+            status, iterations = NUMERICAL_FAILURE, iteration
             break
         alpha *= min(max(STEP_TO_BOUNDARY, 1.0 - max(mu_h / scale_x, mu_u / scale_u)), LAST_STEP_TO_BOUNDARY)
         _take_step(data, ws, alpha, nxr, d)
-    if sharpening and iterations == converged_at:
+    if kept_at >= 0:
         _restore(ws)
         _costates(data, ws, nxr)
+        status, iterations = SOLVED, kept_at
 
     return ws.x, ws.u, ws.y, ws.lam_h, ws.lam_lo, ws.lam_hi, iterations, status
 
