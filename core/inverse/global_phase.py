@@ -30,6 +30,9 @@ CANDIDATES = 12
 # The diagonal scan solves one point per piece of the curve (three when widened), for at most this
 # many pieces (the paper scenario's curve has about 20).
 MAX_PIECES = 40
+# ... and every this many feasible grid points besides (4 points: 5.7e-4 rad/s on the paper scenario,
+# half the width of the truth's well), every other one that when widened.
+COMB_STRIDE = 4
 # Passes of the per-couple (coordinate-wise) scans when several omegas are learned.
 COORDINATE_SWEEPS = 3
 # Golden-section steps that refine each couple's omega below the grid's spacing (a kink of the
@@ -155,22 +158,23 @@ def scan_start(problem: InverseProblem, theta: np.ndarray, loss_at_theta: float,
 
 
 def _piece_points(feasible: list[np.ndarray], labels: list[tuple[int, tuple]], wide: bool) -> list[np.ndarray]:
-    """The midpoint of every piece of the curve (a run of adjacent grid points with the same steps of
-    closest approach), and its quarter points when ``wide``; at most MAX_PIECES pieces, spread."""
-    runs: list[list[int]] = []
-    for n, (j, steps) in enumerate(labels):
-        if runs and labels[runs[-1][-1]][0] == j - 1 and labels[runs[-1][-1]][1] == steps:
-            runs[-1].append(n)
-        else:
-            runs.append([n])
-    if len(runs) > MAX_PIECES:
-        runs = [runs[i] for i in np.unique(np.linspace(0, len(runs) - 1, MAX_PIECES).round().astype(int))]
+    """For every piece of the curve (the grid points whose steps of closest approach are the same),
+    its median point, and its quartile points when ``wide``; the MAX_PIECES widest pieces if more.
+
+    A piece is grouped by its steps, not by adjacency: noise makes neighbouring steps flicker near a
+    piece's ends, which would split it into short runs and crowd the widest ones out.
+    """
+    pieces: dict[tuple, list[int]] = {}
+    for n, (_, steps) in enumerate(labels):
+        pieces.setdefault(steps, []).append(n)
+    members = sorted(pieces.values(), key=len, reverse=True)[:MAX_PIECES]
     fractions = (0.25, 0.5, 0.75) if wide else (0.5,)
-    points = []
-    for run in runs:
-        for n in sorted({run[int(round(q * (len(run) - 1)))] for q in fractions}):
-            points.append(feasible[n])
-    return points
+    chosen = {group[int(round(q * (len(group) - 1)))] for group in members for q in fractions}
+    # Noise shifts the pieces (a step's margin is smoothed and biased), so that the truth may sit at
+    # the border of two pieces rather than inside one: an even comb over the curve, at about the
+    # width of a piece's well, covers the borders too.
+    chosen |= set(range(0, len(feasible), COMB_STRIDE // (2 if wide else 1)))
+    return [feasible[n] for n in sorted(chosen)]
 
 
 def _solved(problem: InverseProblem, candidates: list[np.ndarray]) -> list[tuple[float, np.ndarray]]:

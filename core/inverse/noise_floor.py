@@ -11,7 +11,8 @@ hyperplanes: it says how well *any* answer could fit. The game fit is then teste
 
 - sd given: chi-square, loss ~ chi2(m - p) at the truth;
 - sd unknown: the nested-model F test, F = ((L_game - L_free) / (q - p)) / (L_free / (m - q)), with q
-  the free fit's unsaturated thrusts (and the learned initial states), ~ F(q - p, m - q) at the truth.
+  the free fit's thrusts (and the learned initial states), ~ F(q - p, m - q) at the truth when no
+  bound binds, and below it otherwise (a binding bound only removes freedom): a conservative test.
 
 A fit that fails its test at FIT_TEST_LEVEL is far above the floor: a wrong basin or a wrong model,
 never an answer to give an interval for.
@@ -41,7 +42,7 @@ class FreeFit:
     """The dynamics-only fit: its loss in the problem's whitened units, and its free parameters."""
 
     loss: float
-    free_parameters: int  # unsaturated thrust entries, plus learned initial-state entries
+    free_parameters: int  # thrust entries, plus learned initial-state entries
     observations: int
 
 
@@ -74,9 +75,11 @@ def free_fit(problem: InverseProblem) -> FreeFit:
                 rows = np.hstack([rows, offset[mask] * weights[:, None]])
             else:
                 target = target - offset[mask] * weights[:, None] @ demo.base.initial_states[i]
-            fit, saturated = _box_least_squares(rows, target, n_thrusts, u_max)
+            fit = _box_least_squares(rows, target, n_thrusts, u_max)
             loss += float(np.sum((rows @ fit - target) ** 2))
-            free += rows.shape[1] - saturated
+            # Every thrust counts as free, saturated or not: a bound that binds in the free fit may
+            # not in the game's, so fewer degrees of freedom would make the F test too eager.
+            free += rows.shape[1]
             observations += int(mask.sum())
     return FreeFit(loss, free, observations)
 
@@ -95,9 +98,8 @@ def _design(a: np.ndarray, b: np.ndarray, steps: int) -> tuple[np.ndarray, np.nd
     return design, np.array(powers)
 
 
-def _box_least_squares(rows: np.ndarray, target: np.ndarray, n_boxed: int, bound: float) -> tuple[np.ndarray, int]:
-    """min ||rows x - target||^2 with |x_j| <= bound for the first n_boxed entries (PIQP, dense); the
-    solution and how many entries sit on their bound (multiplier above gap)."""
+def _box_least_squares(rows: np.ndarray, target: np.ndarray, n_boxed: int, bound: float) -> np.ndarray:
+    """min ||rows x - target||^2 with |x_j| <= bound for the first n_boxed entries (PIQP, dense)."""
     n = rows.shape[1]
     lower = np.r_[np.full(n_boxed, -bound), np.full(n - n_boxed, -np.inf)]
     solver = piqp.DenseSolver()
@@ -105,10 +107,7 @@ def _box_least_squares(rows: np.ndarray, target: np.ndarray, n_boxed: int, bound
     solver.settings.num_threads = 1
     solver.setup(np.asfortranarray(rows.T @ rows), -rows.T @ target, x_l=lower, x_u=-lower)
     solver.solve()
-    result = solver.result
-    gap = np.minimum(result.s_bl, result.s_bu)[:n_boxed]
-    multiplier = np.maximum(result.z_bl, result.z_bu)[:n_boxed]
-    return np.asarray(result.x), int(np.sum(multiplier > gap))
+    return np.asarray(solver.result.x)
 
 
 def fit_test(problem: InverseProblem, game_loss: float, sd_given: bool, floor: FreeFit | None = None) -> FitTest | None:

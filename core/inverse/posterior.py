@@ -1,23 +1,22 @@
-"""The flat-prior posterior of theta, integrated along the long axis of its confidence region.
+"""The flat-prior posterior of theta along the omega-rho valley: what `auto`'s 95% intervals are read from.
 
-With isotropic Gaussian noise of variance s^2 on every observed component, the likelihood is
-exp(-||r(theta)||^2 / (2 s^2)), so under a flat prior the posterior is
+With Gaussian noise on the whitened residual (core.inverse.problem) of variance s^2, the likelihood
+is exp(-||r(theta)||^2 / (2 s^2)), so under a flat prior the posterior is
 
-    pi(theta) ∝ exp(-||r(theta)||^2 / (2 s^2)),    s^2 = ||r(theta_hat)||^2 / (m - n).
+    pi(theta) ∝ exp(-||r(theta)||^2 / (2 s^2)),    s^2 = 1 (sds given) or ||r(theta_hat)||^2 / (m - n).
 
-Why not just the least-squares fit and its Gauss–Newton covariance: on the paper scenario the
-omega-rho valley has alias minima, where the plane binds at two consecutive steps instead of one.
-Their noiseless loss is only ~15-20 m^2 above the truth's (omega 0.0141 and 0.0160 against 0.0150),
-below sigma^2 already at sigma = 5, so the data cannot tell them apart: the global least-squares
-fit lands on an alias on about half the seeds, and the local curvature at a kink knows nothing of
-the other minima. The posterior mean (the minimum-mean-square-error estimate) and its equal-tailed
-quantiles account for all of them; with one sharp minimum they reduce to the fit and its
-Gauss–Newton interval.
+Why not the Gauss–Newton interval at the fit: on the paper scenario the valley has alias minima,
+where the plane binds at two consecutive steps instead of one. Their noiseless loss is only 14.5 and
+21.5 m^2 above the truth's (omega 0.0160 and 0.0141 against 0.0150), within a few local sds of it, so
+the local curvature at the fit misses probability that is really there (Gauss–Newton intervals
+covered 70-78% at sigma 2-5). The posterior's equal-tailed quantiles account for every minimum;
+with one sharp minimum they reduce to the Gauss–Newton interval.
 
-The integral is a profile quadrature. Let v be the principal axis of the Gauss–Newton covariance at
-the fit (in the parameters' typical scales) and B an orthonormal basis of the rest. At points
-t_i = i h sd along v, marched outwards from the fit until the posterior is negligible, the loss is
-minimized over the complement by Gauss–Newton, and the complement is integrated by Laplace:
+The integral is a profile quadrature. The slices fix one parameter theta_j (a rotation rate, see
+_slicing_coordinate) at equal steps t_i = theta_hat_j + i h, h = SLICE_SPACING_SD marginal sds,
+marched outwards from the fit until the posterior is negligible; in each, the loss is minimized over
+the other parameters (the complement, columns B of the identity) by Gauss–Newton, and the complement
+is integrated by Laplace:
 
     w_i ∝ exp(-L*_i / (2 s^2)) det(B'J'JB)^(-1/2),    theta | t_i ~ N(theta*_i, s^2 B (B'J'JB)^-1 B').
 

@@ -128,8 +128,8 @@ def test_a_bad_noise_model_names_its_field(noise, where):
 
 
 def test_the_dynamics_only_fit_is_the_bounded_least_squares_optimum_and_estimates_sigma():
-    """The noise floor: PIQP's box-bounded fit against scipy's BVLS on the same rows, and its residual
-    estimates sigma (sigma 2 data) while never exceeding the game's fit at the truth (the game is nested in it)."""
+    """The noise floor: PIQP's box-bounded fit against scipy's BVLS on the same rows, its residual
+    brackets sigma (sigma 2 data), and it never exceeds the game's fit at the truth (the game is nested in it)."""
     request = LearnRequest.model_validate(paper_request(observation_of(paper_scenario(), noise_m=2.0, seed=4)))
     problem = InverseProblem(request.all_demonstrations(), request.learn)
     floor = free_fit(problem)
@@ -147,5 +147,7 @@ def test_the_dynamics_only_fit_is_the_bounded_least_squares_optimum_and_estimate
         solution = lsq_linear(design[mask], target, bounds=(-demo.base.max_thrust[i], demo.base.max_thrust[i]), method="bvls")
         reference += float(np.sum((design[mask] @ solution.x - target) ** 2))
     assert floor.loss == pytest.approx(reference, rel=1e-6)
-    assert np.sqrt(floor.loss / (floor.observations - floor.free_parameters)) == pytest.approx(2.0, rel=0.15)
+    # Counting every thrust as free (conservative: some bind) brackets sigma between the residual per
+    # observation and the residual per observation left over.
+    assert np.sqrt(floor.loss / floor.observations) < 2.0 < np.sqrt(floor.loss / (floor.observations - floor.free_parameters))
     assert floor.loss <= problem.evaluate(np.array(PAPER_TRUTH), jacobian=False).loss
