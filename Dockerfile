@@ -35,16 +35,13 @@ ENV NUMBA_CACHE_DIR=/var/cache/keepout/numba \
     KEEPOUT_HOST=0.0.0.0 \
     KEEPOUT_PORT=8000 \
     KEEPOUT_DATA_DIR=/data
-COPY --chown=keepout:keepout examples/paper_2robot.json /tmp/warm-up.json
 USER keepout
 WORKDIR /home/keepout
 # Run from here, with no source tree in sight, the build imports the installed files, the ones
-# `keepout serve` loads, so the cache entries match. core.warm_up() compiles the Riccati kernels; one
-# solve also compiles the KKT acceptance check, which warm_up leaves to the first job (~5 s).
+# `keepout serve` loads, so the cache entries match. core.warm_up() compiles everything a solve runs
+# compiled: the KKT acceptance check and the Riccati kernels.
 # numba keys the entries to this CPU: on another CPU model each fresh container compiles once.
-RUN python -c "import core; core.warm_up()" \
-    && keepout solve /tmp/warm-up.json -o /dev/null > /dev/null \
-    && rm /tmp/warm-up.json
+RUN python -c "import core; core.warm_up()"
 
 VOLUME ["/data"]
 EXPOSE 8000

@@ -180,3 +180,16 @@ def _kkt_terms(states, controls, mu, nu, a_matrix, b_matrices, initial_states, g
             for k in range(steps):
                 complementarity = max(complementarity, abs(mu[c, k] * margins[c, k]) / (mu_scale * length))
     return stationarity, primal, dual, complementarity
+
+
+def compile_check() -> int:
+    """Compile (or load from numba's cache) the check, on a 2-step game of one robot and no couples in
+    the types every answer has; returns how many signatures were compiled."""
+    shape = GameShape(n_robots=1, couples=(), steps=2, dims=2, goal_cost="terminal")
+    params = GameParameters(
+        initial_states=np.zeros((1, 4)), goals=np.ones((1, 2)), goal_weight=np.ones(1), control_weight=np.ones(1),
+        max_thrust=np.ones(1), state_matrix=np.eye(4), input_matrices=np.tile(np.eye(4, 2), (1, 1, 1)),
+        rotation_rate=np.zeros(0), koz_radius=np.zeros(0), dt_s=1.0,
+    )
+    kkt_report(shape, params, np.zeros((1, 3, 4)), np.zeros((1, 2, 2)), np.zeros((0, 2)), np.zeros((1, 2, 2)))
+    return sum(_kkt_terms.stats.cache_misses.values())

@@ -138,3 +138,37 @@ def test_min_separation_is_the_true_distance_in_3d_and_the_planar_one_has_its_ow
     assert result.diagnostics.min_planar_separation_m == pytest.approx(planar, abs=1e-9)
     assert result.diagnostics.min_planar_separation_m < result.diagnostics.min_separation_m
     assert core.solve(paper_scenario()).diagnostics.min_planar_separation_m is None
+
+
+# Run in a fresh interpreter (this one has compiled everything already): after core.warm_up(), a
+# planar and a 3D solve add no compiled specialization to any numba function of core, so neither
+# compiles nor loads anything on its first call.
+_WARM_UP_THEN_SOLVE = """
+import json, sys
+import numba.core.registry
+import core
+core.warm_up()
+def specializations():
+    return {(m.__name__, name): len(f.overloads) for m in list(sys.modules.values())
+            if getattr(m, '__name__', '').startswith('core.')
+            for name, f in vars(m).items() if isinstance(f, numba.core.registry.CPUDispatcher)}
+before = specializations()
+paths = [core.solve(json.load(open(f'examples/{name}.json'))).diagnostics.solver for name in ('paper_2robot', '3d_2robot')]
+print(json.dumps({'paths': paths, 'before': sum(before.values()),
+                  'added': sorted(str(key) for key, n in specializations().items() if n != before.get(key, 0))}))
+"""
+
+
+def test_warm_up_compiles_everything_a_first_solve_runs_compiled():
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[2]
+    completed = subprocess.run([sys.executable, "-c", _WARM_UP_THEN_SOLVE], cwd=root, capture_output=True,
+                               text=True, timeout=600, check=True)
+    report = json.loads(completed.stdout.strip().splitlines()[-1])
+    assert report["paths"] == ["riccati-ipm", "riccati-ipm"], report
+    assert report["before"] >= 5, report  # the KKT check, both kernels and their data preparation
+    assert report["added"] == [], report

@@ -48,7 +48,7 @@ def _load(warm: Callable[[], str], lock_path: Path | None) -> None:
     started = time.perf_counter()
     with _exclusive(lock_path):
         waited = time.perf_counter() - started
-        _log.info("loading the Riccati kernels (planar, spatial); a fresh install compiles them, ~20 s each")
+        _log.info("loading the KKT check and the Riccati kernels (planar, spatial); a fresh install compiles them, ~20 s each")
         how = warm()
     _log.info("Riccati kernels ready: %s in %.1f s (%.1f s waiting for another process)",
               how, time.perf_counter() - started, waited)

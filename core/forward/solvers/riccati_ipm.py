@@ -11,9 +11,7 @@ array operations cost as much as the solve.
 
 from __future__ import annotations
 
-import threading
 import time
-from pathlib import Path
 
 import numpy as np
 from numba import njit
@@ -168,17 +166,9 @@ def _template_layout(x, u, y, lam_h, lam_lo, lam_hi, state_scale, control_scale,
     return z, lam_a, lam_x, objective / cost_scale
 
 
-def warm_up(*, background: bool = False, lock_path: Path | None = None) -> threading.Thread | None:
-    """Compile (or load from numba's on-disk cache) both kernels, so no job pays for it.
-
-    With ``background`` the work runs in a daemon thread and the Riccati path declines until it is
-    done (core/forward/solvers/kernels.py); ``lock_path`` makes concurrent processes compile once.
-    """
-    return kernels.load(_compile_both, background=background, lock_path=lock_path)
-
-
-def _compile_both() -> str:
-    misses = 0
+def compile_kernels() -> int:
+    """Compile (or load from numba's on-disk cache) both kernels, planar and spatial, and the code that
+    prepares and unpacks their data, by solving a 2-step game with each; returns how many were compiled."""
     for dims in (2, 3):
         nxr = 2 * dims
         shape = GameShape(n_robots=2, couples=((0, 1),), steps=2, dims=dims, goal_cost="terminal")
@@ -190,6 +180,5 @@ def _compile_both() -> str:
             rotation_rate=np.array([0.01]), koz_radius=np.array([10.0]), dt_s=1.0,
         )
         _solve_compiled(shape, params)
-    for kernel in (solve_planar, solve_spatial, _stage_problem, _template_layout):
-        misses += sum(kernel.stats.cache_misses.values())
-    return "compiled" if misses else "loaded from cache"
+    return sum(sum(kernel.stats.cache_misses.values())
+               for kernel in (solve_planar, solve_spatial, _stage_problem, _template_layout))
