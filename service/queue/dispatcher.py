@@ -93,8 +93,9 @@ class CeleryDispatcher:
         return True
 
     def health(self) -> PoolHealth:
-        # No local workers: readiness is the store's (checked by /readyz) and the broker's last answer.
-        return PoolHealth(configured=1, alive=1 if self._broker_ok else 0)
+        # No local workers. Readiness is the store's (/readyz checks it): with the broker down, jobs are
+        # still accepted, stored, and published once it is back, so this replica stays in service.
+        return PoolHealth(configured=0, alive=0)
 
     # --- the thread --------------------------------------------------------------------------------
 

@@ -10,6 +10,7 @@ import os
 import re
 import signal
 import time
+from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime
 
 import pytest
@@ -101,3 +102,22 @@ def test_kill9_of_a_worker_running_a_learn_delivers_it_again_and_it_succeeds(fre
         assert results.count("succeeded") == 1 and all(r.startswith("skipped") for r in results if r != "succeeded"), results
         assert attempts(fresh_cluster, job) == 2, "run again once, after the kill"
         assert datetime.fromisoformat(done["started_at"]).timestamp() > killed_at, done
+
+
+def test_batched_small_solves_each_run_once_and_carry_their_own_outcome(tmp_path):
+    from tests.cluster.cluster import cluster
+    from tests.cluster.conftest import FAST_LEASES
+    from tests.service.scenarios import infeasible_scenario
+
+    with cluster(tmp_path, KEEPOUT_BATCH_SIZE="4", **FAST_LEASES) as running:
+        api = running.server()
+        with api.client(api_key=API_KEY) as client:
+            # Submitted at once: the group commit stores them together, and they are published together.
+            bodies = [infeasible_scenario() if n % 5 == 0 else paper_scenario() for n in range(12)]
+            with ThreadPoolExecutor(len(bodies)) as pool:
+                ids = list(pool.map(lambda body: submit(client, "/v1/solve", body)["id"], bodies))
+            worker = running.worker(queues="small")
+            done = [wait_for(client, job_id, timeout=EVENT_TIMEOUT_S) for job_id in ids]
+        assert [job["outcome"] for job in done] == ["infeasible" if n % 5 == 0 else "solved" for n in range(12)]
+        assert "keepout.run_batch[" in worker.log(), "the jobs travelled several per message"
+        assert all(attempts(running, job_id) == 1 for job_id in ids)
