@@ -290,7 +290,8 @@ _KIND_ERRORS = ("union_tag_invalid", "union_tag_not_found")
 
 def _validated_experiment(raw: bytes) -> tuple[str, int]:
     try:
-        validated = _EXPERIMENT.validate_json(raw)
+        # Strict: a body is JSON with the documented types (0 is not false), as the OpenAPI document states.
+        validated = _EXPERIMENT.validate_json(raw, strict=True)
     except ValidationError as error:
         refused = invalid_request(error)
         raise RequestValidationError([{**item, "loc": ("body", "kind")} if item.get("type") in _KIND_ERRORS else item

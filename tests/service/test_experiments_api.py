@@ -189,6 +189,7 @@ def test_cancelling_a_running_experiment_keeps_the_trials_done(client):
     ({"kind": "bogus"}, "kind"),
     ({"trials_per_level": 3}, "kind"),
     ({"kind": "3d", "unknown": 1}, "unknown"),
+    ({"kind": "noise", "learn_initial_state": 0}, "learn_initial_state"),
 ])
 def test_a_bad_experiment_is_refused_naming_the_field(client, body, field):
     response = client.post("/v1/experiments", json=body)

@@ -157,8 +157,9 @@ def get_job_result(outcome: OutcomeDep) -> Response:
 
 @router.get("/jobs/{job_id}/recording.rrd", operation_id="get_job_recording", summary="The job's Rerun recording",
             response_class=FileResponse, responses={
-                200: {"description": "The Rerun recording (.rrd), rendered on the first download", "content": {
-                    "application/octet-stream": {}}},
+                200: {"description": "The Rerun recording (.rrd), rendered on the first download; an experiment's "
+                      "(generalize, 3d) is its plan.rrd artifact", "content": {
+                    "application/octet-stream": {}, "application/vnd.rerun.rrd": {}}},
                 503: {"description": "The recording could not be rendered now"}})
 async def get_job_recording(stored: RecordingDep, settings: SettingsDep, recorder: RecorderDep, store: StoreDep) -> Response:
     job = stored.job
