@@ -35,7 +35,7 @@ from service.problems import JobTimedOut, WorkerCrashed, failure
 from service.queue.app import BATCH_TASK_NAME, TASK_NAME, lane_of, make_app, queue_name
 from service.settings import Settings
 from service.store import JobStore, StorageError
-from service.workers import PoolHealth
+from service.workers import EXPERIMENT_STOP_GRACE_S, PoolHealth
 
 _RECONCILE_INTERVAL_S = 2.0
 # A new job is left to the publisher this long before the reconciler publishes it instead.
@@ -82,12 +82,15 @@ class CeleryDispatcher:
         with terminate is the backstop for a run that checks nothing (a long solve)."""
         try:
             job_id = self.store.job_of_claim(claim)
+            job = None if job_id is None else self.store.get(job_id)
         except StorageError:
             return False
-        if job_id is None:
+        if job_id is None or job is None:
             return False
+        # An experiment stops by itself after its current trial and stores the trials done: revoked only after a grace.
+        delay_s = EXPERIMENT_STOP_GRACE_S if job.kind == "experiment" else 2 * self.settings.heartbeat_s
         # Celery kills only a process whose active request is this task: a run that already stopped is left alone.
-        timer = threading.Timer(2 * self.settings.heartbeat_s, self._revoke, args=(job_id,), kwargs={"terminate": True})
+        timer = threading.Timer(delay_s, self._revoke, args=(job_id,), kwargs={"terminate": True})
         timer.daemon = True
         timer.start()
         return True

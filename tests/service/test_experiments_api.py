@@ -17,7 +17,7 @@ import pytest
 
 from service.store import Artifact, JobStore
 from tests.service.databases import BACKENDS, database_url
-from tests.service.server import submit, verify_rrd, wait_for
+from tests.service.server import API_KEY, submit, verify_rrd, wait_for
 
 EXPERIMENT_TIMEOUT_S = 120.0
 POLL_S = 0.02
@@ -144,6 +144,11 @@ def test_generalize_and_3d_serve_the_plan_its_figure_and_its_recording(client, t
 
 
 def test_cancelling_a_running_experiment_keeps_the_trials_done(client):
+    cancel_keeps_the_trials_done(client, client)
+
+
+def cancel_keeps_the_trials_done(client, other) -> None:
+    """Submit a long experiment through ``client``, cancel it once trials are done, read what was kept through ``other``."""
     job = submit(client, "/v1/experiments", LONG_VELOCITY)
     total = len(LONG_VELOCITY["velocity_sigmas_m_s"]) * LONG_VELOCITY["trials_per_level"]
     seen = []
@@ -163,16 +168,16 @@ def test_cancelling_a_running_experiment_keeps_the_trials_done(client):
     cancelled = client.delete(f"/v1/jobs/{job['id']}")
     assert cancelled.status_code == 200 and cancelled.json()["status"] == "cancelled", cancelled.text
     deadline = time.monotonic() + EXPERIMENT_TIMEOUT_S
-    while (answer := client.get(f"/v1/jobs/{job['id']}/result")).status_code != 200:
+    while (answer := other.get(f"/v1/jobs/{job['id']}/result")).status_code != 200:
         assert answer.status_code == 409, answer.text
         assert time.monotonic() < deadline, f"the cancelled run kept nothing within {EXPERIMENT_TIMEOUT_S} s: {answer.text}"
         time.sleep(POLL_S)
     result = answer.json()
     assert result["cancelled"] is True and result["trials_total"] == total
     assert 1 <= result["trials_done"] < total, result["trials_done"]
-    state = client.get(f"/v1/jobs/{job['id']}").json()
+    state = other.get(f"/v1/jobs/{job['id']}").json()
     assert state["status"] == "cancelled" and f"{result['trials_done']}/{total} trials kept" in state["message"], state
-    _, rows = _rows(client.get(state["links"]["artifacts"]["trials.csv"]).content)
+    _, rows = _rows(other.get(state["links"]["artifacts"]["trials.csv"]).content)
     assert len(rows) == result["trials_done"]
     # The trials kept are the first ones, in order: the run stopped, it did not skip.
     assert [int(row["trial"]) for row in rows] == [i % LONG_VELOCITY["trials_per_level"] for i in range(len(rows))]
@@ -220,6 +225,22 @@ def test_a_retried_submission_with_its_idempotency_key_is_the_same_job(client):
     assert first.status_code == again.status_code == 202 and first.json()["id"] == again.json()["id"]
     assert again.headers["idempotent-replayed"] == "true" and first.headers["location"] == first.json()["links"]["self"]
     assert client.post("/v1/experiments", json={**SMALL_VELOCITY, "seed": 9}, headers=headers).status_code == 422
+
+
+@pytest.mark.reliability
+def test_on_the_celery_backend_any_replica_serves_the_artifacts_and_a_cancel_keeps_the_trials(tmp_path):
+    from tests.cluster.cluster import cluster
+
+    with cluster(tmp_path) as running:
+        first, second = running.server(), running.server()
+        running.worker()
+        with first.client(api_key=API_KEY) as via_first, second.client(api_key=API_KEY) as via_second:
+            job = submit(via_first, "/v1/experiments", SMALL_VELOCITY)
+            done = wait_for(via_second, job["id"], timeout=EXPERIMENT_TIMEOUT_S)
+            assert done["status"] == "succeeded", done
+            _, rows = _rows(_artifact(via_second, done, "trials.csv", "text/csv"))
+            assert len(rows) == 12
+            cancel_keeps_the_trials_done(via_first, via_second)
 
 
 def _paper() -> dict:
