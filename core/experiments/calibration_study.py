@@ -188,7 +188,10 @@ def plot(path: Path, summary: list[dict], offsets: np.ndarray, profile: np.ndarr
     ax.loglog(sigma, col("median_abs_domega_rad_s"), "o-", label="auto: median |d omega|")
     ax.loglog(sigma, col("crb_median_domega_rad_s"), "k--", label="local Cramér–Rao (0.674 sd at the truth)")
     fine = np.geomspace(sigma.min(), sigma.max(), 60)
-    ax.loglog(fine, [HALF_NORMAL_MEDIAN * hcr_sd(s, offsets, profile) for s in fine], "r:", label="Hammersley–Chapman–Robbins (aliases)")
+    # The profile's grid cannot reach d -> 0, where the HCR bound meets the local one: it is never below it.
+    local = summary[0]["crb_median_domega_rad_s"] / summary[0]["sigma_m"] if summary else 0.0
+    ax.loglog(fine, [max(HALF_NORMAL_MEDIAN * hcr_sd(s, offsets, profile), local * s) for s in fine], "r:",
+              label="Hammersley–Chapman–Robbins (aliases)")
     ax.set(xlabel="sigma (m, m/s)", ylabel="rad/s", title="omega error against its bounds")
     ax.legend(fontsize=8)
     ax = axes[0, 1]
@@ -256,7 +259,13 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--seeds", type=int, default=100, help="fresh trials per sigma")
     parser.add_argument("--sigmas", type=float, nargs="+", default=list(SIGMAS_M))
     parser.add_argument("--out", type=Path, default=Path("calibration-study"))
+    parser.add_argument("--replot", action="store_true", help="redraw calibration.png from the summary CSV in --out (no learns)")
     args = parser.parse_args(argv)
+    if args.replot:
+        with (args.out / "calibration_summary.csv").open() as handle:
+            summary = [{key: float(value) for key, value in row.items()} for row in csv.DictReader(handle)]
+        plot(args.out / "calibration.png", summary, *noiseless_profile())
+        return
     print(HEADER)
     print("|" + "|".join("---" for _ in HEADER.split("|")[1:-1]) + "|", flush=True)
     run(tuple(args.sigmas), args.seeds, args.out)
