@@ -158,13 +158,19 @@ def _auto(problem, start: Evaluation, max_iterations, tolerance, floor: _Floor, 
 
 
 def _entrants(problem: InverseProblem, start: Evaluation, scored: list[tuple[float, np.ndarray]]) -> list[Evaluation]:
+    """The best RACE_STARTS scanned points, and, when initial states are learned, the request's own
+    guess: the scan moves only omega and rho, so a guess that is right in them but not in an initial
+    state ranks low, yet LM from it is what finds that state."""
     entrants = []
     for _, theta in scored[:RACE_STARTS]:
         try:
             entrants.append(start if np.array_equal(theta, start.theta) else problem.evaluate(theta))
         except ForwardSolveError:
             continue
-    return entrants or [start]
+    learns_states = any(entry.kind == "initial_state" for entry in problem.entries)
+    if (learns_states or not entrants) and all(entrant is not start for entrant in entrants):
+        entrants.append(start)
+    return entrants
 
 
 @dataclass
