@@ -38,7 +38,8 @@ _log = logging.getLogger("keepout.experiments")
 class ExperimentOutcome:
     result_json: str
     artifacts: list[Artifact]
-    cancelled: bool
+    cancelled: bool  # stopped early: by a cancel, or out of time
+    out_of_time: bool
     message: str
 
 
@@ -50,9 +51,9 @@ class TrialProgress:
     done are kept.
     """
 
-    def __init__(self, report: Callable[[float, str], None]) -> None:
-        self._report = report
-        self.stopped = False
+    def __init__(self, report: Callable[[float, str], None], deadline: float | None = None) -> None:
+        self._report, self._deadline = report, deadline
+        self.stopped = self.out_of_time = False
 
     def __call__(self, done: int, total: int) -> None:
         if self.stopped:
@@ -63,14 +64,20 @@ class TrialProgress:
             self.stopped = True
 
     def should_stop(self) -> bool:
+        if not self.stopped and self._deadline is not None and time.perf_counter() > self._deadline:
+            self.stopped = self.out_of_time = True
         return self.stopped
 
 
-def run(request: Experiment, report: Callable[[float, str], None], *, recordings: bool, recording_timeout_s: float) -> ExperimentOutcome:
-    """Run ``request`` in this process (the service's own pool is the parallelism) and package its files."""
+def run(request: Experiment, report: Callable[[float, str], None], *, recordings: bool, recording_timeout_s: float,
+        deadline: float | None = None) -> ExperimentOutcome:
+    """Run ``request`` in this process (the service's own pool is the parallelism) and package its files.
+
+    Past ``deadline`` (time.perf_counter) no trial is started: the run ends with the trials done.
+    """
     from core.experiments.run import run_experiment
 
-    progress = TrialProgress(report)
+    progress = TrialProgress(report, deadline)
     ran = run_experiment(request, workers=1, progress=progress, should_stop=progress.should_stop)
     files = dict(ran.files)
     not_kept: dict[str, str] = {}
@@ -88,9 +95,11 @@ def run(request: Experiment, report: Callable[[float, str], None], *, recordings
         elapsed_s=ran.elapsed_s, summary=finite(summary),
         artifacts=[ExperimentArtifact(name=a.name, media_type=a.media_type, size_bytes=len(a.content)) for a in artifacts])
     message = f"{ran.trials_done}/{ran.trials_total} trials"
+    if progress.out_of_time:
+        message += " (stopped before its run's timeout, KEEPOUT_JOB_TIMEOUT_*: the trials done are kept)"
     if not_kept:
         message += f"; not kept: {', '.join(sorted(not_kept))} (see the result's summary)"
-    return ExperimentOutcome(result.model_dump_json(), artifacts, ran.cancelled, message)
+    return ExperimentOutcome(result.model_dump_json(), artifacts, ran.cancelled, progress.out_of_time, message)
 
 
 def keep_cancelled(store: JobStore, job: ClaimedJob, outcome: ExperimentOutcome) -> bool:

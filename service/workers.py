@@ -88,6 +88,10 @@ class WorkerConfig:
     max_rss_mb: float = 0.0
     recordings: bool = True  # an experiment's plan recording is rendered with its run
     recording_timeout_s: float = 120.0
+    # Settings.timeout_s's terms: an experiment stops its trials before its run would be timed out.
+    job_timeout_min_s: float = 60.0
+    job_timeout_ms_per_cost: float = 10.0
+    job_timeout_s: float = 900.0
 
     @classmethod
     def of(cls, settings: Settings) -> WorkerConfig:
@@ -95,7 +99,15 @@ class WorkerConfig:
                    shape_cache_mb=settings.shape_cache_mb,
                    lanes=Lanes(big_cost=settings.big_job_cost, big_slots=settings.big_lane_workers),
                    max_jobs=settings.worker_max_jobs, max_rss_mb=settings.worker_max_rss_mb,
-                   recordings=settings.recordings, recording_timeout_s=settings.recording_timeout_s)
+                   recordings=settings.recordings, recording_timeout_s=settings.recording_timeout_s,
+                   job_timeout_min_s=settings.job_timeout_min_s, job_timeout_ms_per_cost=settings.job_timeout_ms_per_cost,
+                   job_timeout_s=settings.job_timeout_s)
+
+    def experiment_budget_s(self, cost: int) -> float:
+        """How long an experiment may run trials: its timeout (Settings.timeout_s), less a tenth (at least
+        10 s) for its figures, recording and storing, so a run too long for its timeout keeps what it did."""
+        timeout_s = min(self.job_timeout_s, self.job_timeout_min_s + cost * self.job_timeout_ms_per_cost / 1e3)
+        return timeout_s - max(10.0, 0.1 * timeout_s)
 
 
 @dataclass
@@ -641,9 +653,10 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *, on_stall:
             from service import experiment_jobs  # lazily: it imports core's experiments
 
             experiment = experiment_jobs.run(model, _ProgressReporter(store, job.claim), recordings=config.recordings,
-                                             recording_timeout_s=config.recording_timeout_s)
+                                             recording_timeout_s=config.recording_timeout_s,
+                                             deadline=began + config.experiment_budget_s(job.cost))
             solve_s = time.perf_counter() - began
-            if experiment.cancelled:  # stopped by a cancel: the trials done are kept on the cancelled job
+            if experiment.cancelled and not experiment.out_of_time:  # a cancel: the trials done are kept on the cancelled job
                 experiment_jobs.keep_cancelled(store, job, experiment)
                 return Outcome(status="cancelled", solve_s=solve_s, run_s=time.perf_counter() - started)
             result_json, message, status, outcome = experiment.result_json, experiment.message, "succeeded", "solved"

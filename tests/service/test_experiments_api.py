@@ -249,6 +249,49 @@ def _paper() -> dict:
     return paper_scenario()
 
 
+# --- the worker's side, in this process --------------------------------------------------------------
+
+
+def _velocity_request(body: dict):
+    from pydantic import TypeAdapter
+
+    from schemas.experiment import ExperimentRequest
+
+    return TypeAdapter(ExperimentRequest).validate_python(body)
+
+
+def test_a_refused_progress_report_stops_the_run_after_that_trial_and_keeps_the_trials_done():
+    from service.experiment_jobs import run
+    from service.workers import RunStopped
+
+    reports = []
+
+    def report(fraction: float, message: str) -> None:
+        reports.append(message)
+        if len(reports) == 3:  # the store refuses the third report: the job was cancelled meanwhile
+            raise RunStopped("cancelled")
+
+    outcome = run(_velocity_request(SMALL_VELOCITY), report, recordings=False, recording_timeout_s=60.0)
+    assert outcome.cancelled and not outcome.out_of_time and reports == ["1/12 trials", "2/12 trials", "3/12 trials"]
+    trials = {a.name: a for a in outcome.artifacts}["trials.csv"]
+    assert len(_rows(trials.content)[1]) == 3 and outcome.message == "3/12 trials"
+
+
+def test_an_experiment_past_its_time_budget_starts_no_further_trial_and_says_so(tmp_path):
+    from service.experiment_jobs import run
+    from service.settings import Settings
+    from service.workers import WorkerConfig
+
+    outcome = run(_velocity_request(SMALL_VELOCITY), lambda fraction, message: None, recordings=False, recording_timeout_s=60.0,
+                  deadline=time.perf_counter())
+    assert outcome.cancelled and outcome.out_of_time and outcome.message.startswith("0/12 trials (stopped before its run's timeout")
+    columns, rows = _rows({a.name: a for a in outcome.artifacts}["trials.csv"].content)
+    assert columns == VELOCITY_TRIAL_COLUMNS and rows == []
+    # The budget leaves a tenth of the timeout (at least 10 s) for figures and storing.
+    config = WorkerConfig.of(Settings(data_dir=tmp_path, job_timeout_min_s=60.0, job_timeout_ms_per_cost=10.0, job_timeout_s=900.0))
+    assert config.experiment_budget_s(0) == 50.0 and config.experiment_budget_s(10**9) == 810.0
+
+
 # --- the store, on both databases ----------------------------------------------------------------------
 
 
