@@ -25,8 +25,9 @@ from service.cost import Experiment
 from service.store import Artifact, ClaimedJob, JobStore, StorageError
 from service.workers import RunStopped
 
-# Artifacts are KB to a few MB (a 2,000-trial CSV is ~0.2 MB, a plan's recording ~1 MB): a bigger one
-# is not stored, and the result's summary says why, rather than filling the job store.
+# Artifacts are KB to a few MB (the default velocity sweep's 1,100-trial CSV is 51 kB, a figure 40-130 kB,
+# the 6-robot plan's recording 0.55 MB): a bigger one is not stored, and the result's summary says why,
+# rather than filling the job store.
 MAX_ARTIFACT_BYTES = 16 * 2**20
 MAX_JOB_ARTIFACTS_BYTES = 64 * 2**20
 _KEEP_RETRY_S = 0.5
