@@ -1,6 +1,6 @@
 """Forward-solve benchmark: core.solve against the naive formulation, in the same process.
 
-    python -m benchmarks.forward_benchmark [--repeats 300] [--no-scaling]
+    python -m benchmarks.forward_benchmark [--repeats 300] [--no-scaling] [--only-scaling] [--fleets 2 6 20] [--steps 44 300 1000 2000]
 
 Baseline ("naive"): the same model written directly in CasADi Opti and solved by IPOPT with its
 defaults, built and solved per call (benchmarks/naive_opti.py). Ratios are baseline median / ours.
@@ -61,7 +61,13 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=300)
     parser.add_argument("--baseline-repeats", type=int, default=10)
     parser.add_argument("--no-scaling", action="store_true", help="skip the K x N scaling table")
+    parser.add_argument("--only-scaling", action="store_true", help="only the K x N scaling table")
+    parser.add_argument("--fleets", type=int, nargs="+", default=list(SCALING_FLEETS), choices=SCALING_FLEETS)
+    parser.add_argument("--steps", type=int, nargs="+", default=list(SCALING_STEPS))
     args = parser.parse_args()
+    if args.only_scaling:
+        scaling_table(args.fleets, args.steps)
+        return
     rows, qp_rows = [], []
     for name, build in SCENARIOS.items():
         scenario = as_scenario(build())
@@ -98,14 +104,14 @@ def main() -> None:
         print(f"| {name:38s} | {r_iter:22d} | {r_med:11.2f} | {p_iter:15d} | {p_med:11.2f} | {ratio:7.1f}x |")
     if not args.no_scaling:
         print()
-        scaling_table()
+        scaling_table(args.fleets, args.steps)
 
 
-def scaling_table() -> None:
+def scaling_table(fleets, horizons) -> None:
     print("| robots (couples) | K | status | path | riccati iterations | median (ms) | samples | ms per step |")
     print("|---|---|---|---|---|---|---|---|")
-    for n_robots in SCALING_FLEETS:
-        for steps in SCALING_STEPS:
+    for n_robots in fleets:
+        for steps in horizons:
             scenario = as_scenario(scaling_scenario(n_robots, steps))
             first_ms = once_ms(lambda: core.solve(scenario))  # builds whatever the shape needs
             result = core.solve(scenario)

@@ -83,6 +83,24 @@ def kkt_report(
     return KKTReport(stationarity, primal, dual, complementarity, margins)
 
 
+@njit(cache=True, error_model="numpy", inline="always")
+def _exact_sum(a, b):
+    """(s, e) with s = fl(a + b) and s + e = a + b exactly (Knuth's TwoSum)."""
+    s = a + b
+    b_virtual = s - a
+    return s, (a - (s - b_virtual)) + (b - b_virtual)
+
+
+@njit(cache=True, error_model="numpy", inline="always")
+def _exact_product(a, b):
+    """(p, e) with p = fl(a * b) and p + e = a * b exactly (Dekker's TwoProduct, splitting at 2^27 + 1)."""
+    p = a * b
+    a_split, b_split = 134217729.0 * a, 134217729.0 * b
+    a_high, b_high = a_split - (a_split - a), b_split - (b_split - b)
+    a_low, b_low = a - a_high, b - b_high
+    return p, ((a_high * b_high - p) + a_high * b_low + a_low * b_high) + a_low * b_low
+
+
 @njit(cache=True, error_model="numpy")
 def _kkt_terms(states, controls, mu, nu, a_matrix, b_matrices, initial_states, goals, goal_weight, control_weight,
                max_thrust, ego, obstacle, normals, margins, koz_radius, running):
@@ -93,45 +111,61 @@ def _kkt_terms(states, controls, mu, nu, a_matrix, b_matrices, initial_states, g
     steps, d = steps_1 - 1, controls.shape[2]
     n_c = mu.shape[0]
     scale = 1.0 / (steps + 1) if running else 1.0
-    # Gradients of J^r in its positions minus the shared hyperplane forces: drive_k for k=1..K.
-    drive = np.zeros((n, steps + 1, nx))
+    # Gradients of J^r in its positions minus the shared hyperplane forces: drive_k for k=1..K; and the
+    # costates lam_k, k=1..K, backwards from x-stationarity: lam_K = -drive_K, lam_k = lam_{k+1} A - drive_k.
+    # Both kept as unevaluated sums high + low, every product and sum with its rounding error carried
+    # along (compensated dot products, Ogita, Rump & Oishi 2005): they sum forces up to ~1e9 times the
+    # thrust gradients they must balance, whose rounding in plain double precision alone would read up
+    # to ~3e-7 of stationarity on long horizons.
+    drive, drive_low = np.zeros((n, steps + 1, nx)), np.zeros((n, steps + 1, nx))
     for r in range(n):
         for k in range(1, steps + 1):
             if running or k == steps:
                 for j in range(d):
-                    drive[r, k, j] = 2 * goal_weight[r] * (states[r, k, j] - goals[r, j]) * scale
+                    offset, offset_error = _exact_sum(states[r, k, j], -goals[r, j])
+                    weight = 2 * goal_weight[r] * scale
+                    drive[r, k, j], pull_error = _exact_product(weight, offset)
+                    drive_low[r, k, j] = pull_error + weight * offset_error
     for c in range(n_c):  # dH/dp_ego = n_k, dH/dp_obstacle = -n_k
         for k in range(1, steps + 1):
             for j in range(2):
-                force = mu[c, k - 1] * normals[c, k, j]
-                drive[ego[c], k, j] -= force
-                drive[obstacle[c], k, j] += force
-    # Costates lam_k, k=1..K, backwards from x-stationarity: lam_K = -drive_K, lam_k = lam_{k+1} A - drive_k.
+                force, force_error = _exact_product(mu[c, k - 1], normals[c, k, j])
+                for robot, sign in ((ego[c], -1.0), (obstacle[c], 1.0)):
+                    drive[robot, k, j], sum_error = _exact_sum(drive[robot, k, j], sign * force)
+                    drive_low[robot, k, j] += sum_error + sign * force_error
     costate = np.zeros((n, steps + 1, nx))
+    costate_low = np.zeros((n, steps + 1, nx))
     for r in range(n):
         for j in range(nx):
-            costate[r, steps, j] = -drive[r, steps, j]
+            costate[r, steps, j], costate_low[r, steps, j] = -drive[r, steps, j], -drive_low[r, steps, j]
         for k in range(steps - 1, 0, -1):
             for j in range(nx):
-                acc = -drive[r, k, j]
+                high, low = -drive[r, k, j], -drive_low[r, k, j]
                 for i in range(nx):
-                    acc += costate[r, k + 1, i] * a_matrix[i, j]
-                costate[r, k, j] = acc
+                    product, product_error = _exact_product(costate[r, k + 1, i], a_matrix[i, j])
+                    high, sum_error = _exact_sum(high, product)
+                    low += sum_error + product_error + costate_low[r, k + 1, i] * a_matrix[i, j]
+                costate[r, k, j], costate_low[r, k, j] = _exact_sum(high, low)
     # Stationarity in u: grad_u J^r - B' lam_{k+1} + nu_k = 0, relative to the largest of its terms per robot.
     stationarity, complementarity = 0.0, 0.0
-    pushed = np.zeros((steps, d))  # B' lam_{k+1} of the robot at hand
+    pushed = np.zeros((steps, d))  # B' lam_{k+1} of the robot at hand, high + low
+    pushed_low = np.zeros((steps, d))
     for r in range(n):
         term_size = 1e-12
         for k in range(steps):
             for j in range(d):
-                acc = 0.0
+                high, low = 0.0, 0.0
                 for i in range(nx):
-                    acc += b_matrices[r, i, j] * costate[r, k + 1, i]
-                pushed[k, j] = acc
-                term_size = max(term_size, abs(2 * control_weight[r] * controls[r, k, j] * scale), abs(acc), abs(nu[r, k, j]))
+                    product, product_error = _exact_product(b_matrices[r, i, j], costate[r, k + 1, i])
+                    high, sum_error = _exact_sum(high, product)
+                    low += sum_error + product_error + b_matrices[r, i, j] * costate_low[r, k + 1, i]
+                pushed[k, j], pushed_low[k, j] = _exact_sum(high, low)
+                term_size = max(term_size, abs(2 * control_weight[r] * controls[r, k, j] * scale), abs(pushed[k, j]),
+                                abs(nu[r, k, j]))
         for k in range(steps):
             for j in range(d):
-                residual = 2 * control_weight[r] * controls[r, k, j] * scale - pushed[k, j] + nu[r, k, j]
+                difference, error = _exact_sum(2 * control_weight[r] * controls[r, k, j] * scale, -pushed[k, j])
+                residual = (difference + nu[r, k, j]) + (error - pushed_low[k, j])
                 stationarity = max(stationarity, abs(residual) / term_size)
                 limit = max_thrust[r]
                 gap = max(nu[r, k, j], 0.0) * (limit - controls[r, k, j]) + max(-nu[r, k, j], 0.0) * (limit + controls[r, k, j])

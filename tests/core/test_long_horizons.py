@@ -1,10 +1,11 @@
 """Long horizons on the fast path: the paper scenario at 5 s steps up to K = 2000 (1.8 orbits), with its
-rotating plane and with a fixed one (omega = 0, up to K = 1000), answered by the Riccati interior
-point, accepted by the independent KKT check and at the objective of an independent IPOPT solve.
+rotating plane and with a fixed one (omega = 0), answered by the Riccati interior point, accepted by
+the independent KKT check and at the objective of an independent IPOPT solve.
 
 IPOPT (benchmarks/naive_opti.py, tol 1e-12) takes 2-30 s at these horizons, so the everyday suite
-compares with it live at K = 300 (rotating plane) and with its recorded objectives elsewhere;
-``test_the_recorded_objectives_are_ipopts`` recomputes those (KEEPOUT_SLOW_TESTS=1, ~80 s).
+compares with it live at short horizons and K = 300 and with its recorded objectives elsewhere; the
+sweep over K (the horizons where the plane's turns made the fast path stop, cycle or lose precision
+in earlier kernels) re-derives every objective live in .ci/run's long pass (reliability marker).
 PIQP is no second opinion here: it stops at its iteration limit from K = 300 on.
 """
 
@@ -26,6 +27,7 @@ IPOPT_OBJECTIVES = {
     (2000, ROTATING): 8306.251782797592,
     (2000, FIXED): 14692.640649045603,
 }
+OBJECTIVE_RTOL = 1e-6
 
 
 def _paper(steps: int, rotation_rate: float) -> dict:
@@ -41,18 +43,55 @@ def _ipopt_objective(scenario: dict) -> float:
     return objective
 
 
-# With a fixed plane at K = 2000 the check's own rounding is ~3e-7 and any double-precision answer
-# reads ~1e-6 (goal pull ~1e9 times the thrust gradients), so that case is left out.
-@pytest.mark.parametrize("steps, rotation_rate", [(300, ROTATING), (1000, ROTATING), (2000, ROTATING), (300, FIXED), (1000, FIXED)],
-                         ids=["300-rotating", "1000-rotating", "2000-rotating", "300-fixed", "1000-fixed"])
-def test_the_fast_path_answers_long_horizons(steps, rotation_rate):
+def _assert_the_fast_path_answers(steps: int, rotation_rate: float, reference: float | None = None) -> None:
     scenario = _paper(steps, rotation_rate)
     result = core.solve(scenario)
     assert result.status == "solved", result.message
     assert result.diagnostics.solver == "riccati-ipm", result.diagnostics.notes
     assert result.diagnostics.kkt_residual <= ACCEPTANCE_TOLERANCE
-    reference = IPOPT_OBJECTIVES.get((steps, rotation_rate)) or _ipopt_objective(scenario)
-    assert result.diagnostics.objective == pytest.approx(reference, rel=1e-6)
+    reference = reference if reference is not None else _ipopt_objective(scenario)
+    assert result.diagnostics.objective == pytest.approx(reference, rel=OBJECTIVE_RTOL)
+
+
+def _ids(cases):
+    return [f"{steps}-{'fixed' if rate == 0 else 'rotating'}" for steps, rate in cases]
+
+
+# Everyday: a few cheap horizons where earlier kernels stopped (K = 76, 88: Mehrotra's corrector held
+# a thrust bound in place; 185: a cycle), and the long ones against IPOPT's recorded objectives.
+EVERYDAY = [(76, ROTATING), (88, ROTATING), (185, ROTATING), (300, ROTATING), (1000, ROTATING),
+            (2000, ROTATING), (300, FIXED), (1000, FIXED), (2000, FIXED)]
+
+
+@pytest.mark.parametrize("steps, rotation_rate", EVERYDAY, ids=_ids(EVERYDAY))
+def test_the_fast_path_answers_long_horizons(steps, rotation_rate):
+    _assert_the_fast_path_answers(steps, rotation_rate, IPOPT_OBJECTIVES.get((steps, rotation_rate)))
+
+
+# The sweep, every objective from IPOPT live (~3 min in all).
+SWEEP = ([(k, ROTATING) for k in range(76, 94)]
+         + [(k, ROTATING) for k in (150, 165, 178, 191, 229, 300, 439, 1000, 1698, 1864, 1947, 2000)]
+         + [(k, FIXED) for k in (76, 88, 300, 785, 1000, 2000)])
+# Horizons the fast path does not yet answer within the acceptance tolerance (the pipeline answers
+# them by PIQP or IPOPT): with the rotating plane 11 of K = 1..2000 (769, 772, 1520-1526, 1612,
+# 1695) stop with a non-finite Newton step once the barrier terms outgrow double precision before an
+# iterate comes near convergence; with a fixed plane the check reads stationarity 1.0-1.9e-6 at some
+# K from ~800 on. Strict: the day they pass, this list must shrink.
+KNOWN_GAPS = [(769, ROTATING), (1520, ROTATING), (1695, ROTATING), (873, FIXED), (1282, FIXED)]
+
+
+@pytest.mark.reliability
+@pytest.mark.parametrize("steps, rotation_rate", SWEEP, ids=_ids(SWEEP))
+def test_the_fast_path_answers_a_sweep_of_horizons(steps, rotation_rate):
+    _assert_the_fast_path_answers(steps, rotation_rate)
+
+
+@pytest.mark.reliability
+@pytest.mark.xfail(strict=True, reason="the fast path's known gaps at long horizons (see KNOWN_GAPS)")
+@pytest.mark.parametrize("steps, rotation_rate", KNOWN_GAPS, ids=_ids(KNOWN_GAPS))
+def test_the_known_gaps_of_the_fast_path(steps, rotation_rate):
+    result = core.solve(_paper(steps, rotation_rate))
+    assert result.diagnostics.solver == "riccati-ipm", result.diagnostics.notes
 
 
 # IPOPT at K = 1000 and 2000 takes ~80 s: a long check, run by .ci/run after the everyday suite.
@@ -60,3 +99,55 @@ def test_the_fast_path_answers_long_horizons(steps, rotation_rate):
 @pytest.mark.parametrize("key", list(IPOPT_OBJECTIVES), ids=lambda key: f"{key[0]}-{'fixed' if key[1] == 0 else 'rotating'}")
 def test_the_recorded_objectives_are_ipopts(key):
     assert _ipopt_objective(_paper(*key)) == pytest.approx(IPOPT_OBJECTIVES[key], rel=1e-9)
+
+
+def _stationarity_in_long_double(shape, params, equilibrium) -> float:
+    """The check's stationarity, re-derived in numpy's extended precision (64-bit significand) as whole-
+    array operations: a second, independent reader of the same definition (core/forward/acceptance.py)."""
+    import numpy as np
+
+    from core.forward.acceptance import hyperplane_normals
+    from core.model.indices import indices_for
+
+    wide = np.longdouble
+    states, controls = equilibrium.states.astype(wide), equilibrium.controls.astype(wide)
+    mu, nu = equilibrium.hyperplane_multipliers.astype(wide), equilibrium.thrust_multipliers.astype(wide)
+    a, b = params.state_matrix.astype(wide), params.input_matrices.astype(wide)
+    normals = hyperplane_normals(shape, params).astype(wide)
+    index, steps, dims = indices_for(shape), shape.steps, shape.dims
+    drive = np.zeros(states.shape, dtype=wide)  # terminal goal pull, minus the hyperplane forces
+    drive[:, steps, :dims] = 2 * params.goal_weight.astype(wide)[:, None] * (states[:, steps, :dims] - params.goals.astype(wide))
+    for c in range(shape.n_couples):
+        forces = mu[c][:, None] * normals[c, 1:]
+        drive[index.ego[c], 1:, :2] -= forces
+        drive[index.obstacle[c], 1:, :2] += forces
+    worst = 0.0
+    for r in range(shape.n_robots):
+        costate = np.zeros((steps + 1, states.shape[2]), dtype=wide)
+        costate[steps] = -drive[r, steps]
+        for k in range(steps - 1, 0, -1):
+            costate[k] = costate[k + 1] @ a - drive[r, k]
+        pushed = costate[1:] @ b[r]
+        thrust = 2 * wide(params.control_weight[r]) * controls[r]
+        size = max(np.abs(thrust).max(), np.abs(pushed).max(), np.abs(nu[r]).max(), wide(1e-12))
+        worst = max(worst, float(np.abs(thrust - pushed + nu[r]).max() / size))
+    return worst
+
+
+def test_the_check_reads_stationarity_to_extended_precision_on_a_long_horizon():
+    """With a fixed plane at K = 1000, plain double precision misreads the answer's stationarity by ~5e-8
+    (the costates sum forces ~1e9 times the thrust gradients); the check's compensated sums agree with
+    an extended-precision evaluation to its own rounding (~1e-10)."""
+    import numpy as np
+
+    from core.forward.pipeline import unpack
+    from core.forward.solvers.shape_solvers import solvers_for
+    from core.model.scenario import game_parameters, game_shape
+
+    if np.finfo(np.longdouble).eps > 1e-18:
+        pytest.skip("numpy's longdouble is plain double on this platform: no wider reference")
+    scenario = as_scenario(_paper(1000, FIXED))
+    shape, params = game_shape(scenario), game_parameters(scenario)
+    equilibrium = unpack(shape, params, solvers_for(shape).solve_riccati(params))
+    reference = _stationarity_in_long_double(shape, params, equilibrium)
+    assert equilibrium.kkt.stationarity == pytest.approx(reference, abs=1e-9)

@@ -49,7 +49,7 @@ SOLVED, MAX_ITERATIONS, NUMERICAL_FAILURE = 0, 1, 2
 # Once everything else has converged it is evaluated in twice the working precision, and it counts
 # as converged when within FLOOR_FACTOR of the error a double-precision evaluation makes of it: the
 # precision to which any check in double precision can see it.
-FLOOR_FACTOR = 2.0
+FLOOR_FACTOR = 1.0
 # When the Newton step is no longer finite, is blocked below BLOCKED_STEP by the boundary once an
 # iterate came within STALL_FACTOR of every tolerance, or the iterations run out, the best iterate that
 # came within STALL_FACTOR counts as solved (rounding, not progress, then decides the steps); the
