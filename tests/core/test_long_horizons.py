@@ -75,9 +75,9 @@ SWEEP = ([(k, ROTATING) for k in range(76, 94)]
 # Horizons the fast path does not yet answer within the acceptance tolerance (the pipeline answers
 # them by PIQP or IPOPT): with the rotating plane 11 of K = 1..2000 (769, 772, 1520-1526, 1612,
 # 1695) stop with a non-finite Newton step once the barrier terms outgrow double precision before an
-# iterate comes near convergence; with a fixed plane the check reads stationarity 1.0-1.9e-6 at some
-# K from ~800 on. Strict: the day they pass, this list must shrink.
-KNOWN_GAPS = [(769, ROTATING), (1520, ROTATING), (1695, ROTATING), (873, FIXED), (1282, FIXED)]
+# iterate comes near convergence; with a fixed plane the answer's stationarity is 1.0-1.8e-6 at some K
+# from ~600 on (631, 873, 1294, 1506, ...). Strict: the day they pass, this list must shrink.
+KNOWN_GAPS = [(769, ROTATING), (1520, ROTATING), (1695, ROTATING), (873, FIXED), (1294, FIXED)]
 
 
 @pytest.mark.reliability
