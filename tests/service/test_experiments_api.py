@@ -225,6 +225,8 @@ def test_a_retried_submission_with_its_idempotency_key_is_the_same_job(client):
     assert first.status_code == again.status_code == 202 and first.json()["id"] == again.json()["id"]
     assert again.headers["idempotent-replayed"] == "true" and first.headers["location"] == first.json()["links"]["self"]
     assert client.post("/v1/experiments", json={**SMALL_VELOCITY, "seed": 9}, headers=headers).status_code == 422
+    # Finished before the next test, which shares the server's workers.
+    assert wait_for(client, first.json()["id"], timeout=EXPERIMENT_TIMEOUT_S)["status"] == "succeeded"
 
 
 @pytest.mark.reliability
