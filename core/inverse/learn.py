@@ -51,8 +51,10 @@ RACE_STARTS = 3
 RACE_ITERATIONS = 2
 # LM stops within sqrt(this) noise sds of the minimum (optimizers.levenberg_marquardt).
 NOISE_RESOLUTION = 1e-3
-# A posterior slice this many noise variances below the answer's loss is polished (and wins if lower).
-POLISH_GAIN = 0.5
+# A posterior slice this many noise variances below the answer's loss is polished (and wins if lower): small, since
+# the slices are 1 sd apart and may miss an alias well's floor by a few tenths of s^2 (a grid search found
+# lower minima for 23% of sigma-5 fits at 0.5, 10% at 0.05).
+POLISH_GAIN = 0.05
 POLISH_ITERATIONS = 10
 # A fit whose RMS residual (m, m/s) is below this is exact to the forward solver's accuracy (~1e-5).
 EXACT_FIT_RMS = 1e-4

@@ -9,7 +9,7 @@ Why not the Gauss–Newton interval at the fit: on the paper scenario the valley
 where the plane binds at two consecutive steps instead of one. Their noiseless loss is only 14.5 and
 21.5 m^2 above the truth's (omega 0.0160 and 0.0141 against 0.0150), within a few local sds of it, so
 the local curvature at the fit misses probability that is really there (Gauss–Newton intervals
-covered 66-82% at sigma 2-20 in the calibration study). The posterior's equal-tailed quantiles account for every minimum;
+covered 64-83% at sigma 2-20 in the calibration study). The posterior's equal-tailed quantiles account for every minimum;
 with one sharp minimum they reduce to the Gauss–Newton interval.
 
 The integral is a profile quadrature. The slices fix one parameter theta_j (a rotation rate, see
