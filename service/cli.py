@@ -1,6 +1,7 @@
 """The keepout command: solve, learn, export, serve, worker and experiment.
 
-Exit codes: 0 solved (or learned), 3 infeasible, 2 invalid input (with the field path), 1 anything else.
+Exit codes: 0 solved (or learned), 3 infeasible, 4 learned but the fit is poor (poor_fit: far above the
+noise floor, no intervals), 2 invalid input (with the field path), 1 anything else.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ from pydantic import ValidationError
 from core.errors import InvalidModelError
 from service import experiment_command
 
-EXIT_OK, EXIT_FAULT, EXIT_INVALID, EXIT_INFEASIBLE = 0, 1, 2, 3
+EXIT_OK, EXIT_FAULT, EXIT_INVALID, EXIT_INFEASIBLE, EXIT_POOR_FIT = 0, 1, 2, 3, 4
 
 
 def _read_json(path: str) -> Any:
@@ -132,7 +133,7 @@ def cmd_learn(args: argparse.Namespace) -> int:
         print(file=sys.stderr)
     _write(result, args.output, args.json)
     print(_learn_summary(result), file=sys.stderr if args.json else sys.stdout)
-    return EXIT_OK if result.status in ("converged", "max_iterations") else EXIT_FAULT
+    return {"converged": EXIT_OK, "max_iterations": EXIT_OK, "poor_fit": EXIT_POOR_FIT}.get(result.status, EXIT_FAULT)
 
 
 def cmd_export(args: argparse.Namespace) -> int:

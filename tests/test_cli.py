@@ -132,3 +132,17 @@ def test_a_reader_that_goes_away_gets_no_traceback():
     completed = subprocess.run(f"{sys.executable} -m service.cli solve {EXAMPLES / '3d_2robot.json'} | head -1",
                                shell=True, capture_output=True, text=True, timeout=120)
     assert completed.stdout == "status: solved\n" and "Traceback" not in completed.stderr, completed.stderr
+
+
+def test_a_learn_whose_fit_is_far_above_the_given_noise_exits_4(tmp_path):
+    """sigma 1 data, but the request claims 0.2 m and 0.2 m/s: learned values come back flagged poor_fit, exit 4."""
+    from core.experiments.setups import PAPER_GUESS, observation_of, with_hyperplanes
+
+    request = {"scenario": with_hyperplanes(paper_scenario(), *PAPER_GUESS), "observation": observation_of(paper_scenario(), noise_m=1.0, seed=3),
+               "learn": {"noise": {"position_sd_m": 0.2, "velocity_sd_m_s": 0.2}}}
+    path = tmp_path / "request.json"
+    path.write_text(json.dumps(request))
+    completed = run_cli("learn", str(path), "-q", "-o", str(tmp_path / "learned.json"))
+    assert completed.returncode == 4, completed.stderr
+    assert json.loads((tmp_path / "learned.json").read_text())["status"] == "poor_fit"
+    assert "poor_fit" in completed.stdout
