@@ -77,11 +77,12 @@ INITIAL_ROW_SLACK = 0.1
 # whole decrease; or iterates cycle. An iterate whose worst residual is not below PROGRESS times the
 # least one so far gets a corrector without the term, a plain Newton step towards the target.
 PROGRESS = 0.9
-# Gondzio's centrality correctors: while the step is shorter than 1, up to MAX_CENTRALITY_CORRECTORS
-# corrections aim every s*lam at [CENTRALITY_LOW, CENTRALITY_HIGH] times its target at a longer trial
-# step (CENTRALITY_STRETCH times the step, plus CENTRALITY_REACH); one is kept only if it lengthens the
-# step by CENTRALITY_GAIN of what it aimed for.
-MAX_CENTRALITY_CORRECTORS, CENTRALITY_LOW, CENTRALITY_HIGH = 2, 0.1, 10.0
+# Gondzio's centrality correctors: while the step is shorter than CENTRALITY_BELOW, up to
+# MAX_CENTRALITY_CORRECTORS corrections aim every s*lam at [CENTRALITY_LOW, CENTRALITY_HIGH] times its
+# target at a longer trial step (CENTRALITY_STRETCH times the step, plus CENTRALITY_REACH); one is kept
+# only if it lengthens the step by CENTRALITY_GAIN of what it aimed for. Longer steps are left alone:
+# there a corrector costs more (a sweep and its refinements) than the iterations it saves.
+MAX_CENTRALITY_CORRECTORS, CENTRALITY_LOW, CENTRALITY_HIGH, CENTRALITY_BELOW = 2, 0.1, 10.0, 0.5
 CENTRALITY_STRETCH, CENTRALITY_REACH, CENTRALITY_GAIN = 1.5, 0.1, 0.1
 
 # The entry points, callable from Python.
@@ -838,7 +839,7 @@ def _take_step(data, ws, alpha, nxr, d):
 def _centre(data, ws, alpha, target_h, target_u, nxr, d):
     """Centrality correctors on the direction in ws while they lengthen its step ``alpha``; returns the step."""
     for _ in range(MAX_CENTRALITY_CORRECTORS):
-        if alpha >= 1.0:
+        if alpha >= CENTRALITY_BELOW:
             break
         trial = min(1.0, CENTRALITY_STRETCH * alpha + CENTRALITY_REACH)
         _swap_direction(ws, True)
