@@ -152,3 +152,17 @@ def test_the_check_reads_stationarity_to_extended_precision_on_a_long_horizon():
     equilibrium = unpack(shape, params, solvers_for(shape).solve_riccati(params))
     reference = _stationarity_in_long_double(shape, params, equilibrium)
     assert equilibrium.kkt.stationarity == pytest.approx(reference, abs=1e-9)
+
+
+@pytest.mark.reliability
+@pytest.mark.parametrize("steps", [100, 300])
+def test_the_fast_path_answers_the_reference_six_robots_at_long_horizons(steps):
+    from tests.builders import reference_scenario
+
+    scenario = reference_scenario(6)
+    scenario.update(steps=steps, dt_s=5.0, name=f"reference-6-{steps}")
+    result = core.solve(scenario)
+    assert result.status == "solved", result.message
+    assert result.diagnostics.solver == "riccati-ipm", result.diagnostics.notes
+    assert result.diagnostics.kkt_residual <= ACCEPTANCE_TOLERANCE
+    assert result.diagnostics.objective == pytest.approx(_ipopt_objective(scenario), rel=OBJECTIVE_RTOL)
