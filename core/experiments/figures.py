@@ -102,7 +102,7 @@ def error_against_bound(sigmas_m: Sequence[float], median_abs_error: Sequence[fl
     figure, axis = plt.subplots(figsize=(6.5, 3.8))
     axis.plot(sigmas_m, median_abs_error, "o-", color=COLORS[0], label="median |Δω|, learned")
     if bound_median is not None:
-        axis.plot(sigmas_m, bound_median, "k--", lw=1.5, label="efficient estimator: 0.674 × Cramér–Rao sd")
+        axis.plot(sigmas_m, bound_median, "k--", lw=1.5, label="efficient estimator: 0.674 × Cramér–Rao sd (median over trials)")
     axis.set_xlabel("observation noise σ (m, m/s)")
     axis.set_ylabel("median |Δω| (rad/s)")
     axis.grid(alpha=0.3)

@@ -19,11 +19,11 @@ from core.experiments.setups import PAPER_GUESS, observation_of, paper_scenario,
 from core.experiments.trials import Progress, ShouldStop, Trial, run_trials, trials_of
 
 TRIAL_COLUMNS = ["sigma_m", "trial", "seed", "status", "rotation_rate_rad_s", "koz_radius_m", "rotation_rate_ci95_low",
-                 "rotation_rate_ci95_high", "koz_radius_ci95_low", "koz_radius_ci95_high", "reconstruction_error_m2", "fit_rms_m",
-                 "iterations"]
+                 "rotation_rate_ci95_high", "koz_radius_ci95_low", "koz_radius_ci95_high", "rotation_rate_crb_sd_rad_s",
+                 "koz_radius_crb_sd_m", "reconstruction_error_m2", "fit_rms_m", "iterations"]
 SUMMARY_COLUMNS = ["sigma_m", "trials", "median_rotation_rate_rad_s", "iqr_rotation_rate_rad_s", "median_koz_radius_m", "iqr_koz_radius_m",
                    "median_abs_rotation_rate_error_rad_s", "median_abs_koz_radius_error_m", "median_reconstruction_error_m2",
-                   "rotation_rate_coverage95", "koz_radius_coverage95", "median_learn_ms"]
+                   "rotation_rate_coverage95", "koz_radius_coverage95", "median_learn_ms", "efficient_median_abs_rotation_rate_error_rad_s"]
 
 
 def truth_scenario(setup: str) -> dict:
@@ -51,7 +51,8 @@ def _trial(config, trial: Trial) -> dict:
                  "iterations": result.iterations, "fit_rms_m": result.fit_rms_m, "learn_ms": result.diagnostics.learn_ms}
     if result.hyperplanes:
         plane = result.hyperplanes[0]
-        row.update(rotation_rate_rad_s=plane.rotation_rate_rad_s, koz_radius_m=plane.koz_radius_m)
+        row.update(rotation_rate_rad_s=plane.rotation_rate_rad_s, koz_radius_m=plane.koz_radius_m,
+                   rotation_rate_crb_sd_rad_s=plane.rotation_rate_crb_sd_rad_s, koz_radius_crb_sd_m=plane.koz_radius_crb_sd_m)
         for name, interval in (("rotation_rate", plane.rotation_rate_ci95), ("koz_radius", plane.koz_radius_ci95)):
             if interval:
                 row[f"{name}_ci95_low"], row[f"{name}_ci95_high"] = interval
@@ -88,6 +89,9 @@ def run(config, *, workers: int = 1, progress: Progress | None = None, should_st
             "rotation_rate_coverage95": _coverage(mine, "rotation_rate", omega_true),
             "koz_radius_coverage95": _coverage(mine, "koz_radius", rho_true),
             "median_learn_ms": _median(np.array([r["learn_ms"] for r in mine], float)),
+            # An efficient estimator's median |error| is 0.674 sd: the reported Cramér–Rao sd, at each estimate.
+            "efficient_median_abs_rotation_rate_error_rad_s": 0.674 * _median(
+                np.array([np.nan if r.get("rotation_rate_crb_sd_rad_s") is None else r["rotation_rate_crb_sd_rad_s"] for r in mine], float)),
         })
     label = f"{config.setup} set-up, method {config.method}{f' ({config.adam_steps} steps)' if config.method == 'adam' else ''}, " \
             f"{config.trials_per_level} trials per σ"
@@ -99,8 +103,10 @@ def run(config, *, workers: int = 1, progress: Progress | None = None, should_st
     if summary_rows:
         files["bands.png"] = figures.parameter_bands(sigmas, omegas, rhos, (omega_true, rho_true), f"Learned parameters, {label}")
         files["reconstruction.png"] = figures.reconstruction_errors(sigmas, errors, f"Reconstruction error, {label}")
+        bound = [r["efficient_median_abs_rotation_rate_error_rad_s"] for r in summary_rows]
         files["omega_error.png"] = figures.error_against_bound(
-            sigmas, [r["median_abs_rotation_rate_error_rad_s"] for r in summary_rows], None, f"ω error, {label}")
+            sigmas, [r["median_abs_rotation_rate_error_rad_s"] for r in summary_rows],
+            bound if np.isfinite(bound).any() else None, f"ω error, {label}")
     summary = {"setup": config.setup, "method": config.method, "truth": {"rotation_rate_rad_s": omega_true, "koz_radius_m": rho_true},
                "guess": {"rotation_rate_rad_s": PAPER_GUESS[0], "koz_radius_m": PAPER_GUESS[1]}, "levels": summary_rows}
     files["summary.json"] = json_bytes(summary)
