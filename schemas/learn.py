@@ -13,6 +13,9 @@ from schemas.scenario import Scenario, StrictModel
 LearnableParameter = Literal["rotation_rate", "koz_radius", "initial_state"]
 DEFAULT_PARAMETERS: tuple[LearnableParameter, ...] = ("rotation_rate", "koz_radius")
 LEARNABLE: tuple[str, ...] = ("rotation_rate", "koz_radius", "initial_state")
+# Adam's rates: per learnable parameter, and the initial state's positions and velocities apart
+# (their units differ: the reference code uses 10 for m and 1e-2 for m/s).
+RATE_KEYS: tuple[str, ...] = LEARNABLE + ("initial_position", "initial_velocity")
 
 
 class ObservedRobot(StrictModel):
@@ -41,7 +44,7 @@ def _learning_rates_schema(schema: dict[str, Any]) -> None:
     """State what _check_learning_rates enforces: known parameter names, each with a positive rate."""
     for option in schema.get("anyOf", [schema]):
         if option.get("type") == "object":
-            option["propertyNames"] = {"enum": list(LEARNABLE)}
+            option["propertyNames"] = {"enum": list(RATE_KEYS)}
             option["additionalProperties"] = {"type": "number", "exclusiveMinimum": 0}
 
 
@@ -90,7 +93,9 @@ class LearnSettings(StrictModel):
         "auto: contact-curve scan, then Levenberg-Marquardt, posterior mean along the omega-rho valley; adam: the paper's Algorithm 1."))
     max_iterations: int = Field(100, ge=1, le=100_000, description="Most optimizer iterations.")
     tolerance: float = Field(1e-6, gt=0.0, description="auto: stop when the relative step falls below this; adam (when set): when ||grad loss|| does.")
-    learning_rates: dict[str, float] | None = Field(None, description="adam only; keys rotation_rate, koz_radius, initial_state.",
+    learning_rates: dict[str, float] | None = Field(None, description=(
+        "adam only; keys rotation_rate (rad/s per step), koz_radius (m), initial_state (both parts of x_0), or "
+        "initial_position (m) and initial_velocity (m/s) apart, which take precedence over initial_state."),
                                                     json_schema_extra=_learning_rates_schema)
     noise: NoiseModel = Field(default_factory=NoiseModel, description=(
         "The noise model, i.e. the weights of the maximum-likelihood fit (docs/estimation.md); default full_state, sd unknown."))
@@ -99,8 +104,8 @@ class LearnSettings(StrictModel):
     def _check_learning_rates(self) -> LearnSettings:
         errors = FieldErrors("LearnSettings")
         for key, rate in (self.learning_rates or {}).items():
-            if key not in LEARNABLE:
-                errors.add(("learning_rates", key), "unknown_parameter", f"expected one of {list(LEARNABLE)}, got {key!r}", key)
+            if key not in RATE_KEYS:
+                errors.add(("learning_rates", key), "unknown_parameter", f"expected one of {list(RATE_KEYS)}, got {key!r}", key)
             elif not rate > 0:
                 errors.add(("learning_rates", key), "not_positive", f"a learning rate must be > 0, got {rate}", rate)
         errors.raise_if_any()

@@ -46,6 +46,8 @@ def _trial(config, trial: Trial) -> dict:
     settings: dict = {"method": config.method, "parameters": parameters}
     if config.method == "adam":
         settings["max_iterations"] = config.adam_steps
+        if config.learn_initial_state:  # the reference code's Monte Carlo rates for x_0
+            settings["learning_rates"] = {"initial_position": 10.0, "initial_velocity": 1e-2}
     result = core.learn({"scenario": with_hyperplanes(truth, *PAPER_GUESS), "observation": observation, "learn": settings})
     row: dict = {"sigma_m": sigma, "trial": trial.repetition, "seed": trial.seed, "status": result.status,
                  "iterations": result.iterations, "fit_rms_m": result.fit_rms_m, "learn_ms": result.diagnostics.learn_ms}

@@ -169,7 +169,7 @@ def adam(
     Stops when ||grad loss|| < gradient_tolerance or after max_iterations; returns the last iterate
     (as the paper does), and fails if a forward problem is unsolved.
     """
-    rates = np.array([learning_rates[entry.kind] for entry in problem.entries])
+    rates = np.array([_rate_of(entry, learning_rates, problem) for entry in problem.entries])
     beta1, beta2 = ADAM_BETAS
     first, second = np.zeros_like(start.theta), np.zeros_like(start.theta)
     trace = Trace(best=start, loss_history=[start.loss])
@@ -200,3 +200,13 @@ def adam(
             progress(iteration / max_iterations, f"Adam step {iteration}: loss {current.loss:.6g}")
     trace.message = f"stopped after {max_iterations} steps"
     return trace
+
+
+def _rate_of(entry, learning_rates: dict[str, float], problem: InverseProblem) -> float:
+    """An entry's Adam rate: an initial state's position and velocity components may have rates of their own."""
+    if entry.kind != "initial_state":
+        return learning_rates[entry.kind]
+    dims = problem.demos[entry.demonstration].shape.dims
+    part = "initial_position" if entry.component < dims else "initial_velocity"
+    return learning_rates.get(part, learning_rates["initial_state"])
+

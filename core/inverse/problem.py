@@ -146,8 +146,11 @@ class InverseProblem:
                 nx = shape.state_dim
                 for i, robot in enumerate(scenario.robots):
                     for a in range(nx):
-                        # Start from the observed x_0 where there is one: it beats the scenario's guess.
-                        guess = observed[i, 0, a] if mask[i, 0, a] else base.initial_states[i, a]
+                        # Positions start from the observed x_0 where there is one: it beats the scenario's
+                        # guess. Velocities start from the scenario's: a noisy observed velocity is a poor
+                        # start (sigma 5 m/s on a 1 m/s scale made learns fail).
+                        observed_here = mask[i, 0, a] and a < shape.dims
+                        guess = observed[i, 0, a] if observed_here else base.initial_states[i, a]
                         x0_of[i * nx + a] = theta_index(ThetaEntry("initial_state", None, d, robot.id, a), guess)
             self.demos.append(DemoModel(scenario, shape, base, observed, mask, weights, omega_of, rho_of, x0_of))
         self.theta0 = np.array(initial, dtype=float)

@@ -415,3 +415,33 @@ def test_an_observation_of_step_zero_only_is_rejected():
         for field in ("positions_m", "velocities_m_s"):
             robot[field] = [robot[field][0]] + [None] * (len(robot[field]) - 1)
     assert ("observation", "robots") in _error_locations(request)
+
+
+def test_adam_takes_separate_rates_for_initial_positions_and_velocities():
+    """A vanishing velocity rate leaves x_0's velocities at the guess while the positions move at theirs."""
+    truth = paper_scenario()
+    guess = with_hyperplanes(truth, *PAPER_TRUTH)
+    guess["robots"][0]["position_m"] = [2.0, 98.0]
+    guess["robots"][0]["velocity_m_s"] = [0.01, -0.01]
+    observation = observation_of(truth, missing_steps=(0,))
+    result = core.learn({"scenario": guess, "observation": observation,
+                         "learn": {"method": "adam", "max_iterations": 5, "parameters": ["initial_state"],
+                                   "learning_rates": {"initial_position": 0.5, "initial_velocity": 1e-12}}})
+    r1 = result.initial_state["r1"]
+    assert r1["velocity_m_s"] == pytest.approx([0.01, -0.01], abs=1e-9)
+    assert abs(r1["position_m"][0] - 2.0) > 0.1 and abs(r1["position_m"][1] - 98.0) > 0.1
+
+
+def test_initial_state_learned_from_noisy_data_does_not_start_from_the_noisy_velocities():
+    """sigma 5 on every component: the first observed row's velocities are 5 m/s off. Started from them,
+    the game at the start was unsolvable and the learn failed; x_0's velocity guess is now the request's
+    (here zero), and the learn ends with omega within a few of its reported sds (x_0 free costs accuracy)."""
+    truth = paper_scenario()
+    observation = observation_of(truth, noise_m=5.0, seed=11)
+    result = core.learn({"scenario": with_hyperplanes(truth, *PAPER_GUESS), "observation": observation,
+                         "learn": {"parameters": ["rotation_rate", "koz_radius", "initial_state"]}})
+    assert result.status in ("converged", "max_iterations"), result.message
+    plane = result.hyperplanes[0]
+    assert abs(plane.rotation_rate_rad_s - PAPER_TRUTH[0]) < 5 * plane.rotation_rate_crb_sd_rad_s
+    for robot in result.initial_state.values():
+        assert max(abs(v) for v in robot["velocity_m_s"]) < 1.0  # not the 5 m/s noise of the first row
