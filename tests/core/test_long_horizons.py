@@ -75,7 +75,7 @@ SWEEP = ([(k, ROTATING) for k in range(76, 94)]
 # Left out: at K = 1864 (rotating) the fast path's answer passes the check (5.5e-7) with an objective
 # 2.9e-6 above IPOPT's (542.87989 against 542.87833), but IPOPT's plan crosses the plane by 3e-7 m
 # (within its constraint tolerance) and lies up to 160 m from ours: the optimum is that flat, and
-# IPOPT's lower objective is what its violation buys, so it is no reference at 1e-6 there.
+# IPOPT's lower objective is most likely what its violation buys: no reference at 1e-6 there.
 # Horizons the fast path does not yet answer within the acceptance tolerance (the pipeline answers
 # them by PIQP or IPOPT): with the rotating plane 13 of K = 1..2000 (768, 771, 772, 936, 943, 1441,
 # 1520, 1522, 1524, 1526, 1605, 1607, 1612) stop with a non-finite Newton step once the barrier terms
