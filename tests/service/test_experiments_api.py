@@ -27,8 +27,8 @@ SANE_PNG_PIXELS = (300, 5000)
 
 VELOCITY_TRIAL_COLUMNS = ["n_robots", "velocity_sigma_m_s", "trial", "seed", "status", "solver", "min_separation_m"]
 NOISE_TRIAL_COLUMNS = ["sigma_m", "trial", "seed", "status", "rotation_rate_rad_s", "koz_radius_m", "rotation_rate_ci95_low",
-                       "rotation_rate_ci95_high", "koz_radius_ci95_low", "koz_radius_ci95_high", "reconstruction_error_m2",
-                       "fit_rms_m", "iterations"]
+                       "rotation_rate_ci95_high", "koz_radius_ci95_low", "koz_radius_ci95_high", "rotation_rate_crb_sd_rad_s",
+                       "koz_radius_crb_sd_m", "reconstruction_error_m2", "fit_rms_m", "iterations"]
 SMALL_VELOCITY = {"kind": "velocity", "robot_counts": [2, 3], "velocity_sigmas_m_s": [0.0, 0.5], "trials_per_level": 3, "seed": 7}
 # Many quick trials (6 robots, 15 couples): long enough to be cancelled while it runs.
 LONG_VELOCITY = {"kind": "velocity", "robot_counts": [6], "velocity_sigmas_m_s": [0.1 * i for i in range(11)],
