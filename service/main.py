@@ -58,7 +58,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         version=package_version(),
         summary="Collision-free game-theoretic spacecraft trajectories, and learning their safety parameters.",
         lifespan=lifespan,
-        # Issue 4: every operation documents the same problem responses, whether or not it can answer
+        # Every operation documents the same problem responses, whether or not it can answer
         # each of them (a probe never answers 401); routes add their own (202, 503) on top.
         responses=documented(*EVERY_OPERATION),
     )

@@ -291,7 +291,7 @@ def install(app: FastAPI) -> None:
         app.add_exception_handler(kind, handle)
 
 
-# Issue 4's contract: every operation documents these problem responses.
+# The API's contract: every operation documents these problem responses (clients can rely on one shape).
 EVERY_OPERATION = (401, 404, 409, 413, 422)
 
 
