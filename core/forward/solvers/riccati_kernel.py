@@ -853,44 +853,40 @@ def _centre(data, ws, alpha, target_h, target_u, nxr, d):
 
 
 @_internal
-def _swap_direction(ws, save):
-    """The direction into the saved_* arrays (``save``), or back from them."""
-    pairs = ((ws.dx, ws.saved_dx), (ws.du, ws.saved_du), (ws.ds_h, ws.saved_ds_h), (ws.dl_h, ws.saved_dl_h),
-             (ws.ds_lo, ws.saved_ds_lo), (ws.dl_lo, ws.saved_dl_lo), (ws.ds_hi, ws.saved_ds_hi),
-             (ws.dl_hi, ws.saved_dl_hi))
-    for current, saved in pairs:
+def _copy_pairs(pairs, forward):
+    """Each (current, other) pair of equal-shape arrays: current into other (``forward``), or back."""
+    for current, other in pairs:
         for k in range(current.shape[0]):
             for i in range(current.shape[1]):
-                if save:
-                    saved[k, i] = current[k, i]
+                if forward:
+                    other[k, i] = current[k, i]
                 else:
-                    current[k, i] = saved[k, i]
+                    current[k, i] = other[k, i]
+
+
+@_internal
+def _swap_direction(ws, save):
+    """The direction into the saved_* arrays (``save``), or back from them."""
+    _copy_pairs(((ws.dx, ws.saved_dx), (ws.du, ws.saved_du), (ws.ds_h, ws.saved_ds_h), (ws.dl_h, ws.saved_dl_h),
+                 (ws.ds_lo, ws.saved_ds_lo), (ws.dl_lo, ws.saved_dl_lo), (ws.ds_hi, ws.saved_ds_hi),
+                 (ws.dl_hi, ws.saved_dl_hi)), save)
+
+
+@_internal
+def _kept_pairs(ws):
+    return ((ws.u, ws.kept_u), (ws.lam_lo, ws.kept_lo), (ws.lam_hi, ws.kept_hi), (ws.x, ws.kept_x), (ws.lam_h, ws.kept_h))
 
 
 @_internal
 def _keep(ws):
     """The iterate's states, controls and multipliers into the kept_* arrays."""
-    for k in range(ws.u.shape[0]):
-        for i in range(ws.u.shape[1]):
-            ws.kept_u[k, i], ws.kept_lo[k, i], ws.kept_hi[k, i] = ws.u[k, i], ws.lam_lo[k, i], ws.lam_hi[k, i]
-    for k in range(ws.x.shape[0]):
-        for i in range(ws.x.shape[1]):
-            ws.kept_x[k, i] = ws.x[k, i]
-        for c in range(ws.lam_h.shape[1]):
-            ws.kept_h[k, c] = ws.lam_h[k, c]
+    _copy_pairs(_kept_pairs(ws), True)
 
 
 @_internal
 def _restore(ws):
     """The kept iterate back (its costates are recomputed by the caller)."""
-    for k in range(ws.u.shape[0]):
-        for i in range(ws.u.shape[1]):
-            ws.u[k, i], ws.lam_lo[k, i], ws.lam_hi[k, i] = ws.kept_u[k, i], ws.kept_lo[k, i], ws.kept_hi[k, i]
-    for k in range(ws.x.shape[0]):
-        for i in range(ws.x.shape[1]):
-            ws.x[k, i] = ws.kept_x[k, i]
-        for c in range(ws.lam_h.shape[1]):
-            ws.lam_h[k, c] = ws.kept_h[k, c]
+    _copy_pairs(_kept_pairs(ws), False)
 
 
 # --- the method ------------------------------------------------------------------------------------
