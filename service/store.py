@@ -208,6 +208,17 @@ def _advisory_lock(db: Connection, key: int) -> None:
         db.execute(sa.text("SELECT pg_advisory_xact_lock(:key)"), {"key": key})
 
 
+# What a claim returns of the job it took: the ClaimedJob's fields, in _claimed's order.
+_CLAIMED_COLUMNS = (jobs.c.id, jobs.c.kind, jobs.c.request, jobs.c.options, jobs.c.cost, jobs.c.created_at)
+
+
+def _claimed(row: Row | None, token: str) -> ClaimedJob | None:
+    if row is None:
+        return None
+    return ClaimedJob(id=row[0], kind=row[1], request=row[2], options=json.loads(row[3]), claim=token,
+                      cost=row[4], created_at=row[5])
+
+
 class JobStore:
     """One instance per process, safe to share between its threads (the engine pools connections).
 
@@ -408,12 +419,9 @@ class JobStore:
             .where(jobs.c.seq == oldest.order_by(jobs.c.seq).limit(1).scalar_subquery(), jobs.c.status == "queued")
             .values(status="running", started_at=time.time(), claim=token, attempts=jobs.c.attempts + 1,
                     progress=0, message="running")
-            .returning(jobs.c.id, jobs.c.kind, jobs.c.request, jobs.c.options, jobs.c.cost, jobs.c.created_at)
+            .returning(*_CLAIMED_COLUMNS)
         ).first()
-        if row is None:
-            return None
-        return ClaimedJob(id=row[0], kind=row[1], request=row[2], options=json.loads(row[3]), claim=token,
-                          cost=row[4], created_at=row[5])
+        return _claimed(row, token)
 
     def report_progress(self, claim: str, fraction: float, message: str) -> bool:
         with self._transaction() as db:
@@ -535,12 +543,9 @@ class JobStore:
                 jobs.update().where(jobs.c.id == job_id, claimable)
                 .values(status="running", started_at=now, heartbeat_at=now, claim=token, attempts=jobs.c.attempts + 1,
                         progress=0, message="running")
-                .returning(jobs.c.id, jobs.c.kind, jobs.c.request, jobs.c.options, jobs.c.cost, jobs.c.created_at)
+                .returning(*_CLAIMED_COLUMNS)
             ).first()
-        if row is None:
-            return None
-        return ClaimedJob(id=row[0], kind=row[1], request=row[2], options=json.loads(row[3]), claim=token,
-                          cost=row[4], created_at=row[5])
+        return _claimed(row, token)
 
     def job_of_claim(self, claim: str) -> str | None:
         with self._read() as db:
