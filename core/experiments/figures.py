@@ -65,19 +65,28 @@ def feasible_and_solved(sigmas_m_s: Sequence[float], solved: Mapping[int, Sequen
     return _png(figure)
 
 
+def _ribbon(axis, sigmas_m: Sequence[float], samples: Sequence[Any], color, marker: str) -> None:
+    """Per sigma, the samples' interquartile range as a ribbon and their median as dots (NaN where none is finite)."""
+    q1, median, q3 = (np.array([np.nanpercentile(s, q) if np.isfinite(s).any() else np.nan for s in samples]) for q in (25, 50, 75))
+    axis.fill_between(sigmas_m, q1, q3, color=color, alpha=0.25, lw=0, label="interquartile range")
+    axis.plot(sigmas_m, median, marker, color=color, ms=5, label="median")
+
+
+def _against_noise(axis, ylabel: str) -> None:
+    axis.set_xlabel("observation noise σ (m, m/s)")
+    axis.set_ylabel(ylabel)
+    axis.grid(alpha=0.3)
+    axis.legend(fontsize=8)
+
+
 def parameter_bands(sigmas_m: Sequence[float], omegas: Sequence[Any], rhos: Sequence[Any],
                     truth: tuple[float, float], title: str) -> bytes:
     """Learned omega and rho against the noise sigma: median dots, interquartile ribbons, truth dotted."""
     figure, (left, right) = plt.subplots(1, 2, figsize=(10, 3.8))
     for axis, samples, true, label in ((left, omegas, truth[0], "learned ω (rad/s)"), (right, rhos, truth[1], "learned ρ (m)")):
-        q1, median, q3 = (np.array([np.nanpercentile(s, q) if np.isfinite(s).any() else np.nan for s in samples]) for q in (25, 50, 75))
-        axis.fill_between(sigmas_m, q1, q3, color=COLORS[0], alpha=0.25, lw=0, label="interquartile range")
-        axis.plot(sigmas_m, median, "o", color=COLORS[0], ms=5, label="median")
+        _ribbon(axis, sigmas_m, samples, COLORS[0], "o")
         axis.axhline(true, color="k", ls=":", lw=1.5, label=f"truth {true:g}")
-        axis.set_xlabel("observation noise σ (m, m/s)")
-        axis.set_ylabel(label)
-        axis.grid(alpha=0.3)
-        axis.legend(fontsize=8)
+        _against_noise(axis, label)
     figure.suptitle(title, fontsize=10)
     return _png(figure)
 
@@ -85,13 +94,8 @@ def parameter_bands(sigmas_m: Sequence[float], omegas: Sequence[Any], rhos: Sequ
 def reconstruction_errors(sigmas_m: Sequence[float], errors_m2: Sequence[Any], title: str) -> bytes:
     """D (mean squared position error of the learned equilibrium against the truth's) against sigma."""
     figure, axis = plt.subplots(figsize=(6.5, 3.8))
-    q1, median, q3 = (np.array([np.nanpercentile(e, q) if np.isfinite(e).any() else np.nan for e in errors_m2]) for q in (25, 50, 75))
-    axis.fill_between(sigmas_m, q1, q3, color=COLORS[1], alpha=0.25, lw=0, label="interquartile range")
-    axis.plot(sigmas_m, median, "o-", color=COLORS[1], ms=5, label="median")
-    axis.set_xlabel("observation noise σ (m, m/s)")
-    axis.set_ylabel("reconstruction error D (m²)")
-    axis.grid(alpha=0.3)
-    axis.legend(fontsize=8)
+    _ribbon(axis, sigmas_m, errors_m2, COLORS[1], "o-")
+    _against_noise(axis, "reconstruction error D (m²)")
     axis.set_title(title, fontsize=10)
     return _png(figure)
 
@@ -103,10 +107,7 @@ def error_against_bound(sigmas_m: Sequence[float], median_abs_error: Sequence[fl
     axis.plot(sigmas_m, median_abs_error, "o-", color=COLORS[0], label="median |Δω|, learned")
     if bound_median is not None:
         axis.plot(sigmas_m, bound_median, "k--", lw=1.5, label="efficient estimator: 0.674 × Cramér–Rao sd (median over trials)")
-    axis.set_xlabel("observation noise σ (m, m/s)")
-    axis.set_ylabel("median |Δω| (rad/s)")
-    axis.grid(alpha=0.3)
-    axis.legend(fontsize=8)
+    _against_noise(axis, "median |Δω| (rad/s)")
     axis.set_title(title, fontsize=10)
     return _png(figure)
 
