@@ -8,6 +8,7 @@ at every sigma and so scales one noise sample.
 
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
@@ -36,6 +37,14 @@ def _truth(setup: str) -> tuple[float, float]:
     return plane["rotation_rate_rad_s"], plane["koz_radius_m"]
 
 
+@functools.cache
+def _truth_equilibrium(setup: str):
+    """The truth's equilibrium, solved once per process: every trial's D is measured against it."""
+    import core
+
+    return core.solve(truth_scenario(setup))
+
+
 def _trial(config, trial: Trial) -> dict:
     import core
 
@@ -58,8 +67,7 @@ def _trial(config, trial: Trial) -> dict:
         for name, interval in (("rotation_rate", plane.rotation_rate_ci95), ("koz_radius", plane.koz_radius_ci95)):
             if interval:
                 row[f"{name}_ci95_low"], row[f"{name}_ci95_high"] = interval
-    truth_result = core.solve(truth)
-    row["reconstruction_error_m2"] = reconstruction_error_m2(truth_result, result.trajectory)
+    row["reconstruction_error_m2"] = reconstruction_error_m2(_truth_equilibrium(config.setup), result.trajectory)
     return row
 
 
