@@ -14,19 +14,36 @@ demonstration. The Jacobian dr/dtheta comes from core.sensitivity (implicit diff
 
 from __future__ import annotations
 
-import copy
+import dataclasses
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from core.errors import ForwardSolveError
-from core.inverse.sensitivity import solve_with_sensitivity, solved_equilibrium
+from core.forward.pipeline import Equilibrium
+from core.inverse.sensitivity import (
+    Sensitivity,
+    equilibrium_sensitivity,
+    sensitivity_from_active_set,
+    solve_with_sensitivity,
+    solved_equilibrium,
+)
 from core.model.game import GameParameters, GameShape, ParameterLayout
 from core.model.scenario import game_parameters, game_shape
 from schemas import Demonstration, LearnSettings, NoiseModel, Scenario
 
 # rho is kept positive: the schema requires it, and rho <= 0 makes the hyperplane meaningless.
 MIN_KOZ_RADIUS_M = 1e-3
+# How many settled equilibria per demonstration are kept to predict the next one's active set from.
+RECENT_EQUILIBRIA = 8
+# ... and how far (in typical scales) a guess may be: on sigma-5 learns of the paper scenario every
+# guess that settled was within 0.37, and most beyond 0.5 did not (each failure costs ~4 KKT solves).
+GUESS_REACH = 0.5
+# How many equilibria solved without a derivative are kept (a scan solves at most ~100 points), and
+# at most this many QP variables' worth of them (~40 MB).
+SCANNED_EQUILIBRIA = 128
+SCANNED_VARIABLES = 1_000_000
 
 
 @dataclass(frozen=True)
@@ -58,6 +75,33 @@ class DemoModel:
     omega_of: dict[int, int]  # couple index in this shape -> theta index
     rho_of: dict[int, int]
     initial_state_of: dict[int, int]  # flat index into initial_states -> theta index
+    # The latest settled equilibria (theta, sensitivity), newest last: the one nearest a new theta
+    # predicts its active set, which spares it the interior-point solve when the prediction settles
+    # (as it does between close thetas: LM steps, posterior slices).
+    recent: list[tuple[np.ndarray, Sensitivity]] = field(default_factory=list)
+
+    # Equilibria solved without a derivative (the scan's candidates), by theta's bytes: the race then
+    # differentiates its entrants without solving them again.
+    scanned: dict[bytes, Equilibrium] = field(default_factory=dict)
+
+    def keep_scanned(self, theta: np.ndarray, equilibrium: Equilibrium) -> None:
+        self.scanned[np.asarray(theta, dtype=float).tobytes()] = equilibrium
+        # Oldest first out; fewer for large games, whose equilibria take ~40 bytes per QP variable.
+        limit = min(SCANNED_EQUILIBRIA, max(4, SCANNED_VARIABLES // self.shape.n_variables))
+        while len(self.scanned) > limit:
+            del self.scanned[next(iter(self.scanned))]
+
+    def nearest(self, theta: np.ndarray, scales: np.ndarray) -> Sensitivity | None:
+        """The kept equilibrium nearest theta (in typical scales), if within GUESS_REACH."""
+        if not self.recent:
+            return None
+        distances = [float(np.max(np.abs(theta - seen) / scales, initial=0.0)) for seen, _ in self.recent]
+        nearest = int(np.argmin(distances))
+        return self.recent[nearest][1] if distances[nearest] <= GUESS_REACH else None
+
+    def remember(self, theta: np.ndarray, sensitivity: Sensitivity) -> None:
+        self.recent.append((np.array(theta, dtype=float), sensitivity))
+        del self.recent[:-RECENT_EQUILIBRIA]
 
     @property
     def columns(self) -> tuple[np.ndarray, np.ndarray]:
@@ -70,7 +114,9 @@ class DemoModel:
         return np.array(cols, dtype=int), np.array(thetas, dtype=int)
 
     def params_at(self, theta: np.ndarray) -> GameParameters:
-        params = copy.deepcopy(self.base)
+        # Every array copied (what deepcopy gave, at a tenth of its cost: it ran per forward solve).
+        arrays: dict[str, Any] = {f.name: np.array(getattr(self.base, f.name)) for f in dataclasses.fields(self.base) if f.name != "dt_s"}
+        params = dataclasses.replace(self.base, **arrays)
         for c, t in self.omega_of.items():
             params.rotation_rate[c] = theta[t]
         for c, t in self.rho_of.items():
@@ -154,7 +200,8 @@ class InverseProblem:
                         x0_of[i * nx + a] = theta_index(ThetaEntry("initial_state", None, d, robot.id, a), guess)
             self.demos.append(DemoModel(scenario, shape, base, observed, mask, weights, omega_of, rho_of, x0_of))
         self.theta0 = np.array(initial, dtype=float)
-        self.forward_solves = 0
+        self.forward_solves = 0  # equilibria solved: by the interior point or from a guessed active set
+        self.interior_point_solves = 0  # of forward_solves, those not answered from a guessed active set
 
     @property
     def scales(self) -> np.ndarray:
@@ -181,11 +228,21 @@ class InverseProblem:
         residuals, blocks, all_states, degenerate, actives, unbound = [], [], [], 0, [], []
         for demo in self.demos:
             params = demo.params_at(theta)
-            self.forward_solves += 1
             if jacobian:
                 cols, thetas = demo.columns
-                _, sens = solve_with_sensitivity(demo.shape, params, cols)
-                if not sens.confirmed:
+                sens = None
+                if (solved := demo.scanned.get(np.asarray(theta, dtype=float).tobytes())) is not None:
+                    sens = equilibrium_sensitivity(solved, cols)  # the scan's equilibrium, now differentiated
+                else:
+                    self.forward_solves += 1
+                if sens is None and (near := demo.nearest(theta, self.scales)) is not None:
+                    sens = sensitivity_from_active_set(demo.shape, params, cols, near)
+                if sens is None:
+                    self.interior_point_solves += 1
+                    _, sens = solve_with_sensitivity(demo.shape, params, cols)
+                if sens.confirmed:
+                    demo.remember(theta, sens)
+                else:
                     # The active set did not settle: its derivative (and its states) may be of the
                     # wrong piece. The optimizers treat this as a failed step.
                     raise ForwardSolveError("the active set of the equilibrium did not settle, so there is no trustworthy gradient")
@@ -198,7 +255,11 @@ class InverseProblem:
                 np.add.at(block.T, thetas, sens.dstates_dp[demo.mask].T)
                 blocks.append(block * demo.weights[demo.mask][:, None])
             else:
-                states = solved_equilibrium(demo.shape, params).states
+                self.forward_solves += 1
+                self.interior_point_solves += 1
+                equilibrium = solved_equilibrium(demo.shape, params)
+                demo.keep_scanned(theta, equilibrium)
+                states = equilibrium.states
             residuals.append(demo.weights[demo.mask] * (states[demo.mask] - demo.observed[demo.mask]))
             all_states.append(states)
         return Evaluation(

@@ -18,6 +18,7 @@ hyperplane row (lower bound) has lam <= 0 and a thrust bound's multiplier has th
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
@@ -31,9 +32,9 @@ from scipy.linalg import lapack
 
 from core.errors import ForwardSolveError, SolverFaultError
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE
-from core.forward.pipeline import Equilibrium, solve_game, states_from_z
+from core.forward.pipeline import Equilibrium, solve_game, states_from_z, unpack
 from core.forward.shape_cache import SENSITIVITY_BYTES_PER_ENTRY, SHAPE_CACHE, qp_size
-from core.forward.solution import QPSolution
+from core.forward.solution import QPSolution, QPStatus
 from core.forward.template import QPTemplate, build_template
 from core.model.game import GameParameters, GameShape
 from core.model.indices import indices_for
@@ -47,6 +48,9 @@ DEGENERACY_LEVEL = 1e-6
 ACTIVE_SET_TOLERANCE = 1e-9
 # Rounds of add-violated / drop-wrong-sign corrections of the interior-point active set.
 MAX_ACTIVE_SET_ROUNDS = 8
+# ... of a guessed active set (sensitivity_from_active_set): a neighbour's set that needs more
+# rounds is far off, and the interior point is cheaper than further rounds.
+MAX_GUESSED_ROUNDS = 3
 # Shift of the multiplier block, relative to the KKT matrix's largest entry, used only when the
 # binding rows are linearly dependent (LICQ fails) and the plain factorization is singular.
 DUAL_REGULARIZATION = 1e-10
@@ -88,6 +92,13 @@ class Sensitivity:
     states: np.ndarray  # (N, K+1, 2*dims) of that solution, unshifted
     confirmed: bool  # the active-set solution is feasible with correctly signed multipliers
     regularized: bool  # LICQ failed and the dual-regularized system was solved
+    # What a nearby parameter's active set is predicted from (sensitivity_from_active_set): p here,
+    # and the binding rows' and bounds' multipliers (CasADi's signs) with their derivatives.
+    p: np.ndarray | None = None
+    row_multipliers: np.ndarray | None = None  # (binding hyperplane rows,)
+    d_row_multipliers_dp: np.ndarray | None = None  # (binding hyperplane rows, n_columns)
+    box_multipliers: np.ndarray | None = None  # (box entries,)
+    d_box_multipliers_dp: np.ndarray | None = None
 
 
 class SensitivityTemplate:
@@ -96,17 +107,24 @@ class SensitivityTemplate:
     def __init__(self, template: QPTemplate) -> None:
         self.template = template
         # Per instance, so dropping the instance from the shape cache frees its functions too.
-        self._jacobians: dict[tuple[int, ...], ca.Function] = {}
+        self._jacobians: dict[tuple[int, ...], _Buffered] = {}
+        self._qp_data = _Buffered(template.qp_data)
+        self._pattern = _QPPattern.of(self._qp_data, template)
 
-    def parameter_jacobians(self, columns: tuple[int, ...]) -> ca.Function:
-        """(z, p, lam_g) -> (d grad_z L / dp_cols, dc/dp_cols, d ubx/dp_cols), sparse.
+    def qp_numbers(self, p: np.ndarray) -> _QPNumbers:
+        """The QP of one parameter vector, its sparsity read once per shape (the values only per call)."""
+        h, g, a, lba, _, lbx, ubx, _ = self._qp_data(p)
+        return _QPNumbers.from_pattern(self._pattern, h, g, a, lba, lbx, ubx)
+
+    def parameter_jacobians(self, columns: tuple[int, ...]) -> Callable[..., list[np.ndarray]]:
+        """(z, p, lam_g) -> dense (d grad_z L / dp_cols, dc/dp_cols, d ubx/dp_cols).
 
         H and dc/dz come from ``qp_data``; only these mixed derivatives need the multipliers. lam_x
         enters grad_z L linearly with a constant coefficient, so it drops out of d/dp.
         """
         if columns not in self._jacobians:
-            self._jacobians[columns] = self._build_jacobians(columns)
-        return self._jacobians[columns]
+            self._jacobians[columns] = _Buffered(self._build_jacobians(columns))
+        return self._jacobians[columns].dense
 
     def _build_jacobians(self, columns: tuple[int, ...]) -> ca.Function:
         t = self.template
@@ -125,12 +143,88 @@ def sensitivity_for(shape: GameShape) -> SensitivityTemplate:
                            SENSITIVITY_BYTES_PER_ENTRY * qp_size(shape))
 
 
-def _scipy(matrix: ca.DM) -> sp.csc_matrix:
-    """CasADi's compressed-column storage is scipy's CSC: copy the three arrays, no triplets."""
-    sparsity = matrix.sparsity()
-    return sp.csc_matrix(
-        (np.asarray(matrix.nonzeros()), np.asarray(sparsity.row()), np.asarray(sparsity.colind())), shape=matrix.shape
-    )
+class _Buffered:
+    """A CasADi function evaluated into preallocated arrays of its outputs' nonzeros.
+
+    Reading a DM's nonzeros through Python lists cost more than the evaluation itself (2 ms of the
+    2.4 ms per QP on the paper scenario); the buffer writes them straight into numpy. One buffer per
+    thread, since a buffer's arrays are shared by every call on it.
+    """
+
+    def __init__(self, function: ca.Function) -> None:
+        self.function = function
+        self.sparsities = [function.sparsity_out(i) for i in range(function.n_out())]
+        self._entries = [(np.asarray(s.row(), dtype=int), np.asarray(s.get_col(), dtype=int)) for s in self.sparsities]
+        self._local = threading.local()
+
+    def __call__(self, *args: np.ndarray) -> list[np.ndarray]:
+        state = getattr(self._local, "state", None)
+        if state is None:
+            buffer, trigger = self.function.buffer()
+            inputs = [np.zeros(self.function.sparsity_in(i).nnz()) for i in range(self.function.n_in())]
+            outputs = [np.zeros(s.nnz()) for s in self.sparsities]
+            for i, array in enumerate(inputs):
+                buffer.set_arg(i, memoryview(array))  # type: ignore[call-arg, arg-type]  # the stub lacks the one-argument form
+            for i, array in enumerate(outputs):
+                buffer.set_res(i, memoryview(array))  # type: ignore[call-arg, arg-type]
+            state = self._local.state = (buffer, trigger, inputs, outputs)
+        _, trigger, inputs, outputs = state
+        for slot, value in zip(inputs, args, strict=True):
+            slot[:] = np.asarray(value, dtype=float).ravel(order="F")
+        trigger()
+        return [array.copy() for array in outputs]
+
+    def dense(self, *args: np.ndarray) -> list[np.ndarray]:
+        """The outputs as dense matrices (what ca.densify gives)."""
+        out = []
+        for values, sparsity, (rows, cols) in zip(self(*args), self.sparsities, self._entries, strict=True):
+            dense = np.zeros(sparsity.shape)
+            dense[rows, cols] = values
+            out.append(dense)
+        return out
+
+
+# Order of a stage's entries in the banded KKT matrix (_solve_on_active_set).
+_THRUST, _BOUND_ROW, _DYNAMICS_ROW, _STATE, _HYPERPLANE_ROW = range(5)
+
+
+@dataclass(frozen=True)
+class _QPPattern:
+    """The sparsity of one shape's H and A, and the orders the solves read them in, computed once."""
+
+    n: int
+    n_rows: int
+    h_indices: np.ndarray  # CSC
+    h_indptr: np.ndarray
+    h_coo: tuple[np.ndarray, np.ndarray]  # (rows, cols) in CSC order, as h.tocoo() gives
+    a_csr_order: np.ndarray  # A's CSC nonzeros in CSR order
+    a_indices: np.ndarray  # CSR
+    a_indptr: np.ndarray
+    a_coo: tuple[np.ndarray, np.ndarray]  # (rows, cols) in CSR order, as a.tocoo() gives
+    row_stages: np.ndarray
+    variable_kinds: np.ndarray  # _THRUST or _STATE per entry of z
+    n_dynamics_rows: int
+    stage_dim: int
+
+    @staticmethod
+    def of(qp_data: _Buffered, template: QPTemplate) -> _QPPattern:
+        h_sparsity, a_sparsity = qp_data.sparsities[0], qp_data.sparsities[2]
+        h_csc = sp.csc_matrix((np.ones(h_sparsity.nnz()), np.asarray(h_sparsity.row()), np.asarray(h_sparsity.colind())),
+                              shape=h_sparsity.shape)
+        h_coo = h_csc.tocoo()
+        order = sp.csc_matrix((np.arange(a_sparsity.nnz(), dtype=float), np.asarray(a_sparsity.row()),
+                               np.asarray(a_sparsity.colind())), shape=a_sparsity.shape).tocsr()
+        a_coo = order.tocoo()
+        last = np.zeros(order.shape[0], dtype=int)
+        filled = np.diff(order.indptr) > 0
+        if filled.any():
+            last[filled] = np.maximum.reduceat(order.indices, order.indptr[:-1][filled])
+        stage_dim = template.shape.stage_dim
+        kinds = np.full(h_sparsity.shape[0], _THRUST)
+        kinds[indices_for(template.shape).states.ravel()] = _STATE
+        return _QPPattern(h_sparsity.shape[0], a_sparsity.shape[0], h_csc.indices, h_csc.indptr, (h_coo.row, h_coo.col),
+                          order.data.astype(int), order.indices, order.indptr, (a_coo.row, a_coo.col), last // stage_dim,
+                          kinds, template.n_dynamics_rows, stage_dim)
 
 
 @dataclass
@@ -145,35 +239,35 @@ class _QPNumbers:
     ubx: np.ndarray
     n_dynamics_rows: int
     stage_dim: int
+    pattern: _QPPattern
 
     @staticmethod
-    def of(template: QPTemplate, p: np.ndarray) -> _QPNumbers:
-        h, g, a, lba, _, lbx, ubx, _ = template.qp_data(p)
-        g, lba, lbx, ubx = (np.asarray(v).ravel() for v in (g, lba, lbx, ubx))
-        return _QPNumbers(_scipy(h), g, _scipy(a).tocsr(), lba, lbx, ubx, template.n_dynamics_rows, template.shape.stage_dim)
+    def from_pattern(pattern: _QPPattern, h: np.ndarray, g: np.ndarray, a: np.ndarray, lba: np.ndarray,
+                     lbx: np.ndarray, ubx: np.ndarray) -> _QPNumbers:
+        """From the nonzeros of H and A (CasADi's CSC order) and the vectors."""
+        n, rows = pattern.n, pattern.n_rows
+        return _QPNumbers(sp.csc_matrix((h, pattern.h_indices, pattern.h_indptr), shape=(n, n)), g,
+                          sp.csr_matrix((a[pattern.a_csr_order], pattern.a_indices, pattern.a_indptr), shape=(rows, n)),
+                          lba, lbx, ubx, pattern.n_dynamics_rows, pattern.stage_dim, pattern)
 
-    @cached_property
+    @property
     def row_stages(self) -> np.ndarray:
         """The stage of each constraint row: that of the last variable it touches."""
-        last = np.zeros(self.a.shape[0], dtype=int)
-        lengths = np.diff(self.a.indptr)
-        filled = lengths > 0
-        last[filled] = np.maximum.reduceat(self.a.indices, self.a.indptr[:-1][filled]) if filled.any() else 0
-        return last // self.stage_dim
+        return self.pattern.row_stages
 
     @cached_property
     def h_triplets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        coo = self.h.tocoo()
-        return coo.row, coo.col, coo.data
+        return self.pattern.h_coo[0], self.pattern.h_coo[1], self.h.data
 
     @cached_property
     def a_triplets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        coo = self.a.tocoo()
-        return coo.row, coo.col, coo.data
+        return self.pattern.a_coo[0], self.pattern.a_coo[1], self.a.data
 
     @cached_property
     def _hyperplane_block(self) -> sp.csr_matrix:
-        return self.a[self.n_dynamics_rows:]
+        start = int(self.a.indptr[self.n_dynamics_rows])
+        return sp.csr_matrix((self.a.data[start:], self.a.indices[start:], self.a.indptr[self.n_dynamics_rows:] - start),
+                             shape=(self.a.shape[0] - self.n_dynamics_rows, self.a.shape[1]))
 
     def hyperplane_margins(self, z: np.ndarray) -> np.ndarray:
         return self._hyperplane_block @ z - self.lba[self.n_dynamics_rows:]
@@ -252,8 +346,14 @@ def _solve_on_active_set(qp: _QPNumbers, hyperplane_rows, boxes, sides) -> _Acti
     h = qp.h_triplets
     triplets = (np.concatenate([h[0], n + c_rows, c_cols]), np.concatenate([h[1], c_cols, n + c_rows]),
                 np.concatenate([h[2], c_vals, c_vals]))
-    order = np.lexsort((np.r_[np.zeros(n), np.ones(m)],
-                        np.concatenate([np.arange(n) // qp.stage_dim, qp.row_stages[rows], boxes // qp.stage_dim])))
+    # Within a stage: its thrusts, their bound rows, the dynamics rows that define its states, the
+    # states, then the hyperplane rows on them. Each row then sits next to the variables it couples
+    # (half bandwidth 18 on the paper scenario, against 34 with every row after the stage's
+    # variables), and the banded LU's cost goes with the square of the band.
+    d = qp.n_dynamics_rows
+    kinds = np.concatenate([qp.pattern.variable_kinds, np.where(rows < d, _DYNAMICS_ROW, _HYPERPLANE_ROW),
+                            np.full(len(boxes), _BOUND_ROW)])
+    order = np.lexsort((kinds, np.concatenate([np.arange(n) // qp.stage_dim, qp.row_stages[rows], boxes // qp.stage_dim])))
     solve, regularized = _factorize(triplets, n, m, order)
     bounds = np.where(np.asarray(sides) > 0, qp.ubx[boxes], qp.lbx[boxes])
     w = solve(np.concatenate([-qp.g, qp.lba[rows], bounds]))
@@ -270,7 +370,7 @@ def _factorize(triplets: tuple[np.ndarray, np.ndarray, np.ndarray], n: int, m: i
     whether it had to be regularized.
 
     ``order`` interleaves each stage's variables with the rows that end in it, which puts the matrix
-    in a band about a stage wide (16 on the paper scenario's 955 rows): LAPACK's banded LU then
+    in a band about a stage wide (18 on the paper scenario's 955 rows): LAPACK's banded LU then
     factorizes it with no fill-reducing ordering, in a fraction of a general sparse LU's time.
     Wider bands (many robots or couples) and singular matrices go to SuperLU.
     """
@@ -281,9 +381,11 @@ def _factorize(triplets: tuple[np.ndarray, np.ndarray, np.ndarray], n: int, m: i
     prow, pcol = position[rows], position[cols]
     band = int(np.abs(prow - pcol).max(initial=0))
     if band <= MAX_BAND:
-        storage = np.zeros((3 * band + 1, size))
+        # Column-major and overwritten: LAPACK's own layout, so f2py passes it without a copy
+        # (0.93 -> 0.73 ms per factorization on the paper scenario).
+        storage = np.zeros((3 * band + 1, size), order="F")
         storage[2 * band + prow - pcol, pcol] = vals  # the blocks' triplets never repeat an entry
-        factors, pivots, info = lapack.dgbtrf(storage, band, band)
+        factors, pivots, info = lapack.dgbtrf(storage, band, band, overwrite_ab=1)
 
         def banded(rhs: np.ndarray) -> np.ndarray:
             solution, _ = lapack.dgbtrs(factors, band, band, rhs[order], pivots)
@@ -319,10 +421,11 @@ def _corrections(qp: _QPNumbers, s: _ActiveSolve) -> tuple[np.ndarray, np.ndarra
     violated = set(np.flatnonzero(margins < -tol * scales.length).tolist()) - active
     wrong_sign = {r for r in active if s.lam_a[d + r] > tol * scales.multiplier}  # mu = -lam < 0
     boxes = dict(zip(s.boxes.tolist(), s.sides.tolist(), strict=True))
-    box_wrong = {i for i, side in boxes.items() if s.lam_x[i] * side < -tol * scales.multiplier}
+    box_wrong = set(s.boxes[s.lam_x[s.boxes] * s.sides < -tol * scales.multiplier].tolist())
     boxed = np.flatnonzero(np.isfinite(qp.ubx))
     gap, side = _box_gaps(qp, s.z, boxed)
-    box_violated = {int(i): float(sd) for i, g, sd in zip(boxed, gap, side, strict=True) if g < -tol * scales.thrust and int(i) not in boxes}
+    outside = (gap < -tol * scales.thrust) & ~np.isin(boxed, s.boxes)
+    box_violated = dict(zip(boxed[outside].tolist(), side[outside].tolist(), strict=True))
     settled = not (violated or wrong_sign or box_wrong or box_violated)
     rows = np.array(sorted((active - wrong_sign) | violated), dtype=int)
     for i in box_wrong:
@@ -380,36 +483,114 @@ def equilibrium_sensitivity(equilibrium: Equilibrium, columns: np.ndarray | slic
             f"no gradient at an unsolved equilibrium ({sol.solver}: '{sol.verdict}', "
             f"KKT residual {equilibrium.kkt.residual:.2e} > {ACCEPTANCE_TOLERANCE:.0e})"
         )
-    template = build_template(shape)
+    numbers = sensitivity_for(shape)
+    template = numbers.template
     p = equilibrium.params.pack(template.layout)
-    qp = _QPNumbers.of(template, p)
+    qp = numbers.qp_numbers(p)
     active, confirmed = _settle_active_set(qp, sol, rule)
-    return _derivative(equilibrium, template, p, qp, active, confirmed, columns)
+    return _derivative(shape, equilibrium.params, template, p, qp, active, confirmed, columns)
 
 
-def _derivative(equilibrium: Equilibrium, template: QPTemplate, p: np.ndarray, qp: _QPNumbers, active: _ActiveSolve,
-                confirmed: bool, columns: np.ndarray | slice) -> Sensitivity:
+def sensitivity_from_active_set(shape: GameShape, params: GameParameters, columns: np.ndarray | slice,
+                                guess: ActiveSet | Sensitivity, *, derivative: bool = True) -> Sensitivity | None:
+    """The equilibrium (and its derivative) from a guessed active set, with no interior-point solve.
+
+    The guess is a nearby parameter's settled active set, or its whole Sensitivity, from which the
+    set here is predicted to first order (_predicted_active_set): the QP restricted to it is solved, then
+    corrected (rows added and dropped as in equilibrium_sensitivity) for at most
+    MAX_GUESSED_ROUNDS rounds. A settled answer is the QP's optimum: stationary by construction,
+    feasible and with correctly signed multipliers to ACTIVE_SET_TOLERANCE (the QP is convex, so
+    these KKT conditions are sufficient), and it must also pass the forward solve's own independent
+    KKT check (core/forward/acceptance.py). None when it does not settle or fails that check: then
+    the caller solves from scratch. ``derivative=False`` leaves dz_dp and dstates_dp empty.
+    """
+    numbers = sensitivity_for(shape)
+    template = numbers.template
+    p = params.pack(template.layout)
+    qp = numbers.qp_numbers(p)
+    try:
+        if isinstance(guess, Sensitivity) and guess.p is not None and guess.dz_dp.shape[1] == len(guess.columns) > 0:
+            current = _solve_on_active_set(qp, *_predicted_active_set(qp, guess, p))
+        else:
+            plain = guess.active_set if isinstance(guess, Sensitivity) else guess
+            current = _solve_on_active_set(qp, plain.hyperplane_rows, plain.box_entries, plain.box_sides)
+        for round_ in range(MAX_GUESSED_ROUNDS + 1):
+            rows, boxes, sides, settled = _corrections(qp, current)
+            if settled:
+                break
+            if round_ == MAX_GUESSED_ROUNDS:
+                return None
+            current = _solve_on_active_set(qp, rows, boxes, sides)
+    except RuntimeError:  # SuperLU: even the regularized system is singular on this guess
+        return None
+    if not np.all(np.isfinite(current.z)):
+        return None
+    solution = QPSolution(current.z, current.lam_a, current.lam_x, objective=float("nan"), status=QPStatus.SOLVED,
+                          solver="active-set", iterations=None, solve_ms=0.0)
+    if not unpack(shape, params, solution).kkt.is_optimal(ACCEPTANCE_TOLERANCE):
+        return None
+    if not derivative:
+        d = template.n_dynamics_rows
+        degenerate_rows, degenerate_boxes = _degenerate(qp, current)
+        return Sensitivity(np.zeros(0, dtype=int), np.zeros((shape.n_variables, 0)), np.zeros((0,)),
+                           ActiveSet(current.rows[d:] - d, current.boxes, current.sides, degenerate_rows, degenerate_boxes),
+                           current.z, states_from_z(shape, params, current.z), True, current.regularized)
+    return _derivative(shape, params, template, p, qp, current, True, columns)
+
+
+def _derivative(shape: GameShape, params: GameParameters, template: QPTemplate, p: np.ndarray, qp: _QPNumbers,
+                active: _ActiveSolve, confirmed: bool, columns: np.ndarray | slice) -> Sensitivity:
     """dz/dp on a settled active set, with the factorization that solved it (equilibrium_sensitivity)."""
-    shape = equilibrium.shape
     columns = np.arange(template.layout.size)[columns] if isinstance(columns, slice) else np.asarray(columns, dtype=int)
     degenerate_rows, degenerate_boxes = _degenerate(qp, active)
     jacobians = sensitivity_for(shape).parameter_jacobians(tuple(int(c) for c in columns))
-    dgrad_dp, dc_dp, dub_dp = (np.asarray(ca.densify(m)) for m in jacobians(active.z, p, active.lam_a))
+    dgrad_dp, dc_dp, dub_dp = jacobians(active.z, p, active.lam_a)
     # A bound row z_i - s*u_max(p) = 0 differentiates to -s * d u_max/dp; the RHS is minus that.
     rhs = -np.concatenate([dgrad_dp, dc_dp[active.rows], -active.sides[:, None] * dub_dp[active.boxes]])
     n = shape.n_variables
-    dz_dp = active.solve(rhs)[:n]
+    derivative = active.solve(rhs)
+    dz_dp = derivative[:n]
     d = template.n_dynamics_rows
+    bound_rows = n + len(active.rows)
     return Sensitivity(
         columns=columns,
         dz_dp=dz_dp,
         dstates_dp=_state_derivative(shape, template, columns, dz_dp),
         active_set=ActiveSet(active.rows[d:] - d, active.boxes, active.sides, degenerate_rows, degenerate_boxes),
         z=active.z,
-        states=states_from_z(shape, equilibrium.params, active.z),
+        states=states_from_z(shape, params, active.z),
         confirmed=confirmed,
         regularized=active.regularized,
+        p=p,
+        row_multipliers=active.lam_a[active.rows[d:]],
+        d_row_multipliers_dp=derivative[n + d:bound_rows],
+        box_multipliers=active.lam_x[active.boxes],
+        d_box_multipliers_dp=derivative[bound_rows:],
     )
+
+
+def _predicted_active_set(qp: _QPNumbers, previous: Sensitivity, p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The active set at p predicted to first order from a nearby solution and its derivative.
+
+    z and the multipliers move along their derivatives: a binding row or bound whose multiplier
+    would change sign is dropped, a row or bound the moved z would violate is added. A guess only:
+    _corrections confirms it.
+    """
+    assert previous.p is not None and previous.row_multipliers is not None and previous.d_row_multipliers_dp is not None
+    assert previous.box_multipliers is not None and previous.d_box_multipliers_dp is not None
+    step = p[previous.columns] - previous.p[previous.columns]
+    z = previous.z + previous.dz_dp @ step
+    active = previous.active_set
+    binding = -(previous.row_multipliers + previous.d_row_multipliers_dp @ step) > 0.0  # mu = -lambda
+    rows = np.union1d(active.hyperplane_rows[binding], np.flatnonzero(qp.hyperplane_margins(z) < 0.0))
+    held = (previous.box_multipliers + previous.d_box_multipliers_dp @ step) * active.box_sides > 0.0
+    boxes = dict(zip(active.box_entries[held].tolist(), active.box_sides[held].tolist(), strict=True))
+    boxed = np.flatnonzero(np.isfinite(qp.ubx))
+    gap, side = _box_gaps(qp, z, boxed)
+    for i, s in zip(boxed[gap < 0.0].tolist(), side[gap < 0.0].tolist(), strict=True):
+        boxes.setdefault(i, s)
+    order = sorted(boxes)
+    return rows.astype(int), np.array(order, dtype=int), np.array([boxes[i] for i in order], dtype=float)
 
 
 def _state_derivative(shape: GameShape, template: QPTemplate, columns: np.ndarray, dz_dp: np.ndarray) -> np.ndarray:

@@ -227,12 +227,16 @@ def test_bad_input_names_the_field():
 
 
 def test_forward_solves_counts_every_forward_solve(monkeypatch):
-    """diagnostics.forward_solves is the number of games actually solved, and `auto` stays cheap."""
+    """diagnostics.forward_solves is the number of games actually solved (by the interior point, or
+    from an active set guessed from a nearby solution), and `auto` stays cheap."""
     calls = []
     for name in ("solve_with_sensitivity", "solved_equilibrium"):
         real = getattr(core.inverse.problem, name)
         monkeypatch.setattr(core.inverse.problem, name,
                             lambda *a, _real=real, **k: calls.append(1) or _real(*a, **k))
+    guessed = core.inverse.problem.sensitivity_from_active_set
+    monkeypatch.setattr(core.inverse.problem, "sensitivity_from_active_set",
+                        lambda *a, **k: (found := guessed(*a, **k)) is not None and calls.append(1) or found)
     result = core.learn(paper_request())
     assert result.diagnostics.forward_solves == len(calls)
     assert result.iterations + 1 <= result.diagnostics.forward_solves <= 60
@@ -445,3 +449,34 @@ def test_initial_state_learned_from_noisy_data_does_not_start_from_the_noisy_vel
     assert abs(plane.rotation_rate_rad_s - PAPER_TRUTH[0]) < 5 * plane.rotation_rate_crb_sd_rad_s
     for robot in result.initial_state.values():
         assert max(abs(v) for v in robot["velocity_m_s"]) < 1.0  # not the 5 m/s noise of the first row
+
+
+def test_evaluations_guessed_from_earlier_ones_equal_fresh_ones():
+    """A problem predicts each equilibrium's active set from the nearest earlier one (no interior
+    point when it settles); along an LM-like walk its residuals and Jacobians must be those of a
+    problem that solves every point from scratch."""
+    request = LearnRequest.model_validate(paper_request(observation_of(paper_scenario(), noise_m=5.0, seed=11)))
+    walking = InverseProblem(request.all_demonstrations(), request.learn)
+    rng = np.random.default_rng(3)
+    theta = np.array(PAPER_TRUTH)
+    for _ in range(12):
+        theta = theta + rng.normal(0.0, [2e-4, 0.4])
+        fresh = InverseProblem(request.all_demonstrations(), request.learn).evaluate(theta)
+        walked = walking.evaluate(theta)
+        assert walked.active_sets == fresh.active_sets
+        assert np.abs(walked.residual - fresh.residual).max() <= 1e-8 * np.abs(fresh.residual).max()
+        assert np.abs(walked.jacobian - fresh.jacobian).max() <= 1e-8 * np.abs(fresh.jacobian).max()
+    assert walking.interior_point_solves < walking.forward_solves / 2, "the guesses should spare most interior-point solves"
+
+
+def test_a_scanned_point_is_differentiated_without_a_second_solve():
+    request = LearnRequest.model_validate(paper_request(observation_of(paper_scenario(), noise_m=2.0, seed=5)))
+    problem = InverseProblem(request.all_demonstrations(), request.learn)
+    theta = np.array([0.0132, 27.0])
+    scanned = problem.evaluate(theta, jacobian=False)
+    differentiated = problem.evaluate(theta)
+    assert problem.interior_point_solves == problem.forward_solves == 1
+    fresh = InverseProblem(request.all_demonstrations(), request.learn).evaluate(theta)
+    assert np.abs(differentiated.jacobian - fresh.jacobian).max() <= 1e-8 * np.abs(fresh.jacobian).max()
+    # The scan's states are the interior point's (~1e-5 m), the differentiated ones the settled active set's.
+    assert np.abs(scanned.residual - differentiated.residual).max() <= 1e-3

@@ -3,6 +3,7 @@
 import copy
 from dataclasses import replace
 
+import casadi as ca
 import numpy as np
 import pytest
 
@@ -11,7 +12,7 @@ from core.forward.acceptance import hyperplane_margins
 from core.forward.pipeline import solve_game
 from core.forward.solution import QPStatus
 from core.forward.template import build_template
-from core.inverse.sensitivity import equilibrium_sensitivity, solve_with_sensitivity
+from core.inverse.sensitivity import equilibrium_sensitivity, sensitivity_for, sensitivity_from_active_set, solve_with_sensitivity
 from core.model.scenario import as_scenario, game_parameters, game_shape
 from tests.builders import modified, paper_scenario, reference_scenario
 
@@ -170,3 +171,52 @@ def test_no_gradient_from_an_unsolved_forward_problem():
     infeasible_shape, infeasible = game(modified(paper_scenario()), koz_radius=500.0)
     with pytest.raises(ForwardSolveError, match="forward solve failed: the game is certified infeasible"):
         solve_with_sensitivity(infeasible_shape, infeasible, [0])
+
+
+# Guessed active sets (no interior point) must land on the same QP optimum as the interior-point path.
+GUESS_RTOL = 1e-8
+
+
+@pytest.mark.parametrize("name,data,omega,rho", POINTS, ids=[p[0] for p in POINTS])
+def test_active_set_predicted_from_a_neighbour_gives_the_interior_point_answer(name, data, omega, rho):
+    shape, params = game(data, omega, rho)
+    columns = learned_columns(shape)[:2]  # omega, rho
+    _, start = solve_with_sensitivity(shape, params, columns)
+    settled = 0
+    for d_omega, d_rho in ((2e-5, 0.05), (-1e-4, 0.3), (3e-4, -1.0), (1e-3, 2.0)):
+        moved = game(data, omega + d_omega, rho + d_rho)[1]
+        _, reference = solve_with_sensitivity(shape, moved, columns)
+        for guess in (start, start.active_set):
+            found = sensitivity_from_active_set(shape, moved, columns, guess)
+            if found is None:
+                continue  # declined: the caller falls back to the interior point
+            settled += 1
+            assert found.confirmed
+            assert np.array_equal(found.active_set.hyperplane_rows, reference.active_set.hyperplane_rows)
+            assert np.array_equal(found.active_set.box_entries, reference.active_set.box_entries)
+            assert np.abs(found.states - reference.states).max() <= GUESS_RTOL * np.abs(reference.states).max()
+            scale = np.abs(reference.dstates_dp).max()
+            assert np.abs(found.dstates_dp - reference.dstates_dp).max() <= GUESS_RTOL * scale
+    assert settled >= 4, f"{name}: the neighbours' guesses settled only {settled} times of 8"
+
+
+def test_guessed_active_set_declines_an_infeasible_game():
+    shape, params = game(paper_scenario(), 0.015, 30.0)
+    columns = learned_columns(shape)[:2]
+    _, start = solve_with_sensitivity(shape, params, columns)
+    infeasible = game(paper_scenario(), 0.015, 5_000.0)[1]
+    with pytest.raises(ForwardSolveError):
+        solve_with_sensitivity(shape, infeasible, columns)
+    assert sensitivity_from_active_set(shape, infeasible, columns, start) is None
+
+
+def test_buffered_qp_numbers_are_casadis_own():
+    shape, params = game(paper_scenario(), 0.012, 25.0)
+    template = build_template(shape)
+    p = params.pack(template.layout)
+    qp = sensitivity_for(shape).qp_numbers(p)
+    h, g, a, lba, _, lbx, ubx, _ = template.qp_data(p)
+    assert np.array_equal(qp.h.toarray(), np.asarray(ca.densify(h)))
+    assert np.array_equal(qp.a.toarray(), np.asarray(ca.densify(a)))
+    for ours, theirs in ((qp.g, g), (qp.lba, lba), (qp.lbx, lbx), (qp.ubx, ubx)):
+        assert np.array_equal(ours, np.asarray(theirs).ravel())
