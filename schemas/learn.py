@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, JsonValue, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, JsonValue, model_validator
 
 from schemas._errors import FieldErrors
 from schemas.result import SolveResult
@@ -137,17 +137,16 @@ class LearnRequest(StrictModel):
         "Instead of scenario + observation: several demonstrations sharing the learned values (couples matched by ids)."))
     learn: LearnSettings = Field(default_factory=LearnSettings, description="What to learn and how.")
 
-    @field_validator("scenario", "observation", "demonstrations", mode="before")
-    @classmethod
-    def _not_null(cls, value: object) -> object:
-        # Left out means "not this source"; an explicit null is refused, as the JSON schema says.
-        if value is None:
-            raise ValueError("leave the field out instead of sending null")
-        return value
-
     @model_validator(mode="after")
     def _check_one_source(self) -> LearnRequest:
         errors = FieldErrors("LearnRequest")
+        # Left out means "not this source"; an explicit null is refused, as the JSON schema says. Checked
+        # after validation, not by a "before" validator, which would hand the field over as parsed Python
+        # and so lose strict JSON's ISO 8601 instants.
+        for name in ("scenario", "observation", "demonstrations"):
+            if name in self.model_fields_set and getattr(self, name) is None:
+                errors.add((name,), "null", "leave the field out instead of sending null", None)
+        errors.raise_if_any()
         single = self.scenario is not None or self.observation is not None
         if single and self.demonstrations:
             errors.add(("demonstrations",), "ambiguous", "give either scenario+observation or demonstrations, not both", None)

@@ -30,6 +30,15 @@ def _read_json(path: str) -> Any:
         raise SystemExit(_fail(EXIT_INVALID, f"{path}: not valid JSON ({error.msg} at line {error.lineno}, column {error.colno})")) from None
 
 
+def _read_request(path: str, model: Any) -> Any:
+    """A request file validated as the API validates a body: strict JSON types (0 is not false, "5" is not 5)."""
+    _read_json(path)  # its own messages for a missing file and for text that is not JSON
+    try:
+        return model.model_validate_json(Path(path).read_bytes(), strict=True)
+    except ValidationError as error:
+        raise SystemExit(_fail(EXIT_INVALID, format_validation_error(error))) from None
+
+
 def _fail(code: int, message: str) -> int:
     print(f"error: {message}", file=sys.stderr)
     return code
@@ -107,8 +116,9 @@ def _learn_summary(result: Any) -> str:
 
 def cmd_solve(args: argparse.Namespace) -> int:
     import core
+    from schemas import Scenario
 
-    data = _read_json(args.scenario)
+    data = _read_request(args.scenario, Scenario)
     try:
         result = core.solve(data, soft=args.soft)
     except ValidationError as error:
@@ -120,8 +130,9 @@ def cmd_solve(args: argparse.Namespace) -> int:
 
 def cmd_learn(args: argparse.Namespace) -> int:
     import core
+    from schemas import LearnRequest
 
-    data = _read_json(args.request)
+    data = _read_request(args.request, LearnRequest)
     try:
         result = core.learn(data, progress=_progress_bar if not args.quiet else None)
     except ValidationError as error:

@@ -255,7 +255,9 @@ def _validated(raw: bytes, settings: Settings, model: type[_Model]) -> tuple[str
     try:
         # Validated here rather than by FastAPI so that the configured limits reach the model as context.
         # From the bytes: pydantic's parser refuses invalid JSON and deep nesting as a ValidationError.
-        validated = model.model_validate_json(raw, context={"limits": settings.limits})
+        # Strict: a body is JSON with the documented types (0 is not false, "5" is not 5), as the OpenAPI
+        # document states; an integer is still a number.
+        validated = model.model_validate_json(raw, strict=True, context={"limits": settings.limits})
     except ValidationError as error:
         raise invalid_request(error) from error
     # Without nulls: a learn request's sources may be left out but not sent as null.

@@ -42,6 +42,13 @@ def test_invalid_input_exits_2_with_the_field_path(tmp_path):
     assert "robots.1.goal_m" in completed.stderr and "expected 2 components" in completed.stderr
 
 
+def test_a_request_file_is_taken_with_its_json_types_only_as_a_body_is(tmp_path):
+    path = tmp_path / "s.json"
+    path.write_text(json.dumps({**paper_scenario(), "steps": "44"}))
+    completed = run_cli("solve", str(path))
+    assert completed.returncode == 2 and "steps: Input should be a valid integer" in completed.stderr, completed.stderr
+
+
 def test_unreadable_input_exits_2(tmp_path):
     path = tmp_path / "s.json"
     path.write_text("{not json")

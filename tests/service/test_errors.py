@@ -115,3 +115,24 @@ def test_cursors_the_api_did_not_hand_out_are_422(client):
     for cursor in (f"{2**70:x}", f"{2**63:016x}", "", "MTA", base64.urlsafe_b64encode(b"5").decode()):
         (error,) = problem(client.get("/v1/jobs", params={"cursor": cursor}), 422)["errors"]
         assert error["field"] == "cursor" and error["in"] == "query", cursor
+
+
+def test_bodies_are_taken_with_their_json_types_only(client):
+    """Strict types, as for experiment bodies: a string is not a number, 0 is not false; an integer is a number."""
+    base = paper_scenario()
+    steps = problem(client.post("/v1/solve", json=modified(base, steps="44")), 422)["errors"]
+    assert [(e["field"], e["type"]) for e in steps] == [("steps", "int_type")]
+    mass = {**base["robots"][0], "mass_kg": "100"}
+    refused = problem(client.post("/v1/solve", json=modified(base, robots=[mass, base["robots"][1]])), 422)["errors"]
+    assert [(e["field"], e["type"]) for e in refused] == [("robots.0.mass_kg", "float_type")]
+    from tests.service.scenarios import paper_learn_request
+
+    learn = paper_learn_request()
+    learn["learn"] = {"shared": 0}
+    shared = problem(client.post("/v1/learn", json=learn), 422)["errors"]
+    assert [(e["field"], e["type"]) for e in shared] == [("learn.shared", "bool_type")]
+    # Integers for floats, ISO 8601 instants, and pairs as JSON arrays are the documented types.
+    whole = modified(base, dt_s=5, epoch_utc="2026-03-01T12:00:00Z")
+    assert submit(client, "/v1/solve", whole)["status"] in ("queued", "running", "succeeded")
+    learn["learn"] = {"couples": [["r1", "r2"]]}
+    assert submit(client, "/v1/learn", learn)["kind"] == "learn"
