@@ -17,13 +17,16 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from core.experiments.artifacts import MEDIA_TYPES, finite
 from schemas.experiment import ExperimentArtifact, ExperimentResult
 from service.cost import Experiment
 from service.store import Artifact, ClaimedJob, JobStore, StorageError
 from service.workers import RunStopped
+
+if TYPE_CHECKING:
+    from core.experiments.trials import TrialRunner
 
 # Artifacts are KB to a few MB (the default velocity sweep's 1,100-trial CSV is 51 kB, a figure 40-130 kB,
 # the 6-robot plan's recording 0.55 MB): a bigger one is not stored, and the result's summary says why,
@@ -71,15 +74,18 @@ class TrialProgress:
 
 
 def run(request: Experiment, report: Callable[[float, str], None], *, recordings: bool, recording_timeout_s: float,
-        deadline: float | None = None) -> ExperimentOutcome:
-    """Run ``request`` in this process (the service's own pool is the parallelism) and package its files.
+        deadline: float | None = None, trial_runner: TrialRunner | None = None) -> ExperimentOutcome:
+    """Run ``request`` and package its files: its trials in this process, or shared out over the
+    workers by ``trial_runner`` (service.trial_sharing); the service's workers are the parallelism.
 
     Past ``deadline`` (time.perf_counter) no trial is started: the run ends with the trials done.
     """
     from core.experiments.run import run_experiment
+    from core.experiments.trials import run_trials
 
     progress = TrialProgress(report, deadline)
-    ran = run_experiment(request, workers=1, progress=progress, should_stop=progress.should_stop)
+    ran = run_experiment(request, workers=1, progress=progress, should_stop=progress.should_stop,
+                         trial_runner=trial_runner or run_trials)
     files = dict(ran.files)
     not_kept: dict[str, str] = {}
     # A cancelled run is not kept waiting for a render: its CSV and figures are what it asked to keep.

@@ -36,6 +36,8 @@ class Settings(BaseSettings):
         "A running job whose worker has not renewed its lease for this long is re-queued (its worker vanished)."))
     republish_after_s: float = Field(120.0, gt=0, description=(
         "A job still queued this long after its message was published is published again (the message may be lost)."))
+    experiment_helpers: int = Field(16, ge=0, le=256, description=(
+        "An experiment's trials are shared with at most this many other workers (0: its own worker runs them all)."))
     batch_size: int = Field(1, ge=1, le=64, description=(
         "Broker backend: small-lane jobs sent per message (1: one each); a batch saves per-message overhead."))
     workers: int = Field(default_factory=lambda: max(1, os.cpu_count() or 1), ge=0, le=256,

@@ -251,6 +251,13 @@ class JobStore:
     def _read(self) -> Any:
         return self.engine.connect()
 
+    # The store's companions on the same database (service.trial_store) write and read through these.
+    def transaction(self) -> Any:
+        return self._transaction()
+
+    def reading(self) -> Any:
+        return self._read()
+
     def close(self) -> None:
         self.engine.dispose()
 

@@ -57,6 +57,8 @@ from service.problems import JobTimedOut, WorkerCrashed, failure, failure_messag
 from service.recorder import PARTIAL_SUFFIX, recording_path
 from service.settings import Settings
 from service.store import Artifact, ClaimedJob, JobStore, Lanes, StorageError
+from service.trial_sharing import Leases, SharedTrials, help_with_trials
+from service.trial_store import TrialStore
 
 _IDLE_POLL_S = 0.5
 _PROGRESS_INTERVAL_S = 0.25
@@ -92,6 +94,11 @@ class WorkerConfig:
     job_timeout_min_s: float = 60.0
     job_timeout_ms_per_cost: float = 10.0
     job_timeout_s: float = 900.0
+    # Shared experiment trials (service.trial_sharing): how many helpers a run asks for, and their leases.
+    experiment_helpers: int = 16
+    heartbeat_s: float = 2.0
+    lease_s: float = 15.0
+    max_attempts: int = 2
 
     @classmethod
     def of(cls, settings: Settings) -> WorkerConfig:
@@ -101,7 +108,11 @@ class WorkerConfig:
                    max_jobs=settings.worker_max_jobs, max_rss_mb=settings.worker_max_rss_mb,
                    recordings=settings.recordings, recording_timeout_s=settings.recording_timeout_s,
                    job_timeout_min_s=settings.job_timeout_min_s, job_timeout_ms_per_cost=settings.job_timeout_ms_per_cost,
-                   job_timeout_s=settings.job_timeout_s)
+                   job_timeout_s=settings.job_timeout_s, experiment_helpers=settings.experiment_helpers,
+                   heartbeat_s=settings.heartbeat_s, lease_s=settings.lease_s, max_attempts=settings.max_attempts)
+
+    def trial_leases(self) -> Leases:
+        return Leases(heartbeat_s=self.heartbeat_s, lease_s=self.lease_s, max_attempts=self.max_attempts)
 
     def experiment_budget_s(self, cost: int) -> float:
         """How long an experiment may run trials: its timeout (Settings.timeout_s), less a tenth (at least
@@ -565,21 +576,32 @@ def worker_main(name: str, config: WorkerConfig, conn: Connection, wake: Any, pa
         retiring = retirement_reason(config, jobs_run + 1, rss_bytes())
         return name if retiring is None else None
 
+    trials = TrialStore(store)
+
+    def ask_for_help(job_id: str, count: int) -> None:
+        for _ in range(count):  # idle workers wake, and find the trials open
+            wake.release()
+
     while os.getppid() == parent_pid:
         if job is None:
             try:
                 job = store.claim(name, config.lanes) if store.has_queued() else None
+                helped = 0
+                if job is None and config.experiment_helpers and trials.has_open():
+                    # Idle: share a running experiment's trials, giving the worker back once a job is queued.
+                    helped, _ = help_with_trials(trials, name, config.trial_leases(), should_yield=store.has_queued)
             except StorageError as error:  # e.g. the disk is full: claiming is a write
                 storage.trouble("claiming a job", error)
                 time.sleep(_STORAGE_RETRY_MAX_S)
                 continue
             storage.cleared("claiming jobs")
             if job is None:
-                wake.acquire(timeout=_IDLE_POLL_S)
+                if not helped:
+                    wake.acquire(timeout=_IDLE_POLL_S)
                 continue
         conn.send(("started", job.claim, job.id, job.kind, job.cost, job.created_at))
         outcome = run_job(job, store, config, on_stall=functools.partial(conn.send, ("stalled", job.claim)),
-                          claim_next=claim_next)
+                          claim_next=claim_next, ask_for_help=ask_for_help)
         jobs_run += 1
         conn.send(("finished", job.claim, job.id, job.kind, outcome.status, outcome.solve_s, outcome.run_s, rss_bytes()))
         if retiring is not None:
@@ -611,8 +633,11 @@ def _parsed(job: ClaimedJob, context: dict[str, Any]) -> Scenario | LearnRequest
 
 
 def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *, on_stall: Callable[[], None] | None = None,
-            claim_next: Callable[[], str | None] | None = None) -> Outcome:
+            claim_next: Callable[[], str | None] | None = None, ask_for_help: Callable[[str, int], None] | None = None) -> Outcome:
     """Run one claimed job to its end and record it; every exception becomes a failed job with its problem.
+
+    ``ask_for_help(job_id, count)`` asks up to ``count`` other workers to share an experiment's trials
+    (None, or ``config.experiment_helpers`` = 0: this worker runs them all).
 
     ``claim_next``, called once the run is done, names the worker whose next job is claimed in the
     same commit that stores this one (None: claim nothing). If the store cannot take the outcome (a
@@ -652,9 +677,13 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *, on_stall:
         else:
             from service import experiment_jobs  # lazily: it imports core's experiments
 
+            sharing = None
+            if ask_for_help is not None and config.experiment_helpers > 0:
+                helpers = functools.partial(_capped, ask_for_help, job.id, config.experiment_helpers)
+                sharing = SharedTrials(TrialStore(store), job.id, job.claim.rsplit(":", 1)[0], config.trial_leases(), helpers)
             experiment = experiment_jobs.run(model, _ProgressReporter(store, job.claim), recordings=config.recordings,
                                              recording_timeout_s=config.recording_timeout_s,
-                                             deadline=began + config.experiment_budget_s(job.cost))
+                                             deadline=began + config.experiment_budget_s(job.cost), trial_runner=sharing)
             solve_s = time.perf_counter() - began
             if experiment.cancelled and not experiment.out_of_time:  # a cancel: the trials done are kept on the cancelled job
                 experiment_jobs.keep_cancelled(store, job, experiment)
@@ -675,6 +704,10 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *, on_stall:
         experiment_jobs.keep_cancelled(store, job, experiment)
     return Outcome(status=status if stored else "cancelled", solve_s=solve_s, run_s=time.perf_counter() - started,
                    next_job=next_job)
+
+
+def _capped(ask_for_help: Callable[[str, int], None], job_id: str, most: int, wanted: int) -> None:
+    ask_for_help(job_id, min(most, wanted))
 
 
 def job_outcome(result_status: str) -> JobOutcome:

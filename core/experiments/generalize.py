@@ -12,7 +12,7 @@ import numpy as np
 from core.experiments import figures
 from core.experiments.artifacts import ExperimentRun, csv_bytes, json_bytes
 from core.experiments.setups import PAPER_GUESS, PAPER_TRUTH, fleet_scenario, observation_of, paper_scenario, with_hyperplanes
-from core.experiments.trials import Progress, ShouldStop
+from core.experiments.trials import Progress, ShouldStop, TrialRunner, run_trials
 
 
 def learned_from(demonstration_truth: dict, noise_m: float, seed: int):
@@ -35,7 +35,8 @@ def plan_rows(result) -> list[dict]:
     return rows
 
 
-def run(config, *, workers: int = 1, progress: Progress | None = None, should_stop: ShouldStop | None = None) -> ExperimentRun:
+def run(config, *, workers: int = 1, progress: Progress | None = None, should_stop: ShouldStop | None = None,
+        trial_runner: TrialRunner = run_trials) -> ExperimentRun:
     """``config`` is a schemas.experiment.GeneralizeExperiment. Two steps (learn, then plan), reported as trials."""
     import core
 

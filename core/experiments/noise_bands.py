@@ -17,7 +17,7 @@ from core.experiments import figures
 from core.experiments.artifacts import ExperimentRun, csv_bytes, json_bytes
 from core.experiments.noise_study import reconstruction_error_m2
 from core.experiments.setups import PAPER_GUESS, observation_of, paper_scenario, reference_scenario, with_hyperplanes
-from core.experiments.trials import Progress, ShouldStop, Trial, run_trials, trials_of
+from core.experiments.trials import Progress, ShouldStop, Trial, TrialRunner, run_trials, trials_of
 
 TRIAL_COLUMNS = ["sigma_m", "trial", "seed", "status", "rotation_rate_rad_s", "koz_radius_m", "rotation_rate_ci95_low",
                  "rotation_rate_ci95_high", "koz_radius_ci95_low", "koz_radius_ci95_high", "rotation_rate_crb_sd_rad_s",
@@ -71,11 +71,12 @@ def _trial(config, trial: Trial) -> dict:
     return row
 
 
-def run(config, *, workers: int = 1, progress: Progress | None = None, should_stop: ShouldStop | None = None) -> ExperimentRun:
+def run(config, *, workers: int = 1, progress: Progress | None = None, should_stop: ShouldStop | None = None,
+        trial_runner: TrialRunner = run_trials) -> ExperimentRun:
     """``config`` is a schemas.experiment.NoiseExperiment."""
     started = time.perf_counter()
     trials = trials_of(config.seed, len(config.noise_levels_m), config.trials_per_level)
-    rows, stopped = run_trials(_trial, config, trials, workers=workers, progress=progress, should_stop=should_stop)
+    rows, stopped = trial_runner(_trial, config, trials, workers=workers, progress=progress, should_stop=should_stop)
     omega_true, rho_true = _truth(config.setup)
     summary_rows, sigmas, omegas, rhos, errors = [], [], [], [], []
     for sigma in dict.fromkeys(float(s) for s in config.noise_levels_m):

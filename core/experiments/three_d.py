@@ -12,7 +12,7 @@ from core.experiments import figures
 from core.experiments.artifacts import ExperimentRun, csv_bytes, json_bytes
 from core.experiments.generalize import plan_rows
 from core.experiments.setups import PAPER_GUESS, PAPER_TRUTH, observation_of, paper_scenario, with_hyperplanes
-from core.experiments.trials import Progress, ShouldStop
+from core.experiments.trials import Progress, ShouldStop, TrialRunner, run_trials
 
 
 def spatial_scenario() -> dict:
@@ -25,7 +25,8 @@ def spatial_scenario() -> dict:
     return scenario
 
 
-def run(config, *, workers: int = 1, progress: Progress | None = None, should_stop: ShouldStop | None = None) -> ExperimentRun:
+def run(config, *, workers: int = 1, progress: Progress | None = None, should_stop: ShouldStop | None = None,
+        trial_runner: TrialRunner = run_trials) -> ExperimentRun:
     """``config`` is a schemas.experiment.ThreeDExperiment."""
     import core
 

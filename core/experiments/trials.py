@@ -12,12 +12,13 @@ import signal
 from collections.abc import Callable, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 
 Progress = Callable[[int, int], None]  # (trials done, trials in all)
 ShouldStop = Callable[[], bool]
+TrialFunction = Callable[[Any, "Trial"], dict]
 
 
 @dataclass(frozen=True)
@@ -37,7 +38,15 @@ def trials_of(root_seed: int, levels: int, repetitions: int) -> list[Trial]:
     ]
 
 
-def run_trials(function: Callable[[Any, Trial], dict], config: Any, trials: Sequence[Trial], *, workers: int = 1,
+class TrialRunner(Protocol):
+    """What runs an experiment's trials: ``run_trials`` here (in this process or a local pool), or a
+    caller's own, e.g. the service's, which shares them out over its workers through the job store."""
+
+    def __call__(self, function: TrialFunction, config: Any, trials: Sequence[Trial], *, workers: int = 1,
+                 progress: Progress | None = None, should_stop: ShouldStop | None = None) -> tuple[list[dict], bool]: ...
+
+
+def run_trials(function: TrialFunction, config: Any, trials: Sequence[Trial], *, workers: int = 1,
                progress: Progress | None = None, should_stop: ShouldStop | None = None) -> tuple[list[dict], bool]:
     """``function(config, trial)`` for every trial; returns (rows in trial order, stopped early).
 

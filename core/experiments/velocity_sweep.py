@@ -14,7 +14,7 @@ import numpy as np
 from core.experiments import figures
 from core.experiments.artifacts import ExperimentRun, csv_bytes, json_bytes
 from core.experiments.setups import fleet_scenario
-from core.experiments.trials import Progress, ShouldStop, Trial, run_trials, trials_of
+from core.experiments.trials import Progress, ShouldStop, Trial, TrialRunner, run_trials, trials_of
 
 # CLeARoboticsLab/InverseHyperplanes.jl, plot_convergence.txt ("20 trials convergence rates"): one row
 # per fleet size N = 2..6, one column per sigma_v = 0:0.1:1.0 m/s, on the reference set-up.
@@ -66,12 +66,13 @@ def _trial(config, trial: Trial) -> dict:
     }
 
 
-def run(config, *, workers: int = 1, progress: Progress | None = None, should_stop: ShouldStop | None = None) -> ExperimentRun:
+def run(config, *, workers: int = 1, progress: Progress | None = None, should_stop: ShouldStop | None = None,
+        trial_runner: TrialRunner = run_trials) -> ExperimentRun:
     """``config`` is a schemas.experiment.VelocityExperiment."""
     started = time.perf_counter()
     levels = _levels(config)
     trials = trials_of(config.seed, len(levels), config.trials_per_level)
-    rows, stopped = run_trials(_trial, config, trials, workers=workers, progress=progress, should_stop=should_stop)
+    rows, stopped = trial_runner(_trial, config, trials, workers=workers, progress=progress, should_stop=should_stop)
     summary_rows = []
     for n_robots, sigma in levels:
         mine = [r for r in rows if r["n_robots"] == n_robots and r["velocity_sigma_m_s"] == sigma]

@@ -1,4 +1,4 @@
-"""The Celery app of the broker backend: its queues (one per lane), delivery settings and one task.
+"""The Celery app of the broker backend: its queues (one per lane), delivery settings and its tasks.
 
 Delivery: ``acks_late`` with ``reject_on_worker_lost``, so a worker killed mid-task has its message
 delivered again (the store's lease then decides whether the job runs again); persistent messages on
@@ -18,6 +18,8 @@ from service.settings import Settings
 TASK_NAME = "keepout.run"
 # Several small jobs in one message (KEEPOUT_BATCH_SIZE): each is still claimed, run and stored on its own.
 BATCH_TASK_NAME = "keepout.run_batch"
+# An experiment's trials shared with other workers (service.trial_sharing): one message per helper asked for.
+TRIALS_TASK_NAME = "keepout.trials"
 # Queues by lane (service.store.Lanes): big jobs (learns, long horizons) apart, so small solves never wait behind them.
 LANES = ("small", "big")
 QUEUE_PREFIX = "keepout."
@@ -64,4 +66,5 @@ def make_app(settings: Settings) -> Celery:
 
     app.task(name=TASK_NAME, bind=True, acks_late=True, reject_on_worker_lost=True)(task.run)
     app.task(name=BATCH_TASK_NAME, bind=True, acks_late=True, reject_on_worker_lost=True)(task.run_batch)
+    app.task(name=TRIALS_TASK_NAME, bind=True, acks_late=True, reject_on_worker_lost=True)(task.help_trials)
     return app

@@ -14,8 +14,11 @@ import time
 from dataclasses import dataclass
 from typing import Any
 
+from service.queue.app import TRIALS_TASK_NAME, queue_name
 from service.settings import get_settings
 from service.store import JobStore, StorageError
+from service.trial_sharing import help_with_trials
+from service.trial_store import TrialStore
 from service.workers import KERNELS_LOCK, WorkerConfig, run_job
 
 _log = logging.getLogger("keepout.queue")
@@ -82,6 +85,34 @@ def run_batch(task: Any, job_ids: list[str]) -> str:
     return "; ".join(f"{job_id}: {_run_one(task, job_id, retry_when_leased=False)}" for job_id in job_ids)
 
 
+def help_trials(task: Any, job_id: str) -> str:
+    """The ``keepout.trials`` task: run trials of experiment ``job_id`` while it has some left to claim.
+
+    After a slice (service.trial_sharing.HELP_SLICE_S) with trials left, the help is asked for again
+    behind what was queued meanwhile, rather than holding this worker for the whole experiment.
+    """
+    process = _this_process()
+    settings = get_settings()
+    try:
+        count, more = help_with_trials(TrialStore(process.store), process.name, process.config.trial_leases(), job_id=job_id)
+    except StorageError as error:  # the experiment's own worker runs what is left
+        return f"no help: the store did not answer ({error})"
+    if more:
+        _ask_for_help(task.app, job_id, 1, settings)
+    return f"ran {count} trial(s) of {job_id}"
+
+
+def _ask_for_help(app: Any, job_id: str, count: int, settings: Any) -> None:
+    """``count`` messages asking other workers to share ``job_id``'s trials (the experiment's own lane)."""
+    try:
+        with app.producer_or_acquire() as producer:
+            for _ in range(count):
+                app.send_task(TRIALS_TASK_NAME, args=[job_id], producer=producer, queue=queue_name("big"),
+                              time_limit=settings.job_timeout_s)
+    except Exception as error:  # every broker client error: the experiment's own worker runs its trials alone
+        _log.warning("asking for help with the trials of %s failed (%s): its worker runs them alone", job_id, type(error).__name__)
+
+
 def _run_one(task: Any, job_id: str, *, retry_when_leased: bool) -> str:
     process = _this_process()
     settings = get_settings()
@@ -103,7 +134,8 @@ def _run_one(task: Any, job_id: str, *, retry_when_leased: bool) -> str:
     heartbeat = _Heartbeat(process.store, job.claim, settings.heartbeat_s)
     heartbeat.start()
     try:
-        outcome = run_job(job, process.store, process.config)
+        outcome = run_job(job, process.store, process.config,
+                          ask_for_help=lambda experiment_id, count: _ask_for_help(task.app, experiment_id, count, settings))
     finally:
         heartbeat.done.set()
     return outcome.status

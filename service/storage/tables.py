@@ -69,6 +69,32 @@ artifacts = sa.Table(
     sa.Column("content", sa.LargeBinary, nullable=False),
 )
 
+# An experiment's trials while its run shares them out over the workers (service/trial_sharing.py): what
+# to call (a function of core.experiments, and the experiment's config as JSON), then one row per trial,
+# claimed under a lease as jobs are. A finished trial keeps its row (JSON), so a run taken over after
+# its worker vanished resumes with the trials done. Deleted with their job.
+experiment_work = sa.Table(
+    "experiment_work", metadata,
+    sa.Column("job_id", sa.Text, sa.ForeignKey("jobs.id", ondelete="CASCADE"), primary_key=True),
+    sa.Column("function", sa.Text, nullable=False),  # module:qualname
+    sa.Column("config_type", sa.Text, nullable=False),  # module:qualname of a pydantic model
+    sa.Column("config", sa.Text, nullable=False),
+)
+
+experiment_trials = sa.Table(
+    "experiment_trials", metadata,
+    sa.Column("job_id", sa.Text, sa.ForeignKey("experiment_work.job_id", ondelete="CASCADE"), primary_key=True),
+    sa.Column("trial_index", sa.Integer, primary_key=True),
+    sa.Column("level", sa.Integer, nullable=False),
+    sa.Column("repetition", sa.Integer, nullable=False),
+    sa.Column("seed", sa.BigInteger, nullable=False),
+    sa.Column("status", sa.Text, nullable=False),  # pending | running | done | error | dropped
+    sa.Column("claim", sa.Text),
+    sa.Column("heartbeat_at", sa.Float(53)),
+    sa.Column("attempts", sa.Integer, nullable=False, server_default="0"),
+    sa.Column("row", sa.Text),  # done: the trial's row (JSON); error: what it raised
+)
+
 sa.Index("jobs_by_status", jobs.c.status, jobs.c.seq)
 sa.Index("jobs_by_kind", jobs.c.kind, jobs.c.seq)
 sa.Index("jobs_by_claim", jobs.c.claim, sqlite_where=jobs.c.claim.isnot(None), postgresql_where=jobs.c.claim.isnot(None))
@@ -77,3 +103,5 @@ sa.Index("jobs_active_by_client", jobs.c.client, sqlite_where=_ACTIVE, postgresq
 sa.Index("jobs_by_name", jobs.c.name, jobs.c.seq)
 sa.Index("jobs_by_outcome", jobs.c.outcome, jobs.c.seq)
 sa.Index("job_tags_by_tag", job_tags.c.tag, job_tags.c.job_id)
+_OPEN_TRIAL = experiment_trials.c.status.in_(("pending", "running"))
+sa.Index("experiment_trials_open", experiment_trials.c.status, sqlite_where=_OPEN_TRIAL, postgresql_where=_OPEN_TRIAL)

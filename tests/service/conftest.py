@@ -5,6 +5,8 @@ from __future__ import annotations
 import httpx
 import pytest
 
+from service.store import JobStore
+from tests.service.databases import BACKENDS, database_url
 from tests.service.server import API_KEY, Server
 
 # Small enough that tests can exceed them cheaply, large enough for the slow 2 x 2000-step scenario.
@@ -34,3 +36,12 @@ def client(server: Server) -> httpx.Client:
 def anonymous(server: Server) -> httpx.Client:
     with server.client() as plain:
         yield plain
+
+
+@pytest.fixture(params=BACKENDS)
+def store(request, tmp_path) -> JobStore:
+    """A fresh job store on SQLite and on the real PostgreSQL (test_store.py has its own, on its url fixture)."""
+    with database_url(request.param, tmp_path) as url:
+        opened = JobStore(url, synchronous="NORMAL")
+        yield opened
+        opened.close()

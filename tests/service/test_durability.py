@@ -140,3 +140,81 @@ def test_on_postgresql_any_replica_answers_for_any_job_and_a_second_pool_is_refu
         finally:
             replica.stop()
             pool.stop()
+
+
+LOAD_JOBS, LOAD_CLIENTS = 1000, 20
+LOAD_TIMEOUT_S = 300.0
+
+
+@pytest.mark.reliability
+def test_embedded_load_of_1000_jobs_from_20_clients_with_the_server_killed_midway_loses_nothing(tmp_path):
+    """The embedded default's counterpart of the cluster's load and replica faults: one server on SQLite
+    and its pool, killed with -9 a third of the way through and started again on the same data directory;
+    clients retry with their idempotency keys, as they would against any server that went away."""
+    import sqlite3
+    import threading
+    import uuid
+    from concurrent.futures import ThreadPoolExecutor
+
+    data = tmp_path / "data"
+    server = Server(data_dir=data, workers=2, env={"KEEPOUT_API_KEY": API_KEY, "KEEPOUT_MAX_ACTIVE_JOBS_PER_CLIENT": "0"}).start()
+    accepted: dict[str, str] = {}
+    lock = threading.Lock()
+    up = threading.Event()
+    up.set()
+    headers = {"Authorization": f"Bearer {API_KEY}"}
+
+    def client_run(index: int) -> None:
+        for n in range(LOAD_JOBS // LOAD_CLIENTS):
+            key = f"load-{index}-{n}-{uuid.uuid4().hex[:6]}"
+            deadline = time.monotonic() + LOAD_TIMEOUT_S
+            while True:
+                assert time.monotonic() < deadline, f"{key} was never accepted"
+                if not up.wait(timeout=1.0):
+                    continue
+                try:
+                    response = httpx.post(f"{server.base_url}/v1/solve", json=paper_scenario(),
+                                          headers={**headers, "Idempotency-Key": key}, timeout=30)
+                except httpx.TransportError:  # the server went away mid-request: the same request again
+                    time.sleep(0.05)
+                    continue
+                if response.status_code == 202:
+                    with lock:
+                        accepted[key] = response.json()["id"]
+                    break
+                assert response.status_code == 503, response.text
+                time.sleep(0.2)
+
+    try:
+        started = time.monotonic()
+        with ThreadPoolExecutor(LOAD_CLIENTS) as pool:
+            futures = [pool.submit(client_run, index) for index in range(LOAD_CLIENTS)]
+            while len(accepted) < LOAD_JOBS // 3:
+                assert time.monotonic() - started < LOAD_TIMEOUT_S, "the load stalled before the kill"
+                time.sleep(0.02)
+            up.clear()
+            workers = server.kill9()
+            killed_at = time.time()
+            deadline = time.monotonic() + EVENT_TIMEOUT_S
+            while any(pid_alive(pid) for pid in workers):
+                assert time.monotonic() < deadline, "worker processes outlived the killed server"
+                time.sleep(0.05)
+            server.start()
+            up.set()
+            for future in futures:
+                future.result(timeout=LOAD_TIMEOUT_S)
+        assert len(accepted) == LOAD_JOBS and len(set(accepted.values())) == LOAD_JOBS
+        with server.client(api_key=API_KEY) as client:
+            deadline = time.monotonic() + LOAD_TIMEOUT_S
+            for job_id in accepted.values():
+                job = wait_for(client, job_id, timeout=max(1.0, deadline - time.monotonic()))
+                assert job["status"] == "succeeded" and job["outcome"] == "solved", job
+        with sqlite3.connect(data / "jobs.sqlite3") as db:
+            stored = dict(db.execute("SELECT id, attempts FROM jobs").fetchall())
+            restarted = {row[0] for row in db.execute("SELECT id FROM jobs WHERE started_at > ?", (killed_at,))}
+        assert set(stored) == set(accepted.values()), "the store holds exactly the accepted jobs: none lost, none doubled"
+        # Run once each, but for the (at most two) runs the kill interrupted, which ran again after the restart.
+        again = {job_id for job_id, count in stored.items() if count == 2}
+        assert set(stored.values()) <= {1, 2} and len(again) <= 2 and again <= restarted, (len(again), sorted(again)[:5])
+    finally:
+        server.stop()

@@ -15,9 +15,8 @@ import time
 
 import pytest
 
-from service.store import Artifact, JobStore
-from tests.service.databases import BACKENDS, database_url
-from tests.service.server import API_KEY, submit, verify_rrd, wait_for
+from service.store import Artifact
+from tests.service.server import API_KEY, Server, submit, verify_rrd, wait_for
 
 EXPERIMENT_TIMEOUT_S = 120.0
 POLL_S = 0.02
@@ -120,6 +119,49 @@ def test_a_noise_experiment_learns_at_each_level_and_draws_its_bands(client):
             assert float(row["koz_radius_m"]) == pytest.approx(30.0, rel=1e-3)
     assert {"bands.png", "reconstruction.png", "omega_error.png"} <= set(job["links"]["artifacts"])
     _check_figures(client, job, result)
+
+
+def trial_workers(database_url: str, job_id: str) -> dict[str, int]:
+    """Trials run by each worker of an experiment job, from the job store's own rows."""
+    import sqlalchemy as sa
+
+    engine = sa.create_engine(database_url.replace("postgresql://", "postgresql+psycopg://"))
+    try:
+        with engine.connect() as db:
+            claims = db.execute(sa.text("SELECT claim FROM experiment_trials WHERE job_id = :job AND status = 'done'"),
+                                {"job": job_id}).scalars().all()
+    finally:
+        engine.dispose()
+    workers: dict[str, int] = {}
+    for claim in claims:
+        workers[claim.rsplit(":", 1)[0]] = workers.get(claim.rsplit(":", 1)[0], 0) + 1
+    return workers
+
+
+def test_the_embedded_pool_shares_an_experiments_trials_between_its_workers_and_the_file_is_a_single_process_runs(tmp_path):
+    import core
+    from service.experiment_jobs import run
+
+    server = Server(data_dir=tmp_path / "data", workers=2, env={"KEEPOUT_API_KEY": API_KEY, "KEEPOUT_LOG_LEVEL": "info"}).start()
+    try:
+        # Both workers on the Riccati path, as this process below: until its kernels are loaded a worker
+        # answers with another path, whose equilibrium is as exact but not the same bits.
+        deadline = time.monotonic() + EXPERIMENT_TIMEOUT_S
+        while server.log_path.read_text().count("Riccati kernels ready") < 2:
+            assert time.monotonic() < deadline, "the workers' kernels were not loaded"
+            time.sleep(0.1)
+        body = {"kind": "noise", "noise_levels_m": [0.0, 5.0], "trials_per_level": 4, "seed": 5}
+        with server.client(api_key=API_KEY) as client:
+            job, result = _finished(client, body)
+            assert (result["trials_done"], result["trials_total"]) == (8, 8)
+            by_worker = trial_workers(f"sqlite:///{server.data_dir / 'jobs.sqlite3'}", job["id"])
+            assert len(by_worker) == 2 and sum(by_worker.values()) == 8, by_worker
+            shared = _artifact(client, job, "trials.csv", "text/csv")
+    finally:
+        server.stop()
+    core.warm_up()
+    alone = run(_velocity_request(body), lambda fraction, message: None, recordings=False, recording_timeout_s=60.0)
+    assert shared == {a.name: a for a in alone.artifacts}["trials.csv"].content
 
 
 @pytest.mark.parametrize(("body", "figure", "columns"), [
@@ -295,14 +337,6 @@ def test_an_experiment_past_its_time_budget_starts_no_further_trial_and_says_so(
 
 
 # --- the store, on both databases ----------------------------------------------------------------------
-
-
-@pytest.fixture(params=BACKENDS)
-def store(request, tmp_path):
-    with database_url(request.param, tmp_path) as location:
-        opened = JobStore(location, synchronous="NORMAL")
-        yield opened
-        opened.close()
 
 
 FILES = [Artifact("trials.csv", "text/csv", b"a,b\n1,2\n"), Artifact("bands.png", "image/png", PNG_SIGNATURE + bytes(range(256)))]

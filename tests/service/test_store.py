@@ -175,7 +175,7 @@ def test_a_store_made_before_names_and_outcomes_gains_them_with_outcomes_of_fini
     path = tmp_path / "before-labels.sqlite3"
     store = JobStore(path, synchronous="NORMAL")
     with store.engine.begin() as db:  # back to revision 0001: what a store of the previous release holds
-        for table in ("job_tags", "artifacts"):
+        for table in ("job_tags", "artifacts", "experiment_trials", "experiment_work"):
             db.exec_driver_sql(f"DROP TABLE {table}")
         for index in ("jobs_by_name", "jobs_by_outcome"):
             db.exec_driver_sql(f"DROP INDEX {index}")
@@ -315,3 +315,22 @@ def test_two_processes_claiming_at_once_never_take_the_same_job_and_respect_the_
     finally:
         for store in stores:
             store.close()
+
+
+def test_the_migrations_build_exactly_the_tables_the_store_queries(url):
+    """Alembic's own comparison of the migrated database with service/storage/tables.py: a table, column,
+    index or key that a migration forgot (or added) is a difference."""
+    from alembic.autogenerate import compare_metadata
+    from alembic.migration import MigrationContext
+
+    from service.storage.engine import open_engine
+    from service.storage.tables import metadata
+
+    engine = open_engine(url)
+    try:
+        migrate.upgrade(engine)
+        with engine.connect() as connection:
+            differences = compare_metadata(MigrationContext.configure(connection), metadata)
+    finally:
+        engine.dispose()
+    assert differences == []
