@@ -1,5 +1,5 @@
 """A local cluster for the broker backend's tests: a fresh PostgreSQL schema, a fresh RabbitMQ virtual
-host, API processes (``keepout serve``) and Celery workers (``keepout worker``) as real processes.
+host (or Redis database), API processes (``keepout serve``) and Celery workers (``keepout worker``) as real processes.
 
 Each test module gets its own schema and vhost, so runs (and engineers sharing the servers) never see
 each other's jobs or messages. In CI (``CI=true``) a server that does not answer fails the tests.
@@ -31,6 +31,13 @@ def _rabbitmqctl(*args: str) -> None:
     subprocess.run(["rabbitmqctl", *args], check=True, capture_output=True, timeout=60)
 
 
+def _unavailable(reason: str) -> None:
+    """A server the test needs does not answer: a failure in CI, which must run the cluster tests; a skip elsewhere."""
+    if os.environ.get("CI") == "true":
+        pytest.fail(f"{reason}; CI must run the cluster tests")
+    pytest.skip(reason)
+
+
 @contextmanager
 def rabbitmq_vhost() -> Iterator[str]:
     """The broker URL of a new virtual host of the local RabbitMQ, deleted afterwards."""
@@ -39,14 +46,38 @@ def rabbitmq_vhost() -> Iterator[str]:
         _rabbitmqctl("add_vhost", vhost)
         _rabbitmqctl("set_permissions", "-p", vhost, "guest", ".*", ".*", ".*")
     except (OSError, subprocess.SubprocessError) as error:
-        reason = f"no local RabbitMQ to make a virtual host on ({type(error).__name__})"
-        if os.environ.get("CI") == "true":
-            pytest.fail(f"{reason}; CI must run the cluster tests")
-        pytest.skip(reason)
+        _unavailable(f"no local RabbitMQ to make a virtual host on ({type(error).__name__})")
     try:
         yield f"{RABBITMQ_URL}/{vhost}"
     finally:
         subprocess.run(["rabbitmqctl", "delete_vhost", vhost], capture_output=True, timeout=60)
+
+
+REDIS_URL = os.environ.get("KEEPOUT_TEST_REDIS_URL", "redis://127.0.0.1:6379")
+_REDIS_DATABASES = range(1, 16)  # 0 is left to whoever else uses the server
+
+
+@contextmanager
+def redis_database() -> Iterator[str]:
+    """The broker URL of an empty database of the local Redis, emptied again afterwards."""
+    import redis
+
+    try:
+        for number in _REDIS_DATABASES:
+            client = redis.Redis.from_url(f"{REDIS_URL}/{number}", socket_timeout=5)
+            # Taken for this test by a key of its own, so two test runs never share a database.
+            if client.set("keepout-test-owner", uuid.uuid4().hex, nx=True) and client.dbsize() == 1:
+                break
+            client.close()
+        else:
+            pytest.fail("every test database of the local Redis is in use")
+    except redis.exceptions.ConnectionError as error:
+        _unavailable(f"no local Redis at {REDIS_URL} ({type(error).__name__})")
+    try:
+        yield f"{REDIS_URL}/{number}"
+    finally:
+        client.flushdb()
+        client.close()
 
 
 @dataclass
@@ -119,11 +150,15 @@ class Cluster:
             server.stop()
 
 
+BROKERS = ("rabbitmq", "redis")
+
+
 @contextmanager
-def cluster(root: Path, **settings: str) -> Iterator[Cluster]:
-    """A fresh store and broker; the API processes and workers the test starts are stopped at the end."""
+def cluster(root: Path, broker: str = "rabbitmq", **settings: str) -> Iterator[Cluster]:
+    """A fresh store and broker (a RabbitMQ virtual host, or a Redis database); the API processes and
+    workers the test starts are stopped at the end."""
     root.mkdir(parents=True, exist_ok=True)
-    with postgres_schema() as database_url, rabbitmq_vhost() as broker_url:
+    with postgres_schema() as database_url, (rabbitmq_vhost() if broker == "rabbitmq" else redis_database()) as broker_url:
         env = {"KEEPOUT_API_KEY": API_KEY, "KEEPOUT_DATABASE_URL": database_url, "KEEPOUT_BROKER_URL": broker_url,
                "KEEPOUT_LOG_LEVEL": "info", **settings}
         running = Cluster(root=root, env=env)

@@ -84,7 +84,8 @@ def test_a_cancelled_learn_stops_by_the_flag_in_the_store(fresh_cluster):
         assert worker.children() == pool_processes, "the flag stopped the run: no process was killed"
 
 
-def test_kill9_of_a_worker_running_a_learn_delivers_it_again_and_it_succeeds(fresh_cluster):
+def test_kill9_of_a_worker_running_a_learn_delivers_it_again_and_it_succeeds(any_broker_cluster):
+    fresh_cluster = any_broker_cluster
     api = fresh_cluster.server()
     doomed = fresh_cluster.worker(queues="big")
     with api.client(api_key=API_KEY) as client:
@@ -121,3 +122,61 @@ def test_batched_small_solves_each_run_once_and_carry_their_own_outcome(tmp_path
         assert [job["outcome"] for job in done] == ["infeasible" if n % 5 == 0 else "solved" for n in range(12)]
         assert "keepout.run_batch[" in worker.log(), "the jobs travelled several per message"
         assert all(attempts(running, job_id) == 1 for job_id in ids)
+
+
+def _trial_claims(cluster, job_id: str) -> list[tuple[int, str, str, int]]:
+    """(index, status, worker, attempts) of each of the job's shared trials."""
+    engine = sa.create_engine(cluster.env["KEEPOUT_DATABASE_URL"])
+    with engine.connect() as db:
+        rows = db.execute(sa.text("SELECT trial_index, status, claim, attempts FROM experiment_trials WHERE job_id = :id "
+                                  "ORDER BY trial_index"), {"id": job_id}).all()
+    engine.dispose()
+    return [(index, status, (claim or "").rsplit(":", 1)[0], attempts) for index, status, claim, attempts in rows]
+
+
+def _coordinator(cluster, job_id: str) -> str:
+    engine = sa.create_engine(cluster.env["KEEPOUT_DATABASE_URL"])
+    with engine.connect() as db:
+        claim = db.execute(sa.text("SELECT claim FROM jobs WHERE id = :id"), {"id": job_id}).scalar_one()
+    engine.dispose()
+    return claim.rsplit(":", 1)[0]
+
+
+def test_an_experiment_fans_out_over_two_workers_trial_by_trial_and_a_helper_killed_mid_trial_loses_nothing(tmp_path):
+    from tests.cluster.cluster import cluster
+
+    # A short lease, so the killed helper's trial is taken over within the test's patience.
+    with cluster(tmp_path, KEEPOUT_LEASE_S="6", KEEPOUT_HEARTBEAT_S="1") as running:
+        api = running.server()
+        running.worker(queues="big")
+        running.worker(queues="big")
+        with api.client(api_key=API_KEY) as client:
+            body = {"kind": "noise", "noise_levels_m": [0.0, 5.0], "trials_per_level": 6, "seed": 11}
+            job = submit(client, "/v1/experiments", body)["id"]
+            progress: list[float] = []
+            deadline = time.monotonic() + EVENT_TIMEOUT_S
+            helper_trial = None
+            while helper_trial is None:  # wait until a worker other than the job's own runs one of its trials
+                state = client.get(f"/v1/jobs/{job}").json()
+                assert state["status"] in ("queued", "running"), f"the experiment ended before a helper ran a trial: {state}"
+                progress.append(state["progress"])
+                if state["status"] == "running":
+                    coordinator = _coordinator(running, job)
+                    helper_trial = next((t for t in _trial_claims(running, job) if t[1] == "running" and t[2] != coordinator), None)
+                assert time.monotonic() < deadline, f"no helper took a trial:\n{running.workers[1].log()[-3000:]}"
+                time.sleep(0.05)
+            os.kill(int(helper_trial[2].rsplit(".", 1)[1]), signal.SIGKILL)  # the helper's pool process, mid-trial
+            while (state := client.get(f"/v1/jobs/{job}").json())["status"] in ("queued", "running"):
+                progress.append(state["progress"])
+                assert time.monotonic() < deadline + EVENT_TIMEOUT_S, f"the experiment did not finish: {state}"
+                time.sleep(0.05)
+            assert state["status"] == "succeeded", state
+            result = client.get(state["links"]["result"]).json()
+            assert (result["trials_done"], result["trials_total"]) == (12, 12)
+            assert progress == sorted(progress) and len(set(progress)) >= 3, progress
+            claims = _trial_claims(running, job)
+            assert [t[1] for t in claims] == ["done"] * 12
+            assert len({t[2] for t in claims}) >= 2, claims  # run by more than the job's own worker
+            taken_over = claims[helper_trial[0]]
+            assert taken_over[3] == 2 and taken_over[2] != helper_trial[2], (helper_trial, taken_over)
+            assert attempts(running, job) == 1, "the experiment itself ran once: only the killed trial ran again"
