@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
+from core.forward.conditioning import stationarity_floors
 from core.model.game import GameParameters, GameShape
 from core.model.indices import indices_for
 
@@ -34,13 +35,30 @@ class KKTReport:
     dual_infeasibility: float  # most negative hyperplane multiplier, relative to the multipliers' scale
     complementarity: float  # max |mu * H| and |nu * slack|, relative like stationarity
     margins: np.ndarray | None = field(default=None, repr=False)  # (C, K) H_{c,k}, as checked
+    # Per robot (N,): its stationarity, and the floor rounding sets it (core/forward/conditioning.py).
+    stationarity_by_robot: np.ndarray | None = field(default=None, repr=False)
+    stationarity_floors: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def residual(self) -> float:
         return max(self.stationarity, self.primal_infeasibility_m, self.dual_infeasibility, self.complementarity)
 
     def is_optimal(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> bool:
-        return self.residual <= tolerance
+        """Every residual at most ``tolerance``; a robot's stationarity may instead be at most its floor,
+        where rounding alone reads more than ``tolerance`` (any double-precision answer would)."""
+        if max(self.primal_infeasibility_m, self.dual_infeasibility, self.complementarity) > tolerance:
+            return False
+        if self.stationarity <= tolerance:
+            return True
+        if self.stationarity_by_robot is None or self.stationarity_floors is None:
+            return False
+        return bool(np.all(self.stationarity_by_robot <= np.maximum(tolerance, self.stationarity_floors)))
+
+    def robots_at_floor(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> list[int]:
+        """The robots whose stationarity passes only by their rounding floor."""
+        if self.stationarity_by_robot is None:
+            return []
+        return [int(r) for r in np.flatnonzero(self.stationarity_by_robot > tolerance)]
 
 
 def hyperplane_normals(shape: GameShape, params: GameParameters) -> np.ndarray:
@@ -80,7 +98,8 @@ def kkt_report(
         index.ego, index.obstacle, normals, np.ascontiguousarray(margins), params.koz_radius,
         shape.goal_cost == "running",
     )
-    return KKTReport(stationarity, primal, dual, complementarity, margins)
+    return KKTReport(float(stationarity.max(initial=0.0)), primal, dual, complementarity, margins,
+                     stationarity_by_robot=stationarity, stationarity_floors=stationarity_floors(shape, params))
 
 
 @njit(cache=True, error_model="numpy", inline="always")
@@ -147,7 +166,7 @@ def _kkt_terms(states, controls, mu, nu, a_matrix, b_matrices, initial_states, g
                     low += sum_error + product_error + costate_low[r, k + 1, i] * a_matrix[i, j]
                 costate[r, k, j], costate_low[r, k, j] = _exact_sum(high, low)
     # Stationarity in u: grad_u J^r - B' lam_{k+1} + nu_k = 0, relative to the largest of its terms per robot.
-    stationarity, complementarity = 0.0, 0.0
+    stationarity, complementarity = np.zeros(n), 0.0
     pushed = np.zeros((steps, d))  # B' lam_{k+1} of the robot at hand, high + low
     pushed_low = np.zeros((steps, d))
     for r in range(n):
@@ -166,7 +185,7 @@ def _kkt_terms(states, controls, mu, nu, a_matrix, b_matrices, initial_states, g
             for j in range(d):
                 difference, error = _exact_sum(2 * control_weight[r] * controls[r, k, j] * scale, -pushed[k, j])
                 residual = (difference + nu[r, k, j]) + (error - pushed_low[k, j])
-                stationarity = max(stationarity, abs(residual) / term_size)
+                stationarity[r] = max(stationarity[r], abs(residual) / term_size)
                 limit = max_thrust[r]
                 gap = max(nu[r, k, j], 0.0) * (limit - controls[r, k, j]) + max(-nu[r, k, j], 0.0) * (limit + controls[r, k, j])
                 complementarity = max(complementarity, abs(gap) / term_size)

@@ -10,16 +10,14 @@ import numpy as np
 
 from core.errors import SolverFaultError
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE, hyperplane_margins
+from core.forward.conditioning import MAX_STATIONARITY_FLOOR, ROUNDING, goal_conditioning
 from core.forward.diagnosis import goal_misses, infeasibility_message, likely_causes, violations_from_slacks
 from core.forward.pipeline import Equilibrium, solve_game, unpack
 from core.forward.solvers.shape_solvers import solvers_for
 from core.forward.template import build_template
+from core.model.game import GameParameters, GameShape
 from core.model.scenario import as_scenario, game_parameters, game_shape
 from schemas import Diagnostics, HyperplaneReport, RobotTrajectory, Scenario, SolveResult, SolverPath
-
-# Above this ratio of goal to thrust curvature, double precision cannot resolve the thrust
-# gradients next to the goal gradients (the paper's ratio is 4e8; 4e11 still solved, 4e12 did not).
-CONDITIONING_LIMIT = 1e12
 
 
 def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveResult:
@@ -37,7 +35,7 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
     except SolverFaultError as fault:
         return SolveResult(
             status="failed",
-            message=f"Solver fault: {fault}: {'; '.join(fault.notes)}.{_conditioning_hint(scenario)}",
+            message=f"Solver fault: {fault}: {'; '.join(fault.notes)}.{_conditioning_hint(scenario, shape, params)}",
             diagnostics=Diagnostics(solver=None, notes=fault.notes, solve_ms=(time.perf_counter() - started) * 1e3),
         )
     if outcome.equilibrium is not None:
@@ -79,16 +77,33 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
     return result
 
 
-def _conditioning_hint(scenario: Scenario) -> str:
-    """Name the likely cause when goal and thrust weights differ by so much that no solver can resolve both."""
-    travel_m = max(max(abs(a - b) for a, b in zip(r.position_m, r.goal_m, strict=True)) for r in scenario.robots)
-    goal = scenario.cost.goal_weight * max(travel_m, 1.0) ** 2
-    thrust = min(r.control_weight * r.max_thrust_n**2 for r in scenario.robots)
-    ratio = goal / thrust
-    if ratio < CONDITIONING_LIMIT:
+def _conditioning_hint(scenario: Scenario, shape: GameShape, params: GameParameters) -> str:
+    """Name the likely cause when a robot's goal and thrust curvatures differ by so much that rounding
+    alone reads its stationarity above the acceptance tolerance (core/forward/conditioning.py)."""
+    kappa = goal_conditioning(shape, params)
+    worst = int(np.argmax(kappa))
+    floor = ROUNDING * kappa[worst]
+    if floor <= ACCEPTANCE_TOLERANCE:
         return ""
-    return (f" The weights are badly conditioned: goal_weight*travel^2 / (control_weight*max_thrust_n^2) = {ratio:.1e}"
-            f" (above {CONDITIONING_LIMIT:.0e}); bring goal_weight and control_weight closer together.")
+    verdict = (f"above the {MAX_STATIONARITY_FLOOR:.0e} the check ever accepts" if floor > MAX_STATIONARITY_FLOOR
+               else "an answer is accepted at that floor, but none reached it")
+    return (f" The weights are badly conditioned for this horizon: robot {scenario.robots[worst].id}'s goal curvature in its"
+            f" thrusts is {kappa[worst]:.1e} times the thrusts' own (goal_weight / control_weight, growing with dt_s and"
+            f" steps), so rounding alone reads its stationarity at {floor:.1e} of its terms and {verdict};"
+            f" lower goal_weight or raise control_weight by about {floor / ACCEPTANCE_TOLERANCE:.0e}, or shorten dt_s.")
+
+
+def _floor_note(scenario: Scenario, eq: Equilibrium) -> list[str]:
+    """A note for each robot whose stationarity passed by its rounding floor rather than the tolerance."""
+    at_floor = eq.kkt.robots_at_floor()
+    if not at_floor:
+        return []
+    floors, stationarity = eq.kkt.stationarity_floors, eq.kkt.stationarity_by_robot
+    assert floors is not None and stationarity is not None
+    kappa = goal_conditioning(eq.shape, eq.params)
+    return [f"robot {scenario.robots[r].id}: stationarity {stationarity[r]:.1e} accepted within its rounding floor"
+            f" {floors[r]:.1e} (its goal curvature in its thrusts is {kappa[r]:.1e} times the thrusts' own)"
+            for r in at_floor]
 
 
 def _times(scenario: Scenario) -> list[float]:
@@ -159,7 +174,7 @@ def _solved_result(scenario: Scenario, eq: Equilibrium, path: SolverPath, notes:
             min_separation_m=min_separation_m(eq.states, d),
             min_planar_separation_m=min_planar_separation_m(eq.states) if d == 3 else None,
             solver=path,
-            notes=notes,
+            notes=notes + _floor_note(scenario, eq),
             iterations=eq.solution.iterations,
             solve_ms=(time.perf_counter() - started) * 1e3,
         ),

@@ -60,7 +60,7 @@ def _ids(cases):
 # Everyday: a few cheap horizons where earlier kernels stopped (K = 76, 88: Mehrotra's corrector held
 # a thrust bound in place; 185: a cycle), and the long ones against IPOPT's recorded objectives.
 EVERYDAY = [(76, ROTATING), (88, ROTATING), (185, ROTATING), (300, ROTATING), (1000, ROTATING),
-            (2000, ROTATING), (300, FIXED), (1000, FIXED)]
+            (2000, ROTATING), (300, FIXED), (1000, FIXED), (2000, FIXED)]
 
 
 @pytest.mark.parametrize("steps, rotation_rate", EVERYDAY, ids=_ids(EVERYDAY))

@@ -104,7 +104,7 @@ def test_a_range_of_goal_weights_is_solved_to_the_kkt_tolerance(goal_weight):
 def badly_conditioned_scenario() -> dict:
     scenario = paper_scenario()
     for robot in scenario["robots"]:
-        robot["control_weight"] = 1e-8  # goal/thrust curvature ratio 4e12
+        robot["control_weight"] = 1e-8  # goal curvature in the thrusts 3.6e11 times the thrusts' own
     return scenario
 
 
@@ -123,7 +123,7 @@ def test_when_no_path_answers_the_result_is_failed_with_every_verdict(monkeypatc
     _every_path_failing(monkeypatch)
     result = core.solve(badly_conditioned_scenario())
     assert result.status == "failed" and result.diagnostics.solver is None
-    assert "badly conditioned" in result.message and "4.0e+12" in result.message
+    assert "badly conditioned" in result.message and "robot r1's goal curvature in its thrusts is 3.6e+11" in result.message
     # Every path was tried and each one's verdict is kept, in order.
     assert [note.split(" ")[0] for note in result.diagnostics.notes] == ["riccati-ipm", "piqp", "piqp-unscaled", "ipopt"]
     assert all(note in result.message for note in result.diagnostics.notes)

@@ -1,0 +1,105 @@
+"""The rounding floor of stationarity (core/forward/conditioning.py), checked against the exact condition
+number of a robot's cost in its thrusts, and the answers it lets through against the closed-form optimum."""
+
+import numpy as np
+import pytest
+
+import core
+from core.forward.acceptance import ACCEPTANCE_TOLERANCE
+from core.forward.conditioning import MAX_STATIONARITY_FLOOR, goal_conditioning
+from core.model.scenario import as_scenario, game_parameters, game_shape
+from tests.builders import paper_scenario, reference_scenario
+
+
+def _free_paper(**changes) -> dict:
+    """The paper scenario without its hyperplane: each robot's own box-constrained LQ problem."""
+    scenario = paper_scenario()
+    scenario.update(changes)
+    scenario["hyperplanes"] = []
+    return scenario
+
+
+def _condensed(scenario: dict, robot: int):
+    """Robot's cost in its thrusts u (stacked by step): Phi maps u to the positions its goal cost reads,
+    built column by column from unit thrusts pushed through the dynamics; the cost's Hessian is
+    2 control_weight I + 2 goal_weight Phi'Phi, with b the positions' miss when it coasts."""
+    checked = as_scenario(scenario)
+    shape, params = game_shape(checked), game_parameters(checked)
+    a, b, d, steps = params.state_matrix, params.input_matrices[robot], shape.dims, shape.steps
+    read = range(1, steps + 1) if shape.goal_cost == "running" else [steps]
+    phi = np.zeros((len(read) * d, steps * d))
+    for column in range(steps * d):
+        u = np.zeros(steps * d)
+        u[column] = 1.0
+        x, row = np.zeros(2 * d), 0
+        for k in range(steps):
+            x = a @ x + b @ u[k * d:(k + 1) * d]
+            if k + 1 in read:
+                phi[row:row + d, column] = x[:d]
+                row += d
+    x, coast = params.initial_states[robot].copy(), []
+    for k in range(steps):
+        x = a @ x
+        if k + 1 in read:
+            coast.append(x[:d] - params.goals[robot])
+    return shape, params, phi, np.concatenate(coast)
+
+
+@pytest.mark.parametrize("scenario", [paper_scenario(), _free_paper(dt_s=100.0), _free_paper(steps=300),
+                                      reference_scenario(6)], ids=["paper", "dt-100", "K-300", "reference-running"])
+def test_the_bound_holds_the_exact_curvature_ratio_within_the_rank(scenario):
+    shape, params, phi, _ = _condensed(scenario, 0)
+    weight, thrust = params.goal_weight[0], params.control_weight[0]
+    hessian = 2 * thrust * np.eye(phi.shape[1]) + 2 * weight * phi.T @ phi
+    exact = np.linalg.eigvalsh(hessian).max() / (2 * thrust)
+    bound = goal_conditioning(shape, params)[0]
+    # The Frobenius norm bounds the largest singular value from above by at most the rank.
+    assert exact * (1 - 1e-6) <= bound <= np.linalg.matrix_rank(phi) * exact
+    if shape.goal_cost == "terminal":  # Phi'Phi is singular: the ratio is the condition number itself
+        # (to 1%: at a ratio of 4e13 numpy reads the smallest singular value only that closely)
+        assert np.linalg.cond(hessian) == pytest.approx(exact, rel=1e-2)
+
+
+def test_a_long_step_plan_is_accepted_at_its_floor_and_is_the_closed_form_optimum():
+    """dt 100 s without a plane: the goal is met to ~1e-10 m, and rounding alone reads robot r1's
+    stationarity at ~4e-3 of its terms (the paper's set-up: 4e-9). The answer passes by that floor,
+    says so, and is the optimum of the unconstrained LQ problem (no thrust saturates)."""
+    scenario = _free_paper(dt_s=100.0)
+    result = core.solve(scenario)
+    assert result.status == "solved", result.message
+    assert result.diagnostics.kkt_residual > ACCEPTANCE_TOLERANCE  # the floor, not the tolerance, passed it
+    assert any("robot r1: stationarity" in note and "rounding floor" in note for note in result.diagnostics.notes)
+    for robot, answer in enumerate(result.robots):
+        _, params, phi, coast = _condensed(scenario, robot)
+        assert np.abs(answer.thrust_n).max() < 0.5 * params.max_thrust[robot]
+        weight, thrust = params.goal_weight[robot], params.control_weight[robot]
+        # min w |Phi u + coast|^2 + r |u|^2 as a least-squares problem, solved by SVD (backward stable).
+        stacked = np.vstack([np.sqrt(weight) * phi, np.sqrt(thrust) * np.eye(phi.shape[1])])
+        target = np.concatenate([-np.sqrt(weight) * coast, np.zeros(phi.shape[1])])
+        optimum = np.linalg.lstsq(stacked, target, rcond=None)[0]
+        thrusts = np.asarray(answer.thrust_n).ravel()
+        assert np.abs(thrusts - optimum).max() <= 1e-6 * np.abs(optimum).max()
+        cost = weight * np.sum((phi @ thrusts + coast) ** 2) + thrust * np.sum(thrusts**2)
+        best = weight * np.sum((phi @ optimum + coast) ** 2) + thrust * np.sum(optimum**2)
+        assert cost == pytest.approx(best, rel=1e-9)
+
+
+def test_a_floor_beyond_the_cap_is_a_failure_that_names_the_robot_and_the_remedy():
+    """dt 400 s: rounding alone reads stationarity ~0.7 of its terms, far above the 1e-3 the check ever
+    accepts; the answer is 'failed' (never 'solved'), and the message says which robot and what to change."""
+    scenario = _free_paper(dt_s=400.0)
+    checked = as_scenario(scenario)
+    kappa = goal_conditioning(game_shape(checked), game_parameters(checked))
+    assert kappa.max() * np.finfo(float).eps / 2 > MAX_STATIONARITY_FLOOR
+    result = core.solve(scenario)
+    assert result.status == "failed"
+    assert f"robot r1's goal curvature in its thrusts is {kappa[0]:.1e}" in result.message
+    assert "lower goal_weight or raise control_weight" in result.message
+    assert len(result.message.encode()) <= 2048
+
+
+def test_well_conditioned_games_keep_the_plain_tolerance():
+    """The paper's set-up is ~1e5 below any floor: its check is the plain 1e-6, and no note is added."""
+    result = core.solve(paper_scenario())
+    assert result.status == "solved" and result.diagnostics.kkt_residual <= ACCEPTANCE_TOLERANCE
+    assert not any("rounding floor" in note for note in result.diagnostics.notes)
