@@ -79,10 +79,10 @@ SWEEP = ([(k, ROTATING) for k in range(76, 94)]
 # Horizons the fast path does not yet answer within the acceptance tolerance (the pipeline answers
 # them by PIQP or IPOPT): with the rotating plane 13 of K = 1..2000 (768, 771, 772, 936, 943, 1441,
 # 1520, 1522, 1524, 1526, 1605, 1607, 1612) stop with a non-finite Newton step once the barrier terms
-# outgrow double precision, before an iterate comes near convergence; with a fixed plane the
-# answer's stationarity reads 1.0-1.8e-6 at some K from ~600 on (2000 among them). Strict: the
-# day they pass, this list must shrink.
-KNOWN_GAPS = [(768, ROTATING), (936, ROTATING), (1520, ROTATING), (2000, FIXED)]
+# outgrow double precision, before an iterate comes near convergence. (With a fixed plane, the
+# stationarity of 1.0-1.8e-6 some K from ~600 on read is within their rounding floor, ~1e-3 at
+# K = 2000: core/forward/conditioning.py.) Strict: the day they pass, this list must shrink.
+KNOWN_GAPS = [(768, ROTATING), (936, ROTATING), (1520, ROTATING)]
 
 
 @pytest.mark.reliability
