@@ -49,6 +49,7 @@ class TrialCounts:
     errors: list[tuple[int, str]]  # (index, what it raised)
     lost: list[int]  # running under a lapsed lease, with no claims left: its worker died each time
     stale: int  # running under a lapsed lease (the lost among them)
+    dropped: int  # left unrun by a run that stopped early
 
     @property
     def settled(self) -> bool:
@@ -57,8 +58,8 @@ class TrialCounts:
 
     @property
     def settled_when_stopping(self) -> bool:
-        """Nothing still being run by a live worker."""
-        return self.pending == 0 and self.running == self.stale
+        """Nothing still being run by a live worker (what is pending is left unrun)."""
+        return self.running == self.stale
 
 
 class TrialStore:
@@ -110,12 +111,15 @@ class TrialStore:
                        .values(status="running", claim=token, heartbeat_at=time.time(), attempts=_T.attempts + 1))
         return ClaimedTrial(row[0], row[1], Trial(row[2], row[3], row[4]), token)
 
-    def heartbeat(self, claims: Sequence[str]) -> None:
-        """Renew the leases of the trials these claims are running."""
-        if claims:
+    def heartbeat(self, claimed: Sequence[ClaimedTrial]) -> None:
+        """Renew the leases of these claimed trials (each found by its key, so the write lock is held briefly)."""
+        if claimed:
             with self.store.transaction() as db:
-                db.execute(experiment_trials.update().where(_T.claim.in_(list(claims)), _T.status == "running")
-                           .values(heartbeat_at=time.time()))
+                for trial in claimed:
+                    db.execute(experiment_trials.update()
+                               .where(_T.job_id == trial.job_id, _T.trial_index == trial.index, _T.claim == trial.claim,
+                                      _T.status == "running")
+                               .values(heartbeat_at=time.time()))
 
     def finish(self, claimed: ClaimedTrial, row_json: str, *, error: bool = False) -> bool:
         """Store a trial's row (or, with ``error``, what it raised); False if the trial is no longer this claim's."""
@@ -134,17 +138,25 @@ class TrialStore:
                                                                             _T.heartbeat_at < stale_before)).all()
         return TrialCounts(total=sum(by_status.values()), done=by_status.get("done", 0), pending=by_status.get("pending", 0),
                            running=by_status.get("running", 0), errors=[(i, text or "") for i, text in errors],
-                           lost=[index for index, attempts in stale if attempts >= max_attempts], stale=len(stale))
+                           lost=[index for index, attempts in stale if attempts >= max_attempts], stale=len(stale),
+                           dropped=by_status.get("dropped", 0))
 
     def rows(self, job_id: str) -> list[str]:
         """The done trials' rows (JSON), in trial order."""
         with self.store.reading() as db:
             return list(db.execute(sa.select(_T.row).where(_T.job_id == job_id, _T.status == "done").order_by(_T.trial_index)).scalars())
 
-    def drop_pending(self, job_id: str) -> None:
-        """A run that stops early: its trials not yet started are left unrun (reopened if the same run resumes)."""
+    def drop_pending(self, job_id: str, job_claim: str) -> None:
+        """A run that stops early: its trials not yet started are left unrun (reopened if the same run resumes).
+        Fenced on the job's claim: a run superseded by another (its lease lapsed) leaves the new run's trials alone."""
+        ours = sa.exists().where(jobs.c.id == job_id, jobs.c.claim == job_claim)
         with self.store.transaction() as db:
-            db.execute(experiment_trials.update().where(_T.job_id == job_id, _T.status == "pending").values(status="dropped"))
+            db.execute(experiment_trials.update().where(_T.job_id == job_id, _T.status == "pending", ours).values(status="dropped"))
+
+    def reopen_dropped(self, job_id: str) -> None:
+        """Trials another run left unrun, for this run to finish."""
+        with self.store.transaction() as db:
+            db.execute(experiment_trials.update().where(_T.job_id == job_id, _T.status == "dropped").values(status="pending"))
 
     def has_open(self) -> bool:
         """Whether a running job has a trial waiting for a worker: a read, for idle workers' polls."""

@@ -680,7 +680,7 @@ def run_job(job: ClaimedJob, store: JobStore, config: WorkerConfig, *, on_stall:
             sharing = None
             if ask_for_help is not None and config.experiment_helpers > 0:
                 helpers = functools.partial(_capped, ask_for_help, job.id, config.experiment_helpers)
-                sharing = SharedTrials(TrialStore(store), job.id, job.claim.rsplit(":", 1)[0], config.trial_leases(), helpers)
+                sharing = SharedTrials(TrialStore(store), job.id, job.claim, config.trial_leases(), helpers)
             experiment = experiment_jobs.run(model, _ProgressReporter(store, job.claim), recordings=config.recordings,
                                              recording_timeout_s=config.recording_timeout_s,
                                              deadline=began + config.experiment_budget_s(job.cost), trial_runner=sharing)

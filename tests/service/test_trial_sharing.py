@@ -17,7 +17,8 @@ import sqlalchemy as sa
 from pydantic import BaseModel
 
 from core.experiments.trials import Trial, run_trials, trials_of
-from service.storage.tables import experiment_trials
+from service.storage.errors import StorageError
+from service.storage.tables import experiment_trials, jobs
 from service.store import JobStore
 from service.trial_sharing import Leases, SharedTrials, TrialFailed, help_with_trials, resolve, work_of
 from service.trial_store import TrialStore
@@ -70,8 +71,13 @@ def _running_job(store: JobStore, worker: str = "coordinator") -> str:
     return job.id
 
 
-def _coordinator(store: JobStore, job_id: str, announce=lambda count: None) -> SharedTrials:
-    return SharedTrials(TrialStore(store), job_id, "coordinator", LEASES, announce, modules=HERE)
+def _job_claim(store: JobStore, job_id: str) -> str:
+    with store.reading() as db:
+        return db.execute(sa.select(jobs.c.claim).where(jobs.c.id == job_id)).scalar_one()
+
+
+def _coordinator(store: JobStore, job_id: str, announce=lambda count: None, trials: TrialStore | None = None) -> SharedTrials:
+    return SharedTrials(trials or TrialStore(store), job_id, _job_claim(store, job_id), LEASES, announce, modules=HERE)
 
 
 def _helper(store: JobStore, name: str, job_id: str, results: list) -> threading.Thread:
@@ -203,7 +209,110 @@ def test_only_module_level_functions_of_the_allowed_modules_and_pydantic_configs
         work_of(lambda config, trial: {}, Config(), HERE)
     with pytest.raises(TypeError, match="pydantic model"):
         work_of(trial_row, {"offset": 1}, HERE)
-    for name in ("os:system", "builtins:eval", "core.experimentsX.evil:run", "core.experiments.trials"):
+    for name in ("os:system", "builtins:eval", "core.experimentsX.evil:run", "core.experiments.trials",
+                 # what a module of core.experiments imports, or reaches through an attribute, is not its own
+                 "core.experiments.run:import_module", "core.experiments.artifacts:Path.write_text",
+                 "core.experiments.trials:np.load", "core.experiments.trials:no_such_function"):
         with pytest.raises(TrialFailed, match="is not something a shared trial may call"):
             resolve(name)
     assert resolve("core.experiments.trials:trials_of") is trials_of
+    # A config type is a pydantic model defined in its module, and nothing else is.
+    assert resolve("tests.service.test_trial_sharing:Config", HERE, model=True) is Config
+    for name in ("tests.service.test_trial_sharing:trial_row", "tests.service.test_trial_sharing:BaseModel",
+                 "tests.service.test_trial_sharing:Leases"):
+        with pytest.raises(TrialFailed):
+            resolve(name, HERE, model=True)
+
+
+class _Reporter:
+    """A run's progress to the store, unthrottled: a refused report (the job is no longer this claim's)
+    asks the run to stop, as the workers' reporter does."""
+
+    def __init__(self, store: JobStore, claim: str) -> None:
+        self.store, self.claim, self.refused = store, claim, False
+
+    def __call__(self, done: int, total: int) -> None:
+        self.refused = self.refused or not self.store.report_progress(self.claim, done / total, f"{done}/{total}")
+
+
+class _Signalling(TrialStore):
+    """A trial store that says when its run has left its pending trials unrun."""
+
+    def __init__(self, store: JobStore) -> None:
+        super().__init__(store)
+        self.dropped = threading.Event()
+
+    def drop_pending(self, job_id: str, job_claim: str) -> None:
+        super().drop_pending(job_id, job_claim)
+        self.dropped.set()
+
+
+TAKEN_OVER = threading.Event()
+SUPERSEDED_DROPPED: list[threading.Event] = []
+
+
+def paused_then_superseded(config: Config, trial: Trial) -> dict:
+    """The first run's first trial outlasts its job's lease; the second run's first one lasts until the
+    first run has stopped and left what was pending unrun."""
+    me = threading.current_thread().name
+    if me not in STARTED:
+        STARTED.append(me)
+        assert (TAKEN_OVER if me == "first" else SUPERSEDED_DROPPED[0]).wait(EVENT_TIMEOUT_S)
+    return trial_row(config, trial)
+
+
+def test_a_run_that_took_a_job_over_finishes_every_trial_whatever_the_superseded_run_does(store):
+    """The superseded run (its worker paused past its lease) hears it is no longer the job's, stops and
+    leaves its pending trials unrun, in the middle of the new run: the new run still runs all of them."""
+    job = store.submit("experiment", "{}", {})[0]
+    first = store.claim_job(job.id, "first")
+    trials = trials_of(4, 1, 8)
+    first_store = _Signalling(store)
+    TAKEN_OVER.clear()
+    SUPERSEDED_DROPPED[:] = [first_store.dropped]
+    outcomes: dict[str, tuple[list[dict], bool]] = {}
+
+    def run(name: str, claim: str, trial_store: TrialStore) -> None:
+        reporter = _Reporter(store, claim)
+        outcomes[name] = SharedTrials(trial_store, job.id, claim, LEASES, lambda count: None, modules=HERE)(
+            paused_then_superseded, Config(), trials, progress=reporter, should_stop=lambda: reporter.refused)
+
+    threads = [threading.Thread(target=run, args=("first", first.claim, first_store), name="first")]
+    threads[0].start()
+    deadline = time.monotonic() + EVENT_TIMEOUT_S
+    while "first" not in STARTED:
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    second = store.claim_job(job.id, "second", stale_before=time.time() + 1, max_attempts=5)  # the lease lapsed
+    assert second is not None
+    threads.append(threading.Thread(target=run, args=("second", second.claim, TrialStore(store)), name="second"))
+    threads[1].start()
+    TAKEN_OVER.set()
+    for thread in threads:
+        thread.join(EVENT_TIMEOUT_S)
+    assert first_store.dropped.is_set() and outcomes["first"][1] is True
+    rows, stopped = outcomes["second"]
+    expected, _ = run_trials(trial_row, Config(), trials)
+    assert (rows, stopped) == (expected, False)
+
+
+def test_a_stop_whose_first_drop_the_store_refuses_still_ends_with_the_trials_done(store):
+    class Refusing(TrialStore):
+        attempts = 0
+
+        def drop_pending(self, job_id: str, job_claim: str) -> None:
+            self.attempts += 1
+            if self.attempts == 1:
+                raise StorageError("the database is restarting")
+            super().drop_pending(job_id, job_claim)
+
+    job_id = _running_job(store)
+    refusing = Refusing(store)
+    done: list[int] = []
+    rows, stopped = _coordinator(store, job_id, trials=refusing)(
+        trial_row, Config(), trials_of(6, 1, 6), progress=lambda count, total: done.append(count), should_stop=lambda: done[-1] >= 2)
+    assert stopped and refusing.attempts == 2 and [r["repetition"] for r in rows] == [0, 1]
+    with store.reading() as db:
+        left = db.execute(sa.select(experiment_trials.c.status, sa.func.count()).where(experiment_trials.c.job_id == job_id)
+                          .group_by(experiment_trials.c.status)).all()
+    assert dict(left) == {"done": 2, "dropped": 4}
