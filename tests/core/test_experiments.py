@@ -110,3 +110,27 @@ def test_requests_that_would_run_for_hours_are_refused_with_the_field():
         VelocityExperiment(robot_counts=[40])
     with pytest.raises(ValidationError):
         TypeAdapter(ExperimentRequest).validate_python({"kind": "sweep"})
+
+
+def test_an_experiment_in_a_process_still_compiling_the_kernels_waits_for_them(monkeypatch):
+    """A server answers solves by other paths while its Riccati kernels compile; an experiment's trials
+    wait instead, so the same seed gives the same rows (paths and digits) whenever it runs. By order:
+    no trial starts before the kernels are declared ready."""
+    import threading
+
+    from core.forward.solvers import kernels
+
+    ready = threading.Event()
+    monkeypatch.setattr(kernels, "_deferred", True)
+    monkeypatch.setattr(kernels, "_ready", ready)
+    config = VelocityExperiment(robot_counts=[2], velocity_sigmas_m_s=[0.0], trials_per_level=2, seed=5)
+    progress, runs = [], []
+    worker = threading.Thread(target=lambda: runs.append(run_experiment(config, progress=lambda done, total: progress.append(done))))
+    worker.start()
+    worker.join(1.0)
+    assert worker.is_alive() and progress == []  # waiting, with no trial run
+    ready.set()
+    worker.join(60.0)
+    assert not worker.is_alive() and progress == [1, 2]
+    assert runs[0].files["trials.csv"] == run_experiment(config).files["trials.csv"]
+    assert {row["solver"] for row in rows_of(runs[0].files["trials.csv"])} == {"riccati-ipm"}

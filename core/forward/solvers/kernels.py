@@ -31,6 +31,14 @@ def ready() -> bool:
     return _ready.is_set()
 
 
+def wait_until_available(timeout_s: float = 600.0) -> None:
+    """Block until the Riccati path runs (at once unless a background warm-up is still compiling): for
+    work whose answers must not depend on when it ran, such as an experiment's trials. Raises
+    TimeoutError past ``timeout_s`` (a compile takes ~40 s)."""
+    if _deferred and not _ready.wait(timeout_s):
+        raise TimeoutError(f"the Riccati kernels were not ready after {timeout_s:g} s")
+
+
 def load(warm: Callable[[], str], *, background: bool = False, lock_path: Path | None = None) -> threading.Thread | None:
     """Run ``warm`` (compiles or loads the kernels; returns 'compiled' or 'loaded from cache') under the
     lock; in a daemon thread when ``background``, in which case the thread is returned."""
