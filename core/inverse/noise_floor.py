@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import piqp
-from scipy.stats import chi2, f
+from scipy.special import chdtrc, fdtrc
 
 from core.inverse.problem import InverseProblem
 
@@ -76,7 +76,7 @@ def free_fit(problem: InverseProblem) -> FreeFit:
             else:
                 target = target - offset[mask] * weights[:, None] @ demo.base.initial_states[i]
             fit = _box_least_squares(rows, target, n_thrusts, u_max)
-            loss += float(np.sum((rows @ fit - target) ** 2))
+            loss += float(np.sum((np.einsum("ki,i->k", rows, fit) - target) ** 2))
             # Every thrust counts as free, saturated or not: a bound that binds in the free fit may
             # not in the game's, so fewer degrees of freedom would make the F test too eager.
             free += rows.shape[1]
@@ -105,7 +105,11 @@ def _box_least_squares(rows: np.ndarray, target: np.ndarray, n_boxed: int, bound
     solver = piqp.DenseSolver()
     solver.settings.eps_abs = solver.settings.eps_rel = BOX_FIT_TOLERANCE
     solver.settings.num_threads = 1
-    solver.setup(np.asfortranarray(rows.T @ rows), -rows.T @ target, x_l=lower, x_u=-lower)
+    # The products in numpy's own loops (einsum), not BLAS: a robot's thrusts by its observed states
+    # are just enough for OpenBLAS to wake its threads, which then spin for milliseconds beside the
+    # learn on a shared machine (a sigma-5 learn of the paper scenario took a third more CPU so).
+    gram = np.einsum("ki,kj->ij", rows, rows, order="F")
+    solver.setup(gram, -np.einsum("ki,k->i", rows, target), x_l=lower, x_u=-lower)
     solver.solve()
     return np.asarray(solver.result.x)
 
@@ -116,11 +120,13 @@ def fit_test(problem: InverseProblem, game_loss: float, sd_given: bool, floor: F
     if sd_given:
         if m <= p:
             return None
-        return FitTest("chi_square", float(chi2.sf(game_loss, m - p)))
+        # scipy.special's survival functions: what scipy.stats' chi2.sf and f.sf call, without
+        # their argument checks (~0.1 ms a call, and LM tests the fit every iteration).
+        return FitTest("chi_square", float(chdtrc(m - p, game_loss)))
     floor = floor if floor is not None else free_fit(problem)
     q = floor.free_parameters
     if m - q <= 0 or q - p <= 0:
         return None
     free_loss = max(floor.loss, m * SOLVER_ACCURACY_RMS**2)
     statistic = max(game_loss - free_loss, 0.0) / (q - p) / (free_loss / (m - q))
-    return FitTest("f_against_dynamics_fit", float(f.sf(statistic, q - p, m - q)))
+    return FitTest("f_against_dynamics_fit", float(fdtrc(q - p, m - q, statistic)))

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -103,15 +104,15 @@ class DemoModel:
         self.recent.append((np.array(theta, dtype=float), sensitivity))
         del self.recent[:-RECENT_EQUILIBRIA]
 
-    @property
+    @cached_property
     def columns(self) -> tuple[np.ndarray, np.ndarray]:
-        """(columns of p that theta sets, the theta index of each)."""
+        """(columns of p that theta sets, the theta index of each); read only."""
         s = ParameterLayout.for_shape(self.shape).slices
         pairs = [(s["rotation_rate"].start + c, t) for c, t in self.omega_of.items()]
         pairs += [(s["koz_radius"].start + c, t) for c, t in self.rho_of.items()]
         pairs += [(s["initial_state"].start + f, t) for f, t in self.initial_state_of.items()]
         cols, thetas = zip(*pairs, strict=True) if pairs else ((), ())
-        return np.array(cols, dtype=int), np.array(thetas, dtype=int)
+        return _read_only(np.array(cols, dtype=int)), _read_only(np.array(thetas, dtype=int))
 
     def params_at(self, theta: np.ndarray) -> GameParameters:
         # Every array copied (what deepcopy gave, at a tenth of its cost: it ran per forward solve).
@@ -203,9 +204,10 @@ class InverseProblem:
         self.forward_solves = 0  # equilibria solved: by the interior point or from a guessed active set
         self.interior_point_solves = 0  # of forward_solves, those not answered from a guessed active set
 
-    @property
+    @cached_property
     def scales(self) -> np.ndarray:
-        return np.array([e.typical_scale for e in self.entries])
+        """Each entry's typical scale (read only)."""
+        return _read_only(np.array([e.typical_scale for e in self.entries]))
 
     @property
     def n_observations(self) -> int:
@@ -292,6 +294,11 @@ class InverseProblem:
             robot["position_m"] = params.initial_states[i, :d].tolist()
             robot["velocity_m_s"] = params.initial_states[i, d:].tolist()
         return Scenario.model_validate(data)
+
+
+def _read_only(array: np.ndarray) -> np.ndarray:
+    array.setflags(write=False)
+    return array
 
 
 def _observation_arrays(scenario: Scenario, demo: Demonstration, shape: GameShape) -> tuple[np.ndarray, np.ndarray]:

@@ -36,7 +36,7 @@ from core.forward.pipeline import Equilibrium, solve_game, states_from_z, unpack
 from core.forward.shape_cache import SENSITIVITY_BYTES_PER_ENTRY, SHAPE_CACHE, qp_size
 from core.forward.solution import QPSolution, QPStatus
 from core.forward.template import QPTemplate, build_template
-from core.model.game import GameParameters, GameShape
+from core.model.game import GameParameters, GameShape, ParameterLayout
 from core.model.indices import indices_for
 
 # Complementarity is judged on normalized quantities: a gap over the problem's length (or thrust)
@@ -108,6 +108,7 @@ class SensitivityTemplate:
         self.template = template
         # Per instance, so dropping the instance from the shape cache frees its functions too.
         self._jacobians: dict[tuple[int, ...], _Buffered] = {}
+        self._direct: dict[tuple[int, ...], np.ndarray] = {}
         self._qp_data = _Buffered(template.qp_data)
         self._pattern = _QPPattern.of(self._qp_data, template)
 
@@ -125,6 +126,12 @@ class SensitivityTemplate:
         if columns not in self._jacobians:
             self._jacobians[columns] = _Buffered(self._build_jacobians(columns))
         return self._jacobians[columns].dense
+
+    def direct_state_derivative(self, columns: tuple[int, ...]) -> np.ndarray:
+        """d(states)/dp[columns] apart from dz/dp (read only): the same for every equilibrium of the shape."""
+        if columns not in self._direct:
+            self._direct[columns] = _direct_state_derivative(self.template.shape, self.template.layout, columns)
+        return self._direct[columns]
 
     def _build_jacobians(self, columns: tuple[int, ...]) -> ca.Function:
         t = self.template
@@ -186,6 +193,7 @@ class _Buffered:
 
 # Order of a stage's entries in the banded KKT matrix (_solve_on_active_set).
 _THRUST, _BOUND_ROW, _DYNAMICS_ROW, _STATE, _HYPERPLANE_ROW = range(5)
+_KINDS = 5
 
 
 @dataclass(frozen=True)
@@ -205,6 +213,11 @@ class _QPPattern:
     variable_kinds: np.ndarray  # _THRUST or _STATE per entry of z
     n_dynamics_rows: int
     stage_dim: int
+
+    @cached_property
+    def variable_keys(self) -> np.ndarray:
+        """Each entry of z's place in the banded order (_solve_on_active_set): stage * _KINDS + kind."""
+        return np.arange(self.n) // self.stage_dim * _KINDS + self.variable_kinds
 
     @staticmethod
     def of(qp_data: _Buffered, template: QPTemplate) -> _QPPattern:
@@ -250,6 +263,11 @@ class _QPNumbers:
                           sp.csr_matrix((a[pattern.a_csr_order], pattern.a_indices, pattern.a_indptr), shape=(rows, n)),
                           lba, lbx, ubx, pattern.n_dynamics_rows, pattern.stage_dim, pattern)
 
+    @cached_property
+    def boxed(self) -> np.ndarray:
+        """Indices into z of the entries with a (finite) thrust bound."""
+        return np.flatnonzero(np.isfinite(self.ubx))
+
     @property
     def row_stages(self) -> np.ndarray:
         """The stage of each constraint row: that of the last variable it touches."""
@@ -281,11 +299,10 @@ class _Scales:
 
     @staticmethod
     def of(qp: _QPNumbers, z: np.ndarray, lam_a: np.ndarray, lam_x: np.ndarray) -> _Scales:
-        boxed = np.isfinite(qp.ubx)
         grad_f = qp.h @ z + qp.g
         multiplier = max(float(np.abs(grad_f).max(initial=0.0)), float(np.abs(lam_a).max(initial=0.0)),
                          float(np.abs(lam_x).max(initial=0.0)), 1e-300)
-        return _Scales(max(float(np.abs(z).max(initial=0.0)), 1.0), float(np.abs(qp.ubx[boxed]).max(initial=1.0)), multiplier)
+        return _Scales(max(float(np.abs(z).max(initial=0.0)), 1.0), float(np.abs(qp.ubx[qp.boxed]).max(initial=1.0)), multiplier)
 
 
 def _box_gaps(qp: _QPNumbers, z: np.ndarray, boxed: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -300,7 +317,7 @@ def _initial_guess(qp: _QPNumbers, solution: QPSolution) -> tuple[np.ndarray, np
     d = qp.n_dynamics_rows
     margins = np.maximum(qp.hyperplane_margins(solution.z), 0.0) / scales.length
     rows = np.flatnonzero(np.abs(solution.lam_a[d:]) / scales.multiplier > margins)
-    boxed = np.flatnonzero(np.isfinite(qp.ubx))
+    boxed = qp.boxed
     gap, side = _box_gaps(qp, solution.z, boxed)
     binding = np.abs(solution.lam_x[boxed]) / scales.multiplier > np.maximum(gap, 0.0) / scales.thrust
     return rows, boxed[binding], side[binding]
@@ -309,7 +326,7 @@ def _initial_guess(qp: _QPNumbers, solution: QPSolution) -> tuple[np.ndarray, np
 def _fixed_threshold_guess(qp: _QPNumbers, solution: QPSolution) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     d = qp.n_dynamics_rows
     rows = np.flatnonzero(np.abs(solution.lam_a[d:]) > FIXED_THRESHOLD)
-    boxed = np.flatnonzero(np.isfinite(qp.ubx))
+    boxed = qp.boxed
     _, side = _box_gaps(qp, solution.z, boxed)
     binding = np.abs(solution.lam_x[boxed]) > FIXED_THRESHOLD
     return rows, boxed[binding], side[binding]
@@ -327,6 +344,11 @@ class _ActiveSolve:
     z: np.ndarray
     lam_a: np.ndarray  # full length, zero off the active set
     lam_x: np.ndarray
+    # What both _corrections and _degenerate read of this solution, measured once.
+    scales: _Scales
+    margins: np.ndarray  # of the hyperplane rows
+    box_gap: np.ndarray  # per entry of qp.boxed, with the nearer bound's side
+    box_side: np.ndarray
 
 
 def _solve_on_active_set(qp: _QPNumbers, hyperplane_rows, boxes, sides) -> _ActiveSolve:
@@ -350,24 +372,27 @@ def _solve_on_active_set(qp: _QPNumbers, hyperplane_rows, boxes, sides) -> _Acti
     # states, then the hyperplane rows on them. Each row then sits next to the variables it couples
     # (half bandwidth 18 on the paper scenario, against 34 with every row after the stage's
     # variables), and the banded LU's cost goes with the square of the band.
-    d = qp.n_dynamics_rows
-    kinds = np.concatenate([qp.pattern.variable_kinds, np.where(rows < d, _DYNAMICS_ROW, _HYPERPLANE_ROW),
-                            np.full(len(boxes), _BOUND_ROW)])
-    order = np.lexsort((kinds, np.concatenate([np.arange(n) // qp.stage_dim, qp.row_stages[rows], boxes // qp.stage_dim])))
-    solve, regularized = _factorize(triplets, n, m, order)
+    # Sorted by stage, then kind, stably (a radix sort of one small integer key: what np.lexsort on
+    # the pair gives, in a third of its time).
+    kinds = np.concatenate([np.full(d, _DYNAMICS_ROW), np.full(len(rows) - d, _HYPERPLANE_ROW), np.full(len(boxes), _BOUND_ROW)])
+    stages = np.concatenate([qp.row_stages[rows], boxes // qp.stage_dim])
+    order = np.argsort(np.concatenate([qp.pattern.variable_keys, stages * _KINDS + kinds]), kind="stable")
     bounds = np.where(np.asarray(sides) > 0, qp.ubx[boxes], qp.lbx[boxes])
-    w = solve(np.concatenate([-qp.g, qp.lba[rows], bounds]))
+    solve, regularized, w = _factorize(triplets, n, m, order, np.concatenate([-qp.g, qp.lba[rows], bounds]))
     lam_a = np.zeros(qp.a.shape[0])
     lam_a[rows] = w[n:n + len(rows)]
     lam_x = np.zeros(n)
     lam_x[boxes] = w[n + len(rows):]
-    return _ActiveSolve(rows, boxes, np.asarray(sides, dtype=float), solve, regularized, w[:n], lam_a, lam_x)
+    z = w[:n]
+    box_gap, box_side = _box_gaps(qp, z, qp.boxed)
+    return _ActiveSolve(rows, boxes, np.asarray(sides, dtype=float), solve, regularized, z, lam_a, lam_x,
+                        _Scales.of(qp, z, lam_a, lam_x), qp.hyperplane_margins(z), box_gap, box_side)
 
 
-def _factorize(triplets: tuple[np.ndarray, np.ndarray, np.ndarray], n: int, m: int,
-               order: np.ndarray) -> tuple[Callable[[np.ndarray], np.ndarray], bool]:
-    """One LU of the KKT matrix (given as row, column, value triplets), as a solve function, and
-    whether it had to be regularized.
+def _factorize(triplets: tuple[np.ndarray, np.ndarray, np.ndarray], n: int, m: int, order: np.ndarray,
+               rhs: np.ndarray) -> tuple[Callable[[np.ndarray], np.ndarray], bool, np.ndarray]:
+    """One LU of the KKT matrix (given as row, column, value triplets), as a solve function, whether
+    it had to be regularized, and the solution for ``rhs``.
 
     ``order`` interleaves each stage's variables with the rows that end in it, which puts the matrix
     in a band about a stage wide (18 on the paper scenario's 955 rows): LAPACK's banded LU then
@@ -391,41 +416,44 @@ def _factorize(triplets: tuple[np.ndarray, np.ndarray, np.ndarray], n: int, m: i
             solution, _ = lapack.dgbtrs(factors, band, band, rhs[order], pivots)
             return solution[position]
         # A nearly singular matrix (dependent binding rows) factorizes with a tiny pivot instead of
-        # failing: check a solve, as SuperLU's result is checked below.
+        # failing: check a solve, as SuperLU's result is checked below. The probe rides along with
+        # rhs in one call (a second right-hand side costs a fraction of a call).
         probe = np.ones(size)
         if info == 0:
-            product = np.bincount(rows, weights=vals * banded(probe)[cols], minlength=size)
+            probed, solution = banded(np.column_stack([probe, rhs])).T
+            product = np.bincount(rows, weights=vals * probed[cols], minlength=size)
             if np.linalg.norm(product - probe) <= BAND_CHECK * np.linalg.norm(probe):
-                return banded, False
+                return banded, False, np.ascontiguousarray(solution)
     kkt = sp.csc_matrix((vals, (rows, cols)), shape=(size, size))
     try:
         lu = spla.splu(kkt, permc_spec=ORDERING)
         if np.all(np.isfinite(lu.solve(np.ones(size)))):
-            return lu.solve, False
+            return lu.solve, False, lu.solve(rhs)
     except RuntimeError:  # "Factor is exactly singular": the binding rows are dependent
         pass
     # A quasi-definite shift -delta*I on the multiplier block picks a least-norm multiplier and
     # leaves dz exact as delta -> 0 when the dependent rows are consistent.
     delta = DUAL_REGULARIZATION * max(float(np.abs(vals).max(initial=0.0)), 1.0)
     shift = sp.block_diag([sp.csc_matrix((n, n)), -delta * sp.identity(m)], format="csc")
-    return spla.splu((kkt + shift).tocsc(), permc_spec=ORDERING).solve, True
+    regularized = spla.splu((kkt + shift).tocsc(), permc_spec=ORDERING).solve
+    return regularized, True, regularized(rhs)
 
 
 def _corrections(qp: _QPNumbers, s: _ActiveSolve) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
     """One primal-dual active-set round: add violated rows, drop wrongly signed multipliers."""
-    scales = _Scales.of(qp, s.z, s.lam_a, s.lam_x)
+    scales = s.scales
     d = qp.n_dynamics_rows
     tol = ACTIVE_SET_TOLERANCE
     active = set((s.rows[d:] - d).tolist())
-    margins = qp.hyperplane_margins(s.z)
-    violated = set(np.flatnonzero(margins < -tol * scales.length).tolist()) - active
+    violated = set(np.flatnonzero(s.margins < -tol * scales.length).tolist()) - active
     wrong_sign = {r for r in active if s.lam_a[d + r] > tol * scales.multiplier}  # mu = -lam < 0
     boxes = dict(zip(s.boxes.tolist(), s.sides.tolist(), strict=True))
     box_wrong = set(s.boxes[s.lam_x[s.boxes] * s.sides < -tol * scales.multiplier].tolist())
-    boxed = np.flatnonzero(np.isfinite(qp.ubx))
-    gap, side = _box_gaps(qp, s.z, boxed)
-    outside = (gap < -tol * scales.thrust) & ~np.isin(boxed, s.boxes)
-    box_violated = dict(zip(boxed[outside].tolist(), side[outside].tolist(), strict=True))
+    boxed = qp.boxed
+    held = np.zeros(len(s.z), dtype=bool)
+    held[s.boxes] = True
+    outside = (s.box_gap < -tol * scales.thrust) & ~held[boxed]
+    box_violated = dict(zip(boxed[outside].tolist(), s.box_side[outside].tolist(), strict=True))
     settled = not (violated or wrong_sign or box_wrong or box_violated)
     rows = np.array(sorted((active - wrong_sign) | violated), dtype=int)
     for i in box_wrong:
@@ -437,13 +465,12 @@ def _corrections(qp: _QPNumbers, s: _ActiveSolve) -> tuple[np.ndarray, np.ndarra
 
 def _degenerate(qp: _QPNumbers, s: _ActiveSolve) -> tuple[np.ndarray, np.ndarray]:
     """Rows where both the normalized gap and the normalized multiplier are below DEGENERACY_LEVEL."""
-    scales = _Scales.of(qp, s.z, s.lam_a, s.lam_x)
+    scales = s.scales
     d = qp.n_dynamics_rows
-    gap = np.abs(qp.hyperplane_margins(s.z)) / scales.length
+    gap = np.abs(s.margins) / scales.length
     rows = np.flatnonzero(np.maximum(gap, np.abs(s.lam_a[d:]) / scales.multiplier) < DEGENERACY_LEVEL)
-    boxed = np.flatnonzero(np.isfinite(qp.ubx))
-    box_gap, _ = _box_gaps(qp, s.z, boxed)
-    weak = np.maximum(np.abs(box_gap) / scales.thrust, np.abs(s.lam_x[boxed]) / scales.multiplier) < DEGENERACY_LEVEL
+    boxed = qp.boxed
+    weak = np.maximum(np.abs(s.box_gap) / scales.thrust, np.abs(s.lam_x[boxed]) / scales.multiplier) < DEGENERACY_LEVEL
     return rows, boxed[weak]
 
 
@@ -527,23 +554,27 @@ def sensitivity_from_active_set(shape: GameShape, params: GameParameters, column
         return None
     solution = QPSolution(current.z, current.lam_a, current.lam_x, objective=float("nan"), status=QPStatus.SOLVED,
                           solver="active-set", iterations=None, solve_ms=0.0)
-    if not unpack(shape, params, solution).kkt.is_optimal(ACCEPTANCE_TOLERANCE):
+    checked = unpack(shape, params, solution)
+    if not checked.kkt.is_optimal(ACCEPTANCE_TOLERANCE):
         return None
     if not derivative:
         d = template.n_dynamics_rows
         degenerate_rows, degenerate_boxes = _degenerate(qp, current)
         return Sensitivity(np.zeros(0, dtype=int), np.zeros((shape.n_variables, 0)), np.zeros((0,)),
                            ActiveSet(current.rows[d:] - d, current.boxes, current.sides, degenerate_rows, degenerate_boxes),
-                           current.z, states_from_z(shape, params, current.z), True, current.regularized)
-    return _derivative(shape, params, template, p, qp, current, True, columns)
+                           current.z, checked.states, True, current.regularized)
+    return _derivative(shape, params, template, p, qp, current, True, columns, checked.states)
 
 
 def _derivative(shape: GameShape, params: GameParameters, template: QPTemplate, p: np.ndarray, qp: _QPNumbers,
-                active: _ActiveSolve, confirmed: bool, columns: np.ndarray | slice) -> Sensitivity:
-    """dz/dp on a settled active set, with the factorization that solved it (equilibrium_sensitivity)."""
+                active: _ActiveSolve, confirmed: bool, columns: np.ndarray | slice,
+                states: np.ndarray | None = None) -> Sensitivity:
+    """dz/dp on a settled active set, with the factorization that solved it (equilibrium_sensitivity);
+    ``states`` are active.z's, when the caller has them already."""
     columns = np.arange(template.layout.size)[columns] if isinstance(columns, slice) else np.asarray(columns, dtype=int)
     degenerate_rows, degenerate_boxes = _degenerate(qp, active)
-    jacobians = sensitivity_for(shape).parameter_jacobians(tuple(int(c) for c in columns))
+    selected = tuple(int(c) for c in columns)
+    jacobians = sensitivity_for(shape).parameter_jacobians(selected)
     dgrad_dp, dc_dp, dub_dp = jacobians(active.z, p, active.lam_a)
     # A bound row z_i - s*u_max(p) = 0 differentiates to -s * d u_max/dp; the RHS is minus that.
     rhs = -np.concatenate([dgrad_dp, dc_dp[active.rows], -active.sides[:, None] * dub_dp[active.boxes]])
@@ -555,10 +586,10 @@ def _derivative(shape: GameShape, params: GameParameters, template: QPTemplate, 
     return Sensitivity(
         columns=columns,
         dz_dp=dz_dp,
-        dstates_dp=_state_derivative(shape, template, columns, dz_dp),
+        dstates_dp=_state_derivative(shape, selected, dz_dp),
         active_set=ActiveSet(active.rows[d:] - d, active.boxes, active.sides, degenerate_rows, degenerate_boxes),
         z=active.z,
-        states=states_from_z(shape, params, active.z),
+        states=states_from_z(shape, params, active.z) if states is None else states,
         confirmed=confirmed,
         regularized=active.regularized,
         p=p,
@@ -585,7 +616,7 @@ def _predicted_active_set(qp: _QPNumbers, previous: Sensitivity, p: np.ndarray) 
     rows = np.union1d(active.hyperplane_rows[binding], np.flatnonzero(qp.hyperplane_margins(z) < 0.0))
     held = (previous.box_multipliers + previous.d_box_multipliers_dp @ step) * active.box_sides > 0.0
     boxes = dict(zip(active.box_entries[held].tolist(), active.box_sides[held].tolist(), strict=True))
-    boxed = np.flatnonzero(np.isfinite(qp.ubx))
+    boxed = qp.boxed
     gap, side = _box_gaps(qp, z, boxed)
     for i, s in zip(boxed[gap < 0.0].tolist(), side[gap < 0.0].tolist(), strict=True):
         boxes.setdefault(i, s)
@@ -593,12 +624,18 @@ def _predicted_active_set(qp: _QPNumbers, previous: Sensitivity, p: np.ndarray) 
     return rows.astype(int), np.array(order, dtype=int), np.array([boxes[i] for i in order], dtype=float)
 
 
-def _state_derivative(shape: GameShape, template: QPTemplate, columns: np.ndarray, dz_dp: np.ndarray) -> np.ndarray:
+def _state_derivative(shape: GameShape, columns: tuple[int, ...], dz_dp: np.ndarray) -> np.ndarray:
     """Map dz/dp onto the unshifted states: x_0 = p[initial_state], x_k = d_k + [goal; 0]."""
-    layout = template.layout
+    out = sensitivity_for(shape).direct_state_derivative(columns).copy()
+    out[:, 1:] += dz_dp[indices_for(shape).states]
+    return out
+
+
+def _direct_state_derivative(shape: GameShape, layout: ParameterLayout, columns: tuple[int, ...]) -> np.ndarray:
+    """The part of d(states)/dp[columns] that does not go through z: 1 where a column is x_0's or a goal's entry."""
     n, nx, d = shape.n_robots, shape.state_dim, shape.dims
     out = np.zeros((n, shape.steps + 1, nx, len(columns)))
-    position = {int(c): j for j, c in enumerate(columns)}
+    position = {c: j for j, c in enumerate(columns)}
     x0_start = layout.slices["initial_state"].start
     goal_start = layout.slices["goal"].start
     for i in range(n):
@@ -610,7 +647,7 @@ def _state_derivative(shape: GameShape, template: QPTemplate, columns: np.ndarra
             j = position.get(goal_start + i * d + a)
             if j is not None:
                 out[i, 1:, a, j] += 1.0
-    out[:, 1:] += dz_dp[indices_for(shape).states]
+    out.setflags(write=False)
     return out
 
 

@@ -12,7 +12,13 @@ from core.forward.acceptance import hyperplane_margins
 from core.forward.pipeline import solve_game
 from core.forward.solution import QPStatus
 from core.forward.template import build_template
-from core.inverse.sensitivity import equilibrium_sensitivity, sensitivity_for, sensitivity_from_active_set, solve_with_sensitivity
+from core.inverse.sensitivity import (
+    _solve_on_active_set,
+    equilibrium_sensitivity,
+    sensitivity_for,
+    sensitivity_from_active_set,
+    solve_with_sensitivity,
+)
 from core.model.scenario import as_scenario, game_parameters, game_shape
 from tests.builders import modified, paper_scenario, reference_scenario
 
@@ -220,3 +226,26 @@ def test_buffered_qp_numbers_are_casadis_own():
     assert np.array_equal(qp.a.toarray(), np.asarray(ca.densify(a)))
     for ours, theirs in ((qp.g, g), (qp.lba, lba), (qp.lbx, lbx), (qp.ubx, ubx)):
         assert np.array_equal(ours, np.asarray(theirs).ravel())
+
+
+def test_the_active_set_solve_is_the_dense_kkt_solution():
+    """The banded LU (its stage order, its probe riding along with the right-hand side) against numpy's
+    dense solve of the same KKT system, for the QP's own right-hand side and for another one."""
+    shape, params = game(paper_scenario(), 0.015, 30.0)
+    _, sens = solve_with_sensitivity(shape, params, learned_columns(shape)[:2])
+    numbers = sensitivity_for(shape)
+    qp = numbers.qp_numbers(params.pack(numbers.template.layout))
+    active = sens.active_set
+    assert len(active.hyperplane_rows) and len(active.box_entries)  # both kinds of rows are in the system
+    solved = _solve_on_active_set(qp, active.hyperplane_rows, active.box_entries, active.box_sides)
+    n, d = qp.h.shape[0], qp.n_dynamics_rows
+    rows = np.r_[np.arange(d), d + active.hyperplane_rows]
+    binding = np.vstack([qp.a.toarray()[rows], np.eye(n)[active.box_entries]])
+    kkt = np.block([[qp.h.toarray(), binding.T], [binding, np.zeros((len(binding), len(binding)))]])
+    bounds = np.where(active.box_sides > 0, qp.ubx[active.box_entries], qp.lbx[active.box_entries])
+    dense = np.linalg.solve(kkt, np.r_[-qp.g, qp.lba[rows], bounds])
+    assert np.abs(solved.z - dense[:n]).max() <= 1e-9 * np.abs(dense[:n]).max()
+    multipliers = np.r_[solved.lam_a[rows], solved.lam_x[active.box_entries]]
+    assert np.abs(multipliers - dense[n:]).max() <= 1e-6 * np.abs(dense[n:]).max()
+    other = np.random.default_rng(0).standard_normal(len(kkt))
+    assert np.linalg.norm(kkt @ solved.solve(other) - other) <= 1e-9 * np.linalg.norm(other) * np.abs(kkt).max()
