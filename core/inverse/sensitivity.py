@@ -242,11 +242,15 @@ class _QPPattern:
 
 @dataclass
 class _QPNumbers:
-    """The QP of one parameter vector: min 1/2 z'Hz + g'z s.t. lba <= Az <= uba, lbx <= z <= ubx."""
+    """The QP of one parameter vector: min 1/2 z'Hz + g'z s.t. lba <= Az <= uba, lbx <= z <= ubx.
 
-    h: sp.csc_matrix
+    H and A are kept as their nonzeros on the shape's pattern, and multiplied in triplets (what
+    scipy's matvecs sum, in their order): building scipy matrices per QP cost ~9 ms per learn.
+    """
+
+    h_values: np.ndarray  # H's nonzeros in CSC order (the pattern's h_coo)
     g: np.ndarray
-    a: sp.csr_matrix
+    a_values: np.ndarray  # A's nonzeros in CSR order (the pattern's a_coo)
     lba: np.ndarray
     lbx: np.ndarray
     ubx: np.ndarray
@@ -258,10 +262,22 @@ class _QPNumbers:
     def from_pattern(pattern: _QPPattern, h: np.ndarray, g: np.ndarray, a: np.ndarray, lba: np.ndarray,
                      lbx: np.ndarray, ubx: np.ndarray) -> _QPNumbers:
         """From the nonzeros of H and A (CasADi's CSC order) and the vectors."""
-        n, rows = pattern.n, pattern.n_rows
-        return _QPNumbers(sp.csc_matrix((h, pattern.h_indices, pattern.h_indptr), shape=(n, n)), g,
-                          sp.csr_matrix((a[pattern.a_csr_order], pattern.a_indices, pattern.a_indptr), shape=(rows, n)),
-                          lba, lbx, ubx, pattern.n_dynamics_rows, pattern.stage_dim, pattern)
+        return _QPNumbers(h, g, a[pattern.a_csr_order], lba, lbx, ubx, pattern.n_dynamics_rows, pattern.stage_dim, pattern)
+
+    @property
+    def h(self) -> sp.csc_matrix:
+        p = self.pattern
+        return sp.csc_matrix((self.h_values, p.h_indices, p.h_indptr), shape=(p.n, p.n))
+
+    @property
+    def a(self) -> sp.csr_matrix:
+        p = self.pattern
+        return sp.csr_matrix((self.a_values, p.a_indices, p.a_indptr), shape=(p.n_rows, p.n))
+
+    def cost_gradient(self, z: np.ndarray) -> np.ndarray:
+        """H z + g."""
+        rows, cols = self.pattern.h_coo
+        return np.bincount(rows, weights=self.h_values * z[cols], minlength=self.pattern.n) + self.g
 
     @cached_property
     def boxed(self) -> np.ndarray:
@@ -273,22 +289,19 @@ class _QPNumbers:
         """The stage of each constraint row: that of the last variable it touches."""
         return self.pattern.row_stages
 
-    @cached_property
+    @property
     def h_triplets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return self.pattern.h_coo[0], self.pattern.h_coo[1], self.h.data
+        return self.pattern.h_coo[0], self.pattern.h_coo[1], self.h_values
 
-    @cached_property
+    @property
     def a_triplets(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        return self.pattern.a_coo[0], self.pattern.a_coo[1], self.a.data
-
-    @cached_property
-    def _hyperplane_block(self) -> sp.csr_matrix:
-        start = int(self.a.indptr[self.n_dynamics_rows])
-        return sp.csr_matrix((self.a.data[start:], self.a.indices[start:], self.a.indptr[self.n_dynamics_rows:] - start),
-                             shape=(self.a.shape[0] - self.n_dynamics_rows, self.a.shape[1]))
+        return self.pattern.a_coo[0], self.pattern.a_coo[1], self.a_values
 
     def hyperplane_margins(self, z: np.ndarray) -> np.ndarray:
-        return self._hyperplane_block @ z - self.lba[self.n_dynamics_rows:]
+        p, d = self.pattern, self.n_dynamics_rows
+        start = int(p.a_indptr[d])
+        rows, cols = p.a_coo[0][start:] - d, p.a_coo[1][start:]
+        return np.bincount(rows, weights=self.a_values[start:] * z[cols], minlength=p.n_rows - d) - self.lba[d:]
 
 
 @dataclass
@@ -299,7 +312,7 @@ class _Scales:
 
     @staticmethod
     def of(qp: _QPNumbers, z: np.ndarray, lam_a: np.ndarray, lam_x: np.ndarray) -> _Scales:
-        grad_f = qp.h @ z + qp.g
+        grad_f = qp.cost_gradient(z)
         multiplier = max(float(np.abs(grad_f).max(initial=0.0)), float(np.abs(lam_a).max(initial=0.0)),
                          float(np.abs(lam_x).max(initial=0.0)), 1e-300)
         return _Scales(max(float(np.abs(z).max(initial=0.0)), 1.0), float(np.abs(qp.ubx[qp.boxed]).max(initial=1.0)), multiplier)
@@ -353,12 +366,12 @@ class _ActiveSolve:
 
 def _solve_on_active_set(qp: _QPNumbers, hyperplane_rows, boxes, sides) -> _ActiveSolve:
     """[[H, C'], [C, 0]] [z; lambda] = [-g; b]: the QP with its binding rows as equalities."""
-    n, d = qp.h.shape[0], qp.n_dynamics_rows
+    n, d = qp.pattern.n, qp.n_dynamics_rows
     rows = np.concatenate([np.arange(d), d + np.asarray(hyperplane_rows, dtype=int)])
     boxes = np.asarray(boxes, dtype=int)
     m = len(rows) + len(boxes)
     # Assemble in triplets, once: scipy's block constructors cost more than the factorization here.
-    new_row = np.full(qp.a.shape[0], -1)
+    new_row = np.full(qp.pattern.n_rows, -1)
     new_row[rows] = np.arange(len(rows))
     a = qp.a_triplets
     keep = new_row[a[0]] >= 0
@@ -379,7 +392,7 @@ def _solve_on_active_set(qp: _QPNumbers, hyperplane_rows, boxes, sides) -> _Acti
     order = np.argsort(np.concatenate([qp.pattern.variable_keys, stages * _KINDS + kinds]), kind="stable")
     bounds = np.where(np.asarray(sides) > 0, qp.ubx[boxes], qp.lbx[boxes])
     solve, regularized, w = _factorize(triplets, n, m, order, np.concatenate([-qp.g, qp.lba[rows], bounds]))
-    lam_a = np.zeros(qp.a.shape[0])
+    lam_a = np.zeros(qp.pattern.n_rows)
     lam_a[rows] = w[n:n + len(rows)]
     lam_x = np.zeros(n)
     lam_x[boxes] = w[n + len(rows):]
