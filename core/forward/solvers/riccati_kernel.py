@@ -41,8 +41,12 @@ import numpy as np
 from numba import literally, njit
 
 # Fraction of the distance to the boundary an iterate may travel: raised towards 1 as mu -> 0 for
-# fast final convergence, but never 1, which would put a slack or multiplier exactly on zero.
-STEP_TO_BOUNDARY, LAST_STEP_TO_BOUNDARY = 0.995, 1.0 - 1e-8
+# fast final convergence, but never 1, which would put a slack or multiplier exactly on zero; and
+# raised only as far as no slack-multiplier pair falls below CENTRED times its kind's mean after
+# the step (Mehrotra's step heuristic, for every pair): pushed to 1 - 1e-8 regardless, a blocking
+# slack fell ~5000x in one step on some long horizons, its barrier term then outgrew the value
+# Hessians' precision and the next Newton step was not finite.
+STEP_TO_BOUNDARY, LAST_STEP_TO_BOUNDARY, CENTRED = 0.995, 1.0 - 1e-8, 0.01
 SOLVED, MAX_ITERATIONS, NUMERICAL_FAILURE = 0, 1, 2
 # Stationarity in u is the small difference of large forces (goal pulls and hyperplane pushes ~1e9
 # times the thrust gradients on long horizons), so double precision evaluates it only to a floor.
@@ -786,10 +790,33 @@ def _step_length(ws):
     return _max_step(ws.lam_hi, ws.dl_hi, alpha)
 
 
+@_inlined
+def _kept_above(values, steps, lam, dlam, alpha, floor, fraction):
+    """The least of ``fraction`` and, for each pair (s, lam) above ``floor`` now that would end below it
+    at ``fraction`` of the step alpha, the fraction where its product first falls to ``floor``."""
+    for i in range(values.shape[0]):
+        for j in range(values.shape[1]):
+            slack, d_slack, multiplier, d_multiplier = values[i, j], steps[i, j], lam[i, j], dlam[i, j]
+            now = slack * multiplier
+            if now <= floor or ((slack + fraction * alpha * d_slack) * (multiplier + fraction * alpha * d_multiplier)
+                                >= floor):
+                continue
+            # (slack + t d_slack)(multiplier + t d_multiplier) - floor = a t^2 + b t + c, with c > 0 now
+            a, b, c = d_slack * d_multiplier, slack * d_multiplier + multiplier * d_slack, now - floor
+            if abs(a) * alpha <= 1e-12 * abs(b):
+                t = -c / b
+            else:
+                root = np.sqrt(max(b * b - 4.0 * a * c, 0.0))
+                t1, t2 = (-b - root) / (2.0 * a), (-b + root) / (2.0 * a)
+                t = min(t1, t2) if min(t1, t2) > 0.0 else max(t1, t2)
+            if 0.0 < t < fraction * alpha:
+                fraction = t / alpha
+    return fraction
+
+
 @_internal
-def _centring_target(ws, alpha, mu_h, mu_u):
-    """Mehrotra's target sigma*mu with sigma = (mu_aff / mu)^3, mu_aff the mean of (s + alpha ds)(lam + alpha dlam)
-    after the affine step (ds, dlam) of length alpha."""
+def _means_after(ws, alpha):
+    """The mean of (s + alpha ds)(lam + alpha dlam) over the hyperplane rows and over the thrust bounds."""
     s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
     ds_h, dl_h, ds_lo, dl_lo, ds_hi, dl_hi = ws.ds_h, ws.dl_h, ws.ds_lo, ws.dl_lo, ws.ds_hi, ws.dl_hi
     steps, n_u, n_c = s_lo.shape[0], s_lo.shape[1], s_h.shape[1]
@@ -801,8 +828,28 @@ def _centring_target(ws, alpha, mu_h, mu_u):
         for i in range(n_u):
             gap_u += (s_lo[k, i] + alpha * ds_lo[k, i]) * (lam_lo[k, i] + alpha * dl_lo[k, i])
             gap_u += (s_hi[k, i] + alpha * ds_hi[k, i]) * (lam_hi[k, i] + alpha * dl_hi[k, i])
-    target_h = (gap_h / max(steps * n_c, 1) / mu_h) ** 3 * mu_h if mu_h > 0.0 else 0.0
-    target_u = (gap_u / (2 * steps * n_u) / mu_u) ** 3 * mu_u
+    return gap_h / max(steps * n_c, 1), gap_u / (2 * steps * n_u)
+
+
+@_internal
+def _centred_fraction(ws, alpha):
+    """The largest fraction (<= 1) of the step alpha after which no slack-multiplier pair has fallen below
+    CENTRED times its kind's mean complementarity at the full step (a pair already below it is left alone)."""
+    mean_h, mean_u = _means_after(ws, alpha)
+    fraction = 1.0
+    if ws.s_h.shape[1]:
+        fraction = _kept_above(ws.s_h[1:], ws.ds_h[1:], ws.lam_h[1:], ws.dl_h[1:], alpha, CENTRED * mean_h, fraction)
+    fraction = _kept_above(ws.s_lo, ws.ds_lo, ws.lam_lo, ws.dl_lo, alpha, CENTRED * mean_u, fraction)
+    return _kept_above(ws.s_hi, ws.ds_hi, ws.lam_hi, ws.dl_hi, alpha, CENTRED * mean_u, fraction)
+
+
+@_internal
+def _centring_target(ws, alpha, mu_h, mu_u):
+    """Mehrotra's target sigma*mu with sigma = (mu_aff / mu)^3, mu_aff the mean of (s + alpha ds)(lam + alpha dlam)
+    after the affine step (ds, dlam) of length alpha."""
+    mean_h, mean_u = _means_after(ws, alpha)
+    target_h = (mean_h / mu_h) ** 3 * mu_h if mu_h > 0.0 else 0.0
+    target_u = (mean_u / mu_u) ** 3 * mu_u
     return target_h, target_u
 
 
@@ -982,7 +1029,8 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
             # The barrier terms (~1/mu) outgrew double precision (a non-finite or blocked step).
             status, iterations = NUMERICAL_FAILURE, iteration
             break
-        alpha *= min(max(STEP_TO_BOUNDARY, 1.0 - max(mu_h / scale_x, mu_u / scale_u)), LAST_STEP_TO_BOUNDARY)
+        alpha *= min(max(STEP_TO_BOUNDARY, min(1.0 - max(mu_h / scale_x, mu_u / scale_u), _centred_fraction(ws, alpha))),
+                     LAST_STEP_TO_BOUNDARY)
         _take_step(data, ws, alpha, nxr, d)
     if kept_at >= 0:
         _restore(ws)
