@@ -235,10 +235,20 @@ class SharedTrials:
 
 
 def help_with_trials(trials: TrialStore, worker: str, leases: Leases, *, job_id: str | None = None, slice_s: float = HELP_SLICE_S,
-                     should_yield: Callable[[], bool] | None = None, modules: Sequence[str] = TRIAL_MODULES) -> tuple[int, bool]:
+                     should_yield: Callable[[], bool] | None = None, wait_for_kernels: bool = False,
+                     modules: Sequence[str] = TRIAL_MODULES) -> tuple[int, bool]:
     """Run other jobs' trials (``job_id``'s, or any running job's) for up to ``slice_s``, stopping early
     when ``should_yield`` says other work waits. Returns (trials run, whether the slice ran out with
-    trials possibly left)."""
+    trials possibly left).
+
+    Trials run only once the Riccati kernels are (so who ran a trial, and when, changes no row): with
+    ``wait_for_kernels`` this waits for them (a helper asked by message, whose process is still loading
+    them), else it helps with none (an idle worker, which serves jobs meanwhile and asks again later).
+    """
+    if not kernels.available():
+        if not wait_for_kernels:
+            return 0, False
+        kernels.wait_until_available()
     started = time.monotonic()
     count, more = _help(trials, worker, leases, job_id=job_id, slice_s=slice_s, should_yield=should_yield, modules=modules)
     if count:
@@ -249,8 +259,6 @@ def help_with_trials(trials: TrialStore, worker: str, leases: Leases, *, job_id:
 
 def _help(trials: TrialStore, worker: str, leases: Leases, *, job_id: str | None, slice_s: float,
           should_yield: Callable[[], bool] | None, modules: Sequence[str]) -> tuple[int, bool]:
-    if not kernels.available():  # a worker still compiling serves jobs meanwhile; trials wait for the kernels
-        return 0, False
     started, count = time.monotonic(), 0
     loaded: dict[str, tuple[Any, Any]] = {}
     with _Renewer(trials, leases.heartbeat_s) as renewer:

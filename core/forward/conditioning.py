@@ -34,7 +34,7 @@ def goal_conditioning(shape: GameShape, params: GameParameters) -> np.ndarray:
     """kappa per robot (N,): the bound above on the condition number of its cost in its own thrusts."""
     kappa = np.ones(shape.n_robots)
     for r in range(shape.n_robots):
-        curvature = _goal_curvature(params.state_matrix, np.ascontiguousarray(params.input_matrices[r]),
+        curvature = goal_curvature(params.state_matrix, np.ascontiguousarray(params.input_matrices[r]),
                                     shape.steps, shape.dims, shape.goal_cost == "running")
         kappa[r] = kappa[r] + params.goal_weight[r] * curvature / params.control_weight[r] if params.control_weight[r] > 0.0 else np.inf
     return kappa
@@ -47,7 +47,7 @@ def stationarity_floors(shape: GameShape, params: GameParameters) -> np.ndarray:
 
 
 @njit(cache=True, error_model="numpy")
-def _goal_curvature(a_matrix, b_matrix, steps, positions, running):
+def goal_curvature(a_matrix, b_matrix, steps, positions, running):
     """sum_j c_j ||P A^j B||_F^2, in loops (compiled: K products of a few dozen entries each)."""
     n_x, n_u = b_matrix.shape
     response, following = b_matrix.copy(), np.empty_like(b_matrix)  # A^j B and A^(j+1) B

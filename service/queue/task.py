@@ -94,7 +94,8 @@ def help_trials(task: Any, job_id: str) -> str:
     process = _this_process()
     settings = get_settings()
     try:
-        count, more = help_with_trials(TrialStore(process.store), process.name, process.config.trial_leases(), job_id=job_id)
+        count, more = help_with_trials(TrialStore(process.store), process.name, process.config.trial_leases(), job_id=job_id,
+                                       wait_for_kernels=True)
     except StorageError as error:  # the experiment's own worker runs what is left
         return f"no help: the store did not answer ({error})"
     if more:

@@ -169,7 +169,8 @@ def _template_layout(x, u, y, lam_h, lam_lo, lam_hi, state_scale, control_scale,
 
 def compile_kernels() -> int:
     """Compile (or load from numba's on-disk cache) both kernels, planar and spatial, and the code that
-    prepares and unpacks their data, by solving a 2-step game with each; returns how many were compiled."""
+    prepares and unpacks their data, by solving a 2-step game with each; returns how many this call compiled."""
+    compiled_before = _compiled()
     for dims in (2, 3):
         nxr = 2 * dims
         shape = GameShape(n_robots=2, couples=((0, 1),), steps=2, dims=dims, goal_cost="terminal")
@@ -181,5 +182,8 @@ def compile_kernels() -> int:
             rotation_rate=np.array([0.01]), koz_radius=np.array([10.0]), dt_s=1.0,
         )
         _solve_compiled(shape, params)
-    return sum(sum(kernel.stats.cache_misses.values())
-               for kernel in (solve_planar, solve_spatial, _stage_problem, _template_layout))
+    return _compiled() - compiled_before
+
+
+def _compiled() -> int:
+    return sum(sum(kernel.stats.cache_misses.values()) for kernel in (solve_planar, solve_spatial, _stage_problem, _template_layout))
