@@ -96,7 +96,9 @@ class DemoModel:
         """The kept equilibrium nearest theta (in typical scales), if within GUESS_REACH."""
         if not self.recent:
             return None
-        distances = [float(np.max(np.abs(theta - seen) / scales, initial=0.0)) for seen, _ in self.recent]
+        # One array operation over the kept thetas (a loop of small ones cost ~0.07 ms per evaluation).
+        seen = np.array([kept for kept, _ in self.recent])
+        distances = np.max(np.abs(theta - seen) / scales, axis=1, initial=0.0)
         nearest = int(np.argmin(distances))
         return self.recent[nearest][1] if distances[nearest] <= GUESS_REACH else None
 

@@ -51,6 +51,10 @@ MAX_ACTIVE_SET_ROUNDS = 8
 # ... of a guessed active set (sensitivity_from_active_set): a neighbour's set that needs more
 # rounds is far off, and the interior point is cheaper than further rounds.
 MAX_GUESSED_ROUNDS = 3
+# ... and a guess whose first correction adds or drops this many rows and bounds is given up at once:
+# on sigma-5 learns of the paper scenario 30 of 34 such guesses failed after all their rounds (and
+# the 4 others settled in 3-4 solves), while 99% of those that settled changed fewer than 15.
+MAX_FIRST_CORRECTION = 15
 # Shift of the multiplier block, relative to the KKT matrix's largest entry, used only when the
 # binding rows are linearly dependent (LICQ fails) and the plain factorization is singular.
 DUAL_REGULARIZATION = 1e-10
@@ -371,13 +375,16 @@ def _solve_on_active_set(qp: _QPNumbers, hyperplane_rows, boxes, sides) -> _Acti
     boxes = np.asarray(boxes, dtype=int)
     m = len(rows) + len(boxes)
     # Assemble in triplets, once: scipy's block constructors cost more than the factorization here.
+    # Every dynamics row is in the system, first and in order (A's CSR entries before a_indptr[d]):
+    # only the hyperplane rows' entries are selected.
     new_row = np.full(qp.pattern.n_rows, -1)
     new_row[rows] = np.arange(len(rows))
     a = qp.a_triplets
-    keep = new_row[a[0]] >= 0
-    c_rows = np.concatenate([new_row[a[0][keep]], len(rows) + np.arange(len(boxes))])
-    c_cols = np.concatenate([a[1][keep], boxes])
-    c_vals = np.concatenate([a[2][keep], np.ones(len(boxes))])
+    start = int(qp.pattern.a_indptr[d])
+    keep = np.flatnonzero(new_row[a[0][start:]] >= 0) + start
+    c_rows = np.concatenate([a[0][:start], new_row[a[0][keep]], len(rows) + np.arange(len(boxes))])
+    c_cols = np.concatenate([a[1][:start], a[1][keep], boxes])
+    c_vals = np.concatenate([a[2][:start], a[2][keep], np.ones(len(boxes))])
     h = qp.h_triplets
     triplets = (np.concatenate([h[0], n + c_rows, c_cols]), np.concatenate([h[1], c_cols, n + c_rows]),
                 np.concatenate([h[2], c_vals, c_vals]))
@@ -434,8 +441,9 @@ def _factorize(triplets: tuple[np.ndarray, np.ndarray, np.ndarray], n: int, m: i
         probe = np.ones(size)
         if info == 0:
             probed, solution = banded(np.column_stack([probe, rhs])).T
-            product = np.bincount(rows, weights=vals * probed[cols], minlength=size)
-            if np.linalg.norm(product - probe) <= BAND_CHECK * np.linalg.norm(probe):
+            miss = np.bincount(rows, weights=vals * probed[cols], minlength=size) - probe
+            # ||miss|| <= BAND_CHECK ||probe||, as np.linalg.norm computes them (sqrt of a dot), without its overhead.
+            if np.sqrt(miss @ miss) <= BAND_CHECK * np.sqrt(float(size)):
                 return banded, False, np.ascontiguousarray(solution)
     kkt = sp.csc_matrix((vals, (rows, cols)), shape=(size, size))
     try:
@@ -558,7 +566,7 @@ def sensitivity_from_active_set(shape: GameShape, params: GameParameters, column
             rows, boxes, sides, settled = _corrections(qp, current)
             if settled:
                 break
-            if round_ == MAX_GUESSED_ROUNDS:
+            if round_ == MAX_GUESSED_ROUNDS or (round_ == 0 and _changed(qp, current, rows, boxes) >= MAX_FIRST_CORRECTION):
                 return None
             current = _solve_on_active_set(qp, rows, boxes, sides)
     except RuntimeError:  # SuperLU: even the regularized system is singular on this guess
@@ -577,6 +585,12 @@ def sensitivity_from_active_set(shape: GameShape, params: GameParameters, column
                            ActiveSet(current.rows[d:] - d, current.boxes, current.sides, degenerate_rows, degenerate_boxes),
                            current.z, checked.states, True, current.regularized)
     return _derivative(shape, params, template, p, qp, current, True, columns, checked.states)
+
+
+def _changed(qp: _QPNumbers, current: _ActiveSolve, rows: np.ndarray, boxes: np.ndarray) -> int:
+    """How many hyperplane rows and thrust bounds a correction adds or drops."""
+    d = qp.n_dynamics_rows
+    return len(np.setxor1d(current.rows[d:] - d, rows)) + len(np.setxor1d(current.boxes, boxes))
 
 
 def _derivative(shape: GameShape, params: GameParameters, template: QPTemplate, p: np.ndarray, qp: _QPNumbers,
