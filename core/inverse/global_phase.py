@@ -128,13 +128,10 @@ def scan_start(problem: InverseProblem, theta: np.ndarray, loss_at_theta: float,
         with_steps = _contact_curves(problem, theta, omegas, fill)
         curves = {key: curve for key, (curve, _) in with_steps.items()}
         feasible, labels = [], []
-        for j, omega in enumerate(omegas):
-            trial = np.array(theta)
-            trial[omega_idx] = omega
-            radii = {key: curve[j] for key, curve in curves.items()}
-            if _place_radii(problem, trial, radii, rho_idx):
-                feasible.append(trial)
-                labels.append((j, tuple(int(contact[j]) for _, contact in with_steps.values())))
+        contacts = np.array([contact for _, contact in with_steps.values()], dtype=int).reshape(len(with_steps), len(omegas))
+        for j, trial in _diagonal_points(problem, theta, omega_idx, omegas, curves, rho_idx):
+            feasible.append(trial)
+            labels.append((j, tuple(contacts[:, j].tolist())))
         candidates = _piece_points(feasible, labels, wide)
     else:
         curves = {}
@@ -155,6 +152,34 @@ def scan_start(problem: InverseProblem, theta: np.ndarray, loss_at_theta: float,
     if len(omega_idx) > 1:
         scored += _coordinate_sweeps(problem, _released(problem, theta, rho_idx), omegas, curves, rho_idx)
     return sorted(scored, key=lambda pair: pair[0])
+
+
+def _diagonal_points(problem: InverseProblem, theta: np.ndarray, omega_idx: list[int], omegas: np.ndarray,
+                     curves: dict[int, np.ndarray], rho_idx: list[int]) -> list[tuple[int, np.ndarray]]:
+    """(grid index, theta) of every omega on the grid where the curves leave each learned rho a positive
+    radius: every omega_idx set to omega, each rho to its curve's radius there (_place_radii)."""
+    if not all(key in rho_idx for key in curves):
+        points = []
+        for j, omega in enumerate(omegas):
+            trial = np.array(theta)
+            trial[omega_idx] = omega
+            if _place_radii(problem, trial, {key: curve[j] for key, curve in curves.items()}, rho_idx):
+                points.append((j, trial))
+        return points
+    # Every curve sets a learned radius: the test is one mask over the grid, no per-point call.
+    keys = list(curves)
+    radii = np.array([curves[key] for key in keys]).reshape(len(keys), len(omegas))
+    known = ~np.isnan(radii)
+    allowed = ~np.any(known & (radii <= MIN_KOZ_RADIUS_M), axis=0)
+    points = []
+    for j in np.flatnonzero(allowed).tolist():
+        trial = np.array(theta)
+        trial[omega_idx] = omegas[j]
+        for row, key in enumerate(keys):
+            if known[row, j]:
+                trial[key] = radii[row, j]
+        points.append((j, trial))
+    return points
 
 
 def _piece_points(feasible: list[np.ndarray], labels: list[tuple[int, tuple]], wide: bool) -> list[np.ndarray]:

@@ -461,27 +461,31 @@ def _factorize(triplets: tuple[np.ndarray, np.ndarray, np.ndarray], n: int, m: i
 
 
 def _corrections(qp: _QPNumbers, s: _ActiveSolve) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
-    """One primal-dual active-set round: add violated rows, drop wrongly signed multipliers."""
+    """One primal-dual active-set round: add violated rows, drop wrongly signed multipliers.
+
+    Sets as masks over the hyperplane rows and over z (sorted by construction)."""
     scales = s.scales
     d = qp.n_dynamics_rows
     tol = ACTIVE_SET_TOLERANCE
-    active = set((s.rows[d:] - d).tolist())
-    violated = set(np.flatnonzero(s.margins < -tol * scales.length).tolist()) - active
-    wrong_sign = {r for r in active if s.lam_a[d + r] > tol * scales.multiplier}  # mu = -lam < 0
-    boxes = dict(zip(s.boxes.tolist(), s.sides.tolist(), strict=True))
-    box_wrong = set(s.boxes[s.lam_x[s.boxes] * s.sides < -tol * scales.multiplier].tolist())
+    active = s.rows[d:] - d
+    in_set = np.zeros(len(s.margins), dtype=bool)
+    in_set[active] = True
+    violated = (s.margins < -tol * scales.length) & ~in_set
+    wrong_sign = active[s.lam_a[d + active] > tol * scales.multiplier]  # mu = -lam < 0
+    box_wrong = s.lam_x[s.boxes] * s.sides < -tol * scales.multiplier
     boxed = qp.boxed
     held = np.zeros(len(s.z), dtype=bool)
     held[s.boxes] = True
     outside = (s.box_gap < -tol * scales.thrust) & ~held[boxed]
-    box_violated = dict(zip(boxed[outside].tolist(), s.box_side[outside].tolist(), strict=True))
-    settled = not (violated or wrong_sign or box_wrong or box_violated)
-    rows = np.array(sorted((active - wrong_sign) | violated), dtype=int)
-    for i in box_wrong:
-        del boxes[i]
-    boxes.update(box_violated)
-    order = sorted(boxes)
-    return rows, np.array(order, dtype=int), np.array([boxes[i] for i in order]), settled
+    settled = not (violated.any() or len(wrong_sign) or box_wrong.any() or outside.any())
+    in_set[wrong_sign] = False
+    side_of = np.zeros(len(s.z))
+    side_of[s.boxes] = s.sides
+    held[s.boxes[box_wrong]] = False
+    held[boxed[outside]] = True
+    side_of[boxed[outside]] = s.box_side[outside]
+    boxes = np.flatnonzero(held)
+    return np.flatnonzero(in_set | violated), boxes, side_of[boxes], settled
 
 
 def _degenerate(qp: _QPNumbers, s: _ActiveSolve) -> tuple[np.ndarray, np.ndarray]:
@@ -642,13 +646,14 @@ def _predicted_active_set(qp: _QPNumbers, previous: Sensitivity, p: np.ndarray) 
     binding = -(previous.row_multipliers + previous.d_row_multipliers_dp @ step) > 0.0  # mu = -lambda
     rows = np.union1d(active.hyperplane_rows[binding], np.flatnonzero(qp.hyperplane_margins(z) < 0.0))
     held = (previous.box_multipliers + previous.d_box_multipliers_dp @ step) * active.box_sides > 0.0
-    boxes = dict(zip(active.box_entries[held].tolist(), active.box_sides[held].tolist(), strict=True))
     boxed = qp.boxed
     gap, side = _box_gaps(qp, z, boxed)
-    for i, s in zip(boxed[gap < 0.0].tolist(), side[gap < 0.0].tolist(), strict=True):
-        boxes.setdefault(i, s)
-    order = sorted(boxes)
-    return rows.astype(int), np.array(order, dtype=int), np.array([boxes[i] for i in order], dtype=float)
+    # A bound the moved z crosses joins on its side; a held bound keeps its own side.
+    side_of = np.zeros(len(z))
+    side_of[boxed[gap < 0.0]] = side[gap < 0.0]
+    side_of[active.box_entries[held]] = active.box_sides[held]
+    boxes = np.flatnonzero(side_of != 0.0)
+    return rows.astype(int), boxes, side_of[boxes]
 
 
 def _state_derivative(shape: GameShape, columns: tuple[int, ...], dz_dp: np.ndarray) -> np.ndarray:
