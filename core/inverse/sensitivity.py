@@ -196,7 +196,7 @@ class _Buffered:
 
 
 # Order of a stage's entries in the banded KKT matrix (_solve_on_active_set).
-_THRUST, _BOUND_ROW, _DYNAMICS_ROW, _STATE, _HYPERPLANE_ROW = range(5)
+_DYNAMICS_ROW, _THRUST, _HYPERPLANE_ROW, _STATE, _BOUND_ROW = range(5)
 _KINDS = 5
 
 
@@ -388,10 +388,12 @@ def _solve_on_active_set(qp: _QPNumbers, hyperplane_rows, boxes, sides) -> _Acti
     h = qp.h_triplets
     triplets = (np.concatenate([h[0], n + c_rows, c_cols]), np.concatenate([h[1], c_cols, n + c_rows]),
                 np.concatenate([h[2], c_vals, c_vals]))
-    # Within a stage: its thrusts, their bound rows, the dynamics rows that define its states, the
-    # states, then the hyperplane rows on them. Each row then sits next to the variables it couples
-    # (half bandwidth 18 on the paper scenario, against 34 with every row after the stage's
-    # variables), and the banded LU's cost goes with the square of the band.
+    # Within a stage: the dynamics rows that define its states (from the previous stage's states
+    # and its thrusts), its thrusts, the hyperplane rows on its states, the states, then the thrusts'
+    # bound rows. Each row then sits next to the variables it couples: half bandwidth 14 on the paper
+    # scenario, the least of the 120 orders of these five kinds (against 19 for thrusts, bounds,
+    # dynamics, states, hyperplanes, and 34 with every row after the stage's variables), and the
+    # banded LU's cost goes with the square of the band.
     # Sorted by stage, then kind, stably (a radix sort of one small integer key: what np.lexsort on
     # the pair gives, in a third of its time).
     kinds = np.concatenate([np.full(d, _DYNAMICS_ROW), np.full(len(rows) - d, _HYPERPLANE_ROW), np.full(len(boxes), _BOUND_ROW)])
@@ -415,7 +417,7 @@ def _factorize(triplets: tuple[np.ndarray, np.ndarray, np.ndarray], n: int, m: i
     it had to be regularized, and the solution for ``rhs``.
 
     ``order`` interleaves each stage's variables with the rows that end in it, which puts the matrix
-    in a band about a stage wide (18 on the paper scenario's 955 rows): LAPACK's banded LU then
+    in a band about a stage wide (14 on the paper scenario's ~950 rows): LAPACK's banded LU then
     factorizes it with no fill-reducing ordering, in a fraction of a general sparse LU's time.
     Wider bands (many robots or couples) and singular matrices go to SuperLU.
     """
