@@ -28,7 +28,6 @@ import casadi as ca
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
-from scipy.linalg import lapack
 
 from core.errors import ForwardSolveError, SolverFaultError
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE
@@ -36,6 +35,7 @@ from core.forward.pipeline import Equilibrium, solve_game, states_from_z, unpack
 from core.forward.shape_cache import SENSITIVITY_BYTES_PER_ENTRY, SHAPE_CACHE, qp_size
 from core.forward.solution import QPSolution, QPStatus
 from core.forward.template import QPTemplate, build_template
+from core.inverse import band_lu
 from core.model.game import GameParameters, GameShape, ParameterLayout
 from core.model.indices import indices_for
 
@@ -417,8 +417,9 @@ def _factorize(triplets: tuple[np.ndarray, np.ndarray, np.ndarray], n: int, m: i
     it had to be regularized, and the solution for ``rhs``.
 
     ``order`` interleaves each stage's variables with the rows that end in it, which puts the matrix
-    in a band about a stage wide (14 on the paper scenario's ~950 rows): LAPACK's banded LU then
-    factorizes it with no fill-reducing ordering, in a fraction of a general sparse LU's time.
+    in a band about a stage wide (14 on the paper scenario's ~950 rows): a banded LU (LAPACK's
+    algorithm, compiled in core/inverse/band_lu.py) then factorizes it with no fill-reducing
+    ordering, in a fraction of a general sparse LU's time.
     Wider bands (many robots or couples) and singular matrices go to SuperLU.
     """
     rows, cols, vals = triplets
@@ -428,25 +429,17 @@ def _factorize(triplets: tuple[np.ndarray, np.ndarray, np.ndarray], n: int, m: i
     prow, pcol = position[rows], position[cols]
     band = int(np.abs(prow - pcol).max(initial=0))
     if band <= MAX_BAND:
-        # Column-major and overwritten: LAPACK's own layout, so f2py passes it without a copy
-        # (0.93 -> 0.73 ms per factorization on the paper scenario).
-        storage = np.zeros((3 * band + 1, size), order="F")
-        storage[2 * band + prow - pcol, pcol] = vals  # the blocks' triplets never repeat an entry
-        factors, pivots, info = lapack.dgbtrf(storage, band, band, overwrite_ab=1)
-
-        def banded(rhs: np.ndarray) -> np.ndarray:
-            solution, _ = lapack.dgbtrs(factors, band, band, rhs[order], pivots)
-            return solution[position]
         # A nearly singular matrix (dependent binding rows) factorizes with a tiny pivot instead of
         # failing: check a solve, as SuperLU's result is checked below. The probe rides along with
-        # rhs in one call (a second right-hand side costs a fraction of a call).
-        probe = np.ones(size)
-        if info == 0:
-            probed, solution = banded(np.column_stack([probe, rhs])).T
-            miss = np.bincount(rows, weights=vals * probed[cols], minlength=size) - probe
-            # ||miss|| <= BAND_CHECK ||probe||, as np.linalg.norm computes them (sqrt of a dot), without its overhead.
-            if np.sqrt(miss @ miss) <= BAND_CHECK * np.sqrt(float(size)):
-                return banded, False, np.ascontiguousarray(solution)
+        # rhs in one call, which also assembles the band and factorizes it (core/inverse/band_lu.py).
+        both = np.column_stack([np.ones(size), rhs])[order]
+        factors, pivots, info, solved, miss = band_lu.factorize_and_solve(prow, pcol, vals, size, band, both)
+        if info == 0 and miss <= BAND_CHECK:
+
+            def banded(rhs: np.ndarray) -> np.ndarray:
+                columns = rhs.reshape(size, -1)[order]
+                return band_lu.solve(factors, pivots, band, columns)[position].reshape(rhs.shape)
+            return banded, False, solved[position, 1]
     kkt = sp.csc_matrix((vals, (rows, cols)), shape=(size, size))
     try:
         lu = spla.splu(kkt, permc_spec=ORDERING)
