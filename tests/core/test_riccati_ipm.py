@@ -6,6 +6,7 @@ import pytest
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE, kkt_report
 from core.forward.pipeline import unpack
 from core.forward.solution import QPStatus
+from core.forward.solvers.riccati_kernel import BLAS_FROM_CONTROLS
 from core.forward.solvers.shape_solvers import solvers_for
 from core.forward.template import build_template
 from core.model.scenario import as_scenario, game_parameters, game_shape
@@ -19,11 +20,26 @@ def _moving_start() -> dict:
     return scenario
 
 
+def _spatial_fleet(n_robots: int) -> dict:
+    """The reference layout lifted to 3-D: robots on a tilted half circle, goals opposite, all pairs."""
+    scenario = reference_scenario(n_robots, koz_radius=10.0)
+    scenario.update(dims=3, name=f"spatial-{n_robots}robot")
+    for i, robot in enumerate(scenario["robots"]):
+        lift = 20.0 * (-1) ** i
+        robot["position_m"] = [*robot["position_m"], lift]
+        robot["velocity_m_s"] = [0.0, 0.0, 0.0]
+        robot["goal_m"] = [*robot["goal_m"], -lift]
+    return scenario
+
+
 CASES = {
     "paper (terminal cost)": paper_scenario,
     "3D": lambda: example("3d_2robot"),
     "reference 6 robots (running cost, 15 couples)": lambda: reference_scenario(6),
     "reference 3 robots": lambda: reference_scenario(3),
+    # 20 and 18 thrust components: the kernel's products through BLAS (riccati_kernel.BLAS_FROM_CONTROLS).
+    "reference 10 robots (45 couples)": lambda: reference_scenario(10, koz_radius=5.0),
+    "3-D, 6 robots (15 couples)": lambda: _spatial_fleet(6),
     "moving start": _moving_start,
     "one robot, no couples": lambda: modified(paper_scenario(), robots=paper_scenario()["robots"][:1], hyperplanes=[]),
 }
@@ -146,3 +162,9 @@ def test_random_shapes_are_solved_exactly_or_certified_by_the_pipeline():
         if result.status == "infeasible":
             assert result.violations and all(v.violation_m > 0 for v in result.violations), (case, result.message)
     assert accepted, f"no random game was answered by the Riccati path (declined: {declined})"
+
+
+@pytest.mark.parametrize("name", ["reference 10 robots (45 couples)", "3-D, 6 robots (15 couples)"])
+def test_the_fleet_cases_take_the_kernels_blas_products(name):
+    scenario = as_scenario(CASES[name]())
+    assert len(scenario.robots) * scenario.dims >= BLAS_FROM_CONTROLS

@@ -11,15 +11,17 @@ array operations cost as much as the solve.
 
 from __future__ import annotations
 
+import functools
 import time
 
 import numpy as np
 from numba import njit
+from threadpoolctl import ThreadpoolController
 
 from core.forward.scaling import physical_scales
 from core.forward.solution import QPSolution, QPStatus
 from core.forward.solvers import kernels
-from core.forward.solvers.riccati_kernel import MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
+from core.forward.solvers.riccati_kernel import BLAS_FROM_CONTROLS, MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
 from core.model.game import GameParameters, GameShape
 
 # Feasibility and complementarity on the scaled problem (numbers of order one, complementarity
@@ -29,10 +31,9 @@ from core.model.game import GameParameters, GameShape
 # floor near 1e-9 on the paper, where the goal and thrust curvatures differ by 4e8.
 TOLERANCE = 1e-10
 DUAL_TOLERANCE = 1e-9
-# The paper takes 17 iterations (20 at K = 2000, at most ~80 at some K near 90), the reference
-# 6-robot game 17, the reference layout at dt 5 s 23 at K = 44 and 58 at K = 2000, 20 robots x 190
-# couples 52 at K = 44 and 102 at K = 2000; infeasible games run to this limit before the phase-1
-# certificate and PIQP take over.
+# The paper takes 16 iterations (28 at K = 2000, ~100 at K = 90), the reference 6-robot game 17, the
+# reference layout at dt 5 s 21 at K = 44 and 55 at K = 2000, 20 robots x 190 couples 31 at K = 44 and
+# 104 at K = 2000; infeasible games run to this limit before the phase-1 certificate and PIQP take over.
 MAX_ITER = 120
 _STATUS = {SOLVED: QPStatus.SOLVED, MAX_ITERATIONS: QPStatus.MAX_ITERATIONS, NUMERICAL_FAILURE: QPStatus.NUMERICAL_FAILURE}
 
@@ -66,14 +67,31 @@ def _solve_compiled(shape: GameShape, params: GameParameters) -> QPSolution:
     )
     a_scaled, b_scaled, drift, x0, q_diag, r_diag, normals, offsets, u_max, state_scale, control_scale = problem
     kernel = solve_planar if shape.dims == 2 else solve_spatial
-    *answer, iterations, status = kernel(a_scaled, b_scaled, drift, x0, q_diag, r_diag, couples,
-                                         normals, offsets, u_max, TOLERANCE, DUAL_TOLERANCE, MAX_ITER)
+    arguments = (a_scaled, b_scaled, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
+                 TOLERANCE, DUAL_TOLERANCE, MAX_ITER)
+    if r_diag.shape[0] >= BLAS_FROM_CONTROLS:
+        # The kernel multiplies through BLAS here; on blocks of a few dozen rows BLAS's threads cost more
+        # than they gain (1.6x the single-thread time on 2 cores), and they would compete with the
+        # service's other workers, one per core.
+        with _blas_threads().limit(limits=1, user_api="blas"):
+            *answer, iterations, status = kernel(*arguments)
+    else:
+        *answer, iterations, status = kernel(*arguments)
     z, lam_a, lam_x, objective = _template_layout(*answer, state_scale, control_scale, q_diag, r_diag, scales.cost)
     return QPSolution(
         z=z, lam_a=lam_a, lam_x=lam_x, objective=objective,
         status=_STATUS[status], solver="riccati-ipm",
         iterations=int(iterations), solve_ms=(time.perf_counter() - start) * 1e3,
     )
+
+
+@functools.cache
+def _blas_threads() -> ThreadpoolController:
+    # Made once: it inspects the loaded libraries (~0.5 ms). scipy's BLAS, the one numba's compiled
+    # products call, is imported first so that the controller sees it.
+    import scipy.linalg.cython_blas  # noqa: F401
+
+    return ThreadpoolController()
 
 
 @_jit

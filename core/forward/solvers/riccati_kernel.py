@@ -88,6 +88,11 @@ PROGRESS = 0.9
 # there a corrector costs more (a sweep and its refinements) than the iterations it saves.
 MAX_CENTRALITY_CORRECTORS, CENTRALITY_LOW, CENTRALITY_HIGH, CENTRALITY_BELOW = 2, 0.1, 10.0, 0.5
 CENTRALITY_STRETCH, CENTRALITY_REACH, CENTRALITY_GAIN = 1.5, 0.1, 0.1
+# From this many thrust components in the fleet (8 planar robots), the sweep's two big products, L^-1 B'P
+# and g'g, go to BLAS: for 20 planar robots they were half the factorization in loops, and BLAS's kernels
+# do them ~4x faster. Below, a BLAS call's overhead costs more than the arithmetic. Callers hold BLAS to
+# one thread (riccati_ipm.py): at these sizes its threads cost more than they gain.
+BLAS_FROM_CONTROLS = 16
 
 # The entry points, callable from Python.
 _jit = njit(cache=True, nogil=True, error_model="numpy")
@@ -249,9 +254,12 @@ def _start(data, ws, x0, nxr, d):
             lam_lo[k, i], lam_hi[k, i] = 1.0, 1.0
     for k in range(steps + 1):
         for c in range(n_c):
-            # Row 0 stands for x_0, which has no rows: never used, it stays at s = lam = 1.
+            # Row 0 stands for x_0, which has no rows: never used, it stays at s = lam = 1. A row the
+            # rollout leaves near or past its boundary starts with a small slack; its multiplier starts
+            # at 1/s, so that no pair starts below s*lam = 1: at lam = 1 such pairs would start up to 10x
+            # below the rest, and in crowded fleets they blocked the first tens of steps.
             s_h[k, c] = max(_row_value(normals, couples, k, c, x, nxr) - offsets[k, c], INITIAL_ROW_SLACK) if k else 1.0
-            lam_h[k, c] = 1.0
+            lam_h[k, c] = max(1.0, 1.0 / s_h[k, c])
 
 
 @_internal
@@ -481,25 +489,46 @@ def _factorize(data, ws, nxr, d):
             floors[i] = r_diag[i] + sigma_lo[k, i] + sigma_hi[k, i]
             huu[i, i] += floors[i]
         _cholesky(huu, floors, factors, k)
-        # gains[k] <- L^-1 B'P, row by row.
-        for i in range(n_u):
-            for c in range(n_x):
-                gains[k, i, c] = bp[i, c]
-            for j in range(i):
-                coefficient = factors[k, i, j]
+        # gains[k] <- L^-1 B'P: by substitution, row by row; for many thrusts, L^-1 explicitly (n_u^3/6,
+        # in huu, no longer needed) and one matrix product.
+        if n_u >= BLAS_FROM_CONTROLS:
+            for i in range(n_u):
+                for c in range(n_u):
+                    huu[i, c] = 0.0
+                for m in range(i):
+                    coefficient = factors[k, i, m]
+                    for c in range(m + 1):
+                        huu[i, c] -= coefficient * huu[m, c]
+                scale = factors[k, i, i]
+                for c in range(i):
+                    huu[i, c] *= scale
+                huu[i, i] = scale
+            np.dot(huu, bp, gains[k])
+        else:
+            for i in range(n_u):
                 for c in range(n_x):
-                    gains[k, i, c] -= coefficient * gains[k, j, c]
-            scale = factors[k, i, i]
-            for c in range(n_x):
-                gains[k, i, c] *= scale
+                    gains[k, i, c] = bp[i, c]
+                for j in range(i):
+                    coefficient = factors[k, i, j]
+                    for c in range(n_x):
+                        gains[k, i, c] -= coefficient * gains[k, j, c]
+                scale = factors[k, i, i]
+                for c in range(n_x):
+                    gains[k, i, c] *= scale
         if k == 0:
             break
-        # M - g'g, lower triangle, mirrored.
-        for m in range(n_u):
+        # M - g'g, lower triangle, mirrored (for many thrusts g'g as one product, into the scratch t).
+        if n_u >= BLAS_FROM_CONTROLS:
+            np.dot(gains[k].T, gains[k], t)
             for i in range(n_x):
-                coefficient = gains[k, m, i]
                 for c in range(i + 1):
-                    p[i, c] -= coefficient * gains[k, m, c]
+                    p[i, c] -= t[i, c]
+        else:
+            for m in range(n_u):
+                for i in range(n_x):
+                    coefficient = gains[k, m, i]
+                    for c in range(i + 1):
+                        p[i, c] -= coefficient * gains[k, m, c]
         for i in range(n_x):
             for c in range(i):
                 p[c, i] = p[i, c]
