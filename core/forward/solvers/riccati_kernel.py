@@ -254,12 +254,9 @@ def _start(data, ws, x0, nxr, d):
             lam_lo[k, i], lam_hi[k, i] = 1.0, 1.0
     for k in range(steps + 1):
         for c in range(n_c):
-            # Row 0 stands for x_0, which has no rows: never used, it stays at s = lam = 1. A row the
-            # rollout leaves near or past its boundary starts with a small slack; its multiplier starts
-            # at 1/s, so that no pair starts below s*lam = 1: at lam = 1 such pairs would start up to 10x
-            # below the rest, and in crowded fleets they blocked the first tens of steps.
+            # Row 0 stands for x_0, which has no rows: never used, it stays at s = lam = 1.
             s_h[k, c] = max(_row_value(normals, couples, k, c, x, nxr) - offsets[k, c], INITIAL_ROW_SLACK) if k else 1.0
-            lam_h[k, c] = max(1.0, 1.0 / s_h[k, c])
+            lam_h[k, c] = 1.0
 
 
 @_internal
