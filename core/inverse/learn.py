@@ -139,8 +139,9 @@ def _auto(problem, start: Evaluation, max_iterations, tolerance, floor: _Floor, 
     """
     if progress is not None:
         progress(0.0, "scanning the contact curve")
-    trace = _race(problem, _entrants(problem, start, scan_start(problem, start.theta, start.loss)),
-                  max_iterations, tolerance, floor, progress, cancel)
+    scored = scan_start(problem, start.theta, start.loss)
+    trace = _race(problem, _entrants(problem, start, scored), max_iterations, tolerance, floor, progress, cancel)
+    trace.scanned = scored
     for widening in range(WIDENINGS):
         test = floor.test(trace.best) if trace.status != "failed" else None
         if test is None or not test.poor:
@@ -153,6 +154,7 @@ def _auto(problem, start: Evaluation, max_iterations, tolerance, floor: _Floor, 
             break
         rival.iterations += trace.iterations
         rival.message += f" (after widening the search {widening + 1}x)"
+        rival.scanned = scored
         trace = rival
     if trace.best is not start and (not trace.loss_history or trace.loss_history[0] != start.loss):
         trace.loss_history = [start.loss] + trace.loss_history
@@ -212,7 +214,7 @@ def _uncertainty(problem: InverseProblem, trace: Trace, floor: _Floor, *, poster
     if posterior and (sd_given or not _exact_fit(problem, trace.best)):
         if progress is not None:
             progress(0.9, "integrating the posterior along the valley")
-        found = valley_posterior(problem, trace.best, variance(trace.best))
+        found = valley_posterior(problem, trace.best, variance(trace.best), wells=[theta for _, theta in trace.scanned])
         if found is not None and np.all(np.isfinite(found.mean)):
             intervals, method = found.intervals(CONFIDENCE_LEVEL), "valley_posterior"
             note = f"; 95% intervals from the posterior along the omega-rho valley ({len(found.weights)} slices)"

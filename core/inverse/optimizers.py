@@ -37,6 +37,8 @@ class Trace:
     iterations: int = 0
     status: str = "max_iterations"  # "converged" | "max_iterations" | "failed"
     message: str = ""
+    # What a global phase scanned, as (loss, theta) best first: other wells the posterior looks into.
+    scanned: list[tuple[float, np.ndarray]] = field(default_factory=list)
 
 
 def _step_ratio(problem: InverseProblem, step: np.ndarray, theta: np.ndarray) -> float:

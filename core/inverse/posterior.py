@@ -26,6 +26,7 @@ quantiles are returned.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -40,6 +41,8 @@ from core.inverse.problem import Evaluation, InverseProblem
 # the march may go. The alias minima sit ~2.5 local sd from the truth on the paper scenario.
 SLICE_SPACING_SD = 1.0
 MAX_SLICES_EACH_WAY = 16
+# At most this many other wells (valley_posterior's ``wells``) are looked into, nearest first.
+MAX_WELLS = 4
 # A direction's march stops once a slice's weight is below exp(-STOP_LOG_WEIGHT) of the best one.
 STOP_LOG_WEIGHT = 9.0
 # Gauss–Newton over the complement per slice: at most this many accepted steps (each one or two
@@ -109,6 +112,10 @@ class Posterior:
         log_weights = np.log(np.maximum(self.weights[order], np.finfo(float).tiny))
         fine = PchipInterpolator(t, log_weights, extrapolate=True)(cells)
         fine = np.exp(fine - fine.max())
+        # Between two marches (another well's, past a barrier) lies ground no slice saw: negligible by
+        # the march's stopping rule, so no weight rather than the interpolation's.
+        nearest = np.abs(cells[:, None] - t[None, :]).min(axis=1)
+        fine[nearest > self.step * (1 + 1e-9)] = 0.0
         means = np.column_stack([np.interp(cells, t, self.means[order, k]) for k in range(self.means.shape[1])])
         means[:, j] = cells
         spread = np.column_stack([np.interp(cells, t, variances[order, k]) for k in range(variances.shape[1])])
@@ -135,10 +142,21 @@ class _Slice:
     trusted: bool  # the minimum is the model's near its minimum, not an understated best reached
 
 
-def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None = None) -> Posterior | None:
+def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None = None, *,
+                     wells: Sequence[np.ndarray] = ()) -> Posterior | None:
     """The posterior mixture around a least-squares fit (module docstring), at the noise variance s2
     of the whitened residual (default: its estimate at the fit); None when the fit has no Jacobian,
-    too few observations (m <= n) or a singular J'J."""
+    too few observations (m <= n) or a singular J'J.
+
+    ``wells`` are other points of the valley (a global phase's candidates): the march from the fit
+    stops at the first barrier, where the loss between two wells rises ~30 s^2 on the paper scenario
+    at sigma = 1, so a well beyond it that fits as well as the fit's (the truth's, when noise made an
+    alias fit better) would get no weight. The MAX_WELLS nearest the fit in theta_j and not yet
+    covered are sliced on the same grid and, unless negligible, marched out from like the fit. Nearest,
+    not lowest: a candidate sits at its piece's midpoint with the radius at contact, so its loss says
+    little of its well's floor (on one sigma = 1 trial the truth's piece scanned 72 s^2 above the fit,
+    and its well's floor lies 3.4 s^2 above it).
+    """
     jac = fit.jacobian
     if jac is None:
         return None
@@ -156,26 +174,25 @@ def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None 
     complement = np.eye(n)[:, [k for k in range(n) if k != j]]
     step = SLICE_SPACING_SD * np.sqrt(covariance[j, j])
     solves_before = problem.forward_solves
-    centre = _slice(problem, fit, complement, s2, COMPLEMENT_STEPS)
-    slices = [centre]
-    for direction in (1.0, -1.0):
-        previous, before = centre, None
-        for _ in range(MAX_SLICES_EACH_WAY):
-            # The valley floor bends: the first slice starts along the floor's tangent at the fit, the
-            # next ones on the line through the last two minimizers (their position along theta_j is
-            # exact either way: the complement moves only the other parameters).
-            guess = previous.theta + direction * step * previous.tangent if before is None else 2 * previous.theta - before.theta
-            try:
-                found = _slice(problem, problem.evaluate(problem.project(guess)), complement, s2, COMPLEMENT_STEPS)
-                if found.log_weight < max(s.log_weight for s in slices) - STOP_LOG_WEIGHT and not found.trusted:
-                    # About to stop the march on a slice whose weight may only be understated: minimize it properly.
-                    found = _slice(problem, problem.evaluate(problem.project(found.theta)), complement, s2, STOPPING_STEPS)
-            except ForwardSolveError:
-                break
-            slices.append(found)
-            previous, before = found, previous
-            if found.log_weight < max(s.log_weight for s in slices) - STOP_LOG_WEIGHT:
-                break
+    march = _March(problem, complement, s2, j, fit.theta[j], step)
+    march.out_from(_slice(problem, fit, complement, s2, COMPLEMENT_STEPS))
+    tried = 0
+    for well in sorted(wells, key=lambda w: abs(w[j] - fit.theta[j])):
+        index = march.index(well[j])
+        if tried == MAX_WELLS:
+            break
+        if any(abs(index - covered) <= 1 for covered in march.covered):
+            continue
+        tried += 1
+        guess = np.array(well, dtype=float)
+        guess[j] = fit.theta[j] + index * step
+        try:
+            found = _slice(problem, problem.evaluate(problem.project(guess)), complement, s2, STOPPING_STEPS)
+        except ForwardSolveError:
+            continue
+        if found.log_weight >= march.best_log_weight - STOP_LOG_WEIGHT:
+            march.out_from(found)
+    slices = march.slices
     log_weights = np.array([s.log_weight for s in slices])
     weights = np.exp(log_weights - log_weights.max())
     lowest = min(slices, key=lambda s: s.loss)
@@ -189,6 +206,52 @@ def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None 
         evaluations=problem.forward_solves - solves_before,
         lowest=(lowest.loss, lowest.theta),
     )
+
+
+class _March:
+    """Slices at theta_j = origin + i * step, marched out both ways from a start until negligible."""
+
+    def __init__(self, problem: InverseProblem, complement: np.ndarray, s2: float, j: int, origin: float, step: float):
+        self.problem, self.complement, self.s2, self.j, self.origin, self.step = problem, complement, s2, j, origin, step
+        self.slices: list[_Slice] = []
+        self.covered: set[int] = set()
+
+    @property
+    def best_log_weight(self) -> float:
+        return max(s.log_weight for s in self.slices)
+
+    def index(self, value: float) -> int:
+        return int(round((value - self.origin) / self.step))
+
+    def _add(self, found: _Slice) -> None:
+        self.slices.append(found)
+        self.covered.add(self.index(found.theta[self.j]))
+
+    def out_from(self, start: _Slice) -> None:
+        problem, complement, s2 = self.problem, self.complement, self.s2
+        self._add(start)
+        for direction in (1.0, -1.0):
+            previous, before = start, None
+            for _ in range(MAX_SLICES_EACH_WAY):
+                # The valley floor bends: the first slice starts along the floor's tangent at the start, the
+                # next ones on the line through the last two minimizers (their position along theta_j is
+                # exact either way: the complement moves only the other parameters).
+                guess = previous.theta + direction * self.step * previous.tangent if before is None else 2 * previous.theta - before.theta
+                if self.index(guess[self.j]) in self.covered:
+                    break  # another march's ground
+                try:
+                    found = _slice(problem, problem.evaluate(problem.project(guess)), complement, s2, COMPLEMENT_STEPS)
+                    if found.log_weight < self.best_log_weight - STOP_LOG_WEIGHT and not found.trusted:
+                        # About to stop the march on a slice whose weight may only be understated: minimize it properly.
+                        found = _slice(problem, problem.evaluate(problem.project(found.theta)), complement, s2, STOPPING_STEPS)
+                except ForwardSolveError:
+                    break
+                if self.index(found.theta[self.j]) in self.covered:
+                    break  # projected onto a slice already taken (a bound of theta_j)
+                self._add(found)
+                previous, before = found, previous
+                if found.log_weight < self.best_log_weight - STOP_LOG_WEIGHT:
+                    break
 
 
 def _slicing_coordinate(problem: InverseProblem, covariance: np.ndarray) -> int:

@@ -88,6 +88,35 @@ def test_equal_aliases_are_averaged_and_covered():
     assert low < -1 and high > 1
 
 
+def test_a_well_beyond_a_barrier_is_found_from_a_scanned_point_in_it():
+    """The double well of the test above with a barrier 18 s^2 high between the fits x = +-1: the march
+    from x = 1 stops before it, so the posterior holds one well unless told of a point in the other
+    (a global phase's candidate, off its floor); told, its interval is the exact one."""
+    noise = _noise(30)
+    k, c = 6.0, 10.0
+    residual = lambda t: np.concatenate([noise, [k * (t[0] ** 2 - 1), c * (t[1] - t[0] / 2)]])
+    jacobian = lambda t: np.vstack([np.zeros((30, 2)), [[2 * k * t[0], 0.0], [-c / 2, c]]])
+    problem = ResidualProblem(residual, jacobian, scales=[1.0, 1.0])
+    fit = problem.evaluate(np.array([1.0, 0.5]))
+    s2 = fit.loss / (32 - 2)
+    x = np.linspace(-3, 3, 600001)
+    density = np.exp(-(k * (x**2 - 1)) ** 2 / (2 * s2))
+    cdf = np.cumsum(density / density.sum())
+    assert k**2 / (2 * s2) > 9  # the barrier stops the march: below exp(-9) of a well's weight
+
+    alone = valley_posterior(problem, fit)
+    low, high = alone.intervals(0.95)[0]
+    assert 0 < low < 1 < high  # one well
+
+    told = valley_posterior(problem, fit, wells=[np.array([-0.9, -0.42])])
+    low, high = told.intervals(0.95)[0]
+    assert low == pytest.approx(np.interp(0.025, cdf, x), abs=0.02)
+    assert high == pytest.approx(np.interp(0.975, cdf, x), abs=0.02)
+    assert abs(told.mean[0]) < 0.05
+    # No weight is invented between the wells, where no slice was.
+    assert told.intervals(0.5)[0][0] < -0.8 and told.intervals(0.5)[0][1] > 0.8
+
+
 def test_no_posterior_without_enough_observations():
     residual = lambda t: np.array([t[0] - 1.0, t[1] + 2.0])
     problem = ResidualProblem(residual, lambda t: np.eye(2), scales=[1.0, 1.0])
