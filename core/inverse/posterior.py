@@ -41,10 +41,12 @@ from core.inverse.problem import Evaluation, InverseProblem
 # the march may go. The alias minima sit ~2.5 local sd from the truth on the paper scenario.
 SLICE_SPACING_SD = 1.0
 MAX_SLICES_EACH_WAY = 16
-# At most this many other wells (valley_posterior's ``wells``) are looked into, nearest first.
-MAX_WELLS = 4
 # A direction's march stops once a slice's weight is below exp(-STOP_LOG_WEIGHT) of the best one.
 STOP_LOG_WEIGHT = 9.0
+# Another well whose first slice (one Gauss-Newton step from its scanned point) is below exp(-FAR_WELL_LOG_WEIGHT)
+# of the best is left: one step from the radius at contact lands near the slice's floor (the loss is
+# piecewise quadratic in the radius), so more steps would not lift it past STOP_LOG_WEIGHT.
+FAR_WELL_LOG_WEIGHT = 2 * STOP_LOG_WEIGHT
 # Gauss–Newton over the complement per slice: at most this many accepted steps (each one or two
 # forward solves with derivative), each tried whole and then shrunk, taken only while the model
 # predicts a decrease above TRUSTED_DECREASE s^2; below it the slice's minimum is the model's. (The
@@ -151,11 +153,11 @@ def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None 
     ``wells`` are other points of the valley (a global phase's candidates): the march from the fit
     stops at the first barrier, where the loss between two wells rises ~30 s^2 on the paper scenario
     at sigma = 1, so a well beyond it that fits as well as the fit's (the truth's, when noise made an
-    alias fit better) would get no weight. The MAX_WELLS nearest the fit in theta_j and not yet
-    covered are sliced on the same grid and, unless negligible, marched out from like the fit. Nearest,
-    not lowest: a candidate sits at its piece's midpoint with the radius at contact, so its loss says
-    little of its well's floor (on one sigma = 1 trial the truth's piece scanned 72 s^2 above the fit,
-    and its well's floor lies 3.4 s^2 above it).
+    alias fit better) would get no weight. On each side, the well nearest the fit in theta_j beyond
+    the ground covered is sliced on the same grid and, unless negligible, marched out from like the
+    fit. Nearest, not lowest: a candidate sits at its piece's midpoint with the radius at contact, so
+    its loss says little of its well's floor (on one sigma = 1 trial the truth's piece scanned 72 s^2
+    above the fit, and its well's floor lies 3.4 s^2 above it).
     """
     jac = fit.jacobian
     if jac is None:
@@ -176,18 +178,20 @@ def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None 
     solves_before = problem.forward_solves
     march = _March(problem, complement, s2, j, fit.theta[j], step)
     march.out_from(_slice(problem, fit, complement, s2, COMPLEMENT_STEPS))
-    tried = 0
-    for well in sorted(wells, key=lambda w: abs(w[j] - fit.theta[j])):
-        index = march.index(well[j])
-        if tried == MAX_WELLS:
-            break
-        if any(abs(index - covered) <= 1 for covered in march.covered):
+    for side in (1.0, -1.0):
+        edge = max(march.covered) if side > 0 else min(march.covered)
+        beyond = [w for w in wells if side * (march.index(w[j]) - edge) > 1]
+        if not beyond:
             continue
-        tried += 1
+        well = min(beyond, key=lambda w: abs(w[j] - fit.theta[j]))
         guess = np.array(well, dtype=float)
-        guess[j] = fit.theta[j] + index * step
+        guess[j] = fit.theta[j] + march.index(well[j]) * step
         try:
-            found = _slice(problem, problem.evaluate(problem.project(guess)), complement, s2, STOPPING_STEPS)
+            found = _slice(problem, problem.evaluate(problem.project(guess)), complement, s2, COMPLEMENT_STEPS)
+            if found.log_weight < march.best_log_weight - FAR_WELL_LOG_WEIGHT:
+                continue
+            if not found.trusted:
+                found = _slice(problem, problem.evaluate(problem.project(found.theta)), complement, s2, STOPPING_STEPS)
         except ForwardSolveError:
             continue
         if found.log_weight >= march.best_log_weight - STOP_LOG_WEIGHT:
