@@ -59,22 +59,26 @@ def test_linear_least_squares_posterior_is_the_gaussian():
     np.testing.assert_allclose(standard, np.tile([ndtri(0.025), ndtri(0.975)], (2, 1)), atol=QUANTILE_TOLERANCE_SD)
 
 
-def test_equal_aliases_are_averaged_and_covered():
-    """r = [noise; k (x^2 - 1); c (y - x/2)]: a valley y = x/2 with two equally good fits x = +-1 on it.
-    The least-squares fit is one of them; the posterior mean is the integral of the double well,
-    near x = 0, and its interval holds both."""
-    noise = _noise(30)
-    k, c = 1.2, 10.0
+def _double_well(k: float, points: int):
+    """r = [noise; k (x^2 - 1); c (y - x/2)] fitted at x = 1: the problem, the fit, s^2, and the exact
+    x-marginal on a grid: y integrates out (a Gaussian of constant width), so p(x) ∝ exp(-k^2 (x^2-1)^2 / 2 s^2)."""
+    noise, c = _noise(30), 10.0
     residual = lambda t: np.concatenate([noise, [k * (t[0] ** 2 - 1), c * (t[1] - t[0] / 2)]])
     jacobian = lambda t: np.vstack([np.zeros((30, 2)), [[2 * k * t[0], 0.0], [-c / 2, c]]])
     problem = ResidualProblem(residual, jacobian, scales=[1.0, 1.0])
     fit = problem.evaluate(np.array([1.0, 0.5]))
     s2 = fit.loss / (32 - 2)
-
-    # The exact x-marginal: y integrates out (a Gaussian of constant width), so p(x) ∝ exp(-k^2 (x^2-1)^2 / 2 s^2).
-    x = np.linspace(-3, 3, 60001)
+    x = np.linspace(-3, 3, points)
     density = np.exp(-(k * (x**2 - 1)) ** 2 / (2 * s2))
-    density /= density.sum()
+    return problem, fit, s2, x, density / density.sum()
+
+
+def test_equal_aliases_are_averaged_and_covered():
+    """r = [noise; k (x^2 - 1); c (y - x/2)]: a valley y = x/2 with two equally good fits x = +-1 on it.
+    The least-squares fit is one of them; the posterior mean is the integral of the double well,
+    near x = 0, and its interval holds both."""
+    k = 1.2
+    problem, fit, s2, x, density = _double_well(k, points=60001)
     exact_sd = np.sqrt(density @ x**2)
 
     posterior = valley_posterior(problem, fit)
@@ -92,16 +96,9 @@ def test_a_well_beyond_a_barrier_is_found_from_a_scanned_point_in_it():
     """The double well of the test above with a barrier 18 s^2 high between the fits x = +-1: the march
     from x = 1 stops before it, so the posterior holds one well unless told of a point in the other
     (a global phase's candidate, off its floor); told, its interval is the exact one."""
-    noise = _noise(30)
-    k, c = 6.0, 10.0
-    residual = lambda t: np.concatenate([noise, [k * (t[0] ** 2 - 1), c * (t[1] - t[0] / 2)]])
-    jacobian = lambda t: np.vstack([np.zeros((30, 2)), [[2 * k * t[0], 0.0], [-c / 2, c]]])
-    problem = ResidualProblem(residual, jacobian, scales=[1.0, 1.0])
-    fit = problem.evaluate(np.array([1.0, 0.5]))
-    s2 = fit.loss / (32 - 2)
-    x = np.linspace(-3, 3, 600001)
-    density = np.exp(-(k * (x**2 - 1)) ** 2 / (2 * s2))
-    cdf = np.cumsum(density / density.sum())
+    k = 6.0
+    problem, fit, s2, x, density = _double_well(k, points=600001)
+    cdf = np.cumsum(density)
     assert k**2 / (2 * s2) > 9  # the barrier stops the march: below exp(-9) of a well's weight
 
     alone = valley_posterior(problem, fit)
