@@ -2,7 +2,7 @@
 
     core.solve(scenario)  -> schemas.SolveResult      (core/forward/solve.py)
     core.learn(request)   -> schemas.LearnResult      (core/inverse/learn.py)
-    core.warm_up()        compiles or loads the solver's kernels and the KKT check  (core/forward/warm_up.py)
+    core.warm_up()        compiles or loads the solver's and the learn's kernels and the KKT check  (core/kernel_warm_up.py)
 
 The three are imported on first use, so ``import core.model`` (plain data) loads no solver library.
 """
@@ -15,7 +15,7 @@ from typing import Any
 _ENTRY_POINTS = {
     "solve": "core.forward.solve",
     "learn": "core.inverse.learn",
-    "warm_up": "core.forward.warm_up",
+    "warm_up": "core.kernel_warm_up",
 }
 
 __all__ = sorted(_ENTRY_POINTS)

@@ -141,8 +141,8 @@ def test_min_separation_is_the_true_distance_in_3d_and_the_planar_one_has_its_ow
 
 
 # Run in a fresh interpreter (this one has compiled everything already): after core.warm_up(), a
-# planar and a 3D solve add no compiled specialization to any numba function of core, so neither
-# compiles nor loads anything on its first call.
+# planar and a 3D solve and a noisy learn add no compiled specialization to any numba function of
+# core, so none compiles nor loads anything on its first call.
 _WARM_UP_THEN_SOLVE = """
 import json, sys
 import numba.core.registry
@@ -154,12 +154,13 @@ def specializations():
             for name, f in vars(m).items() if isinstance(f, numba.core.registry.CPUDispatcher)}
 before = specializations()
 paths = [core.solve(json.load(open(f'examples/{name}.json'))).diagnostics.solver for name in ('paper_2robot', '3d_2robot')]
-print(json.dumps({'paths': paths, 'before': sum(before.values()),
+learned = core.learn(json.load(open('examples/learn_paper_noisy.json'))).status
+print(json.dumps({'paths': paths, 'learned': learned, 'before': sum(before.values()),
                   'added': sorted(str(key) for key, n in specializations().items() if n != before.get(key, 0))}))
 """
 
 
-def test_warm_up_compiles_everything_a_first_solve_runs_compiled():
+def test_warm_up_compiles_everything_a_first_solve_or_learn_runs_compiled():
     import json
     import subprocess
     import sys
@@ -170,5 +171,6 @@ def test_warm_up_compiles_everything_a_first_solve_runs_compiled():
                                text=True, timeout=600, check=True)
     report = json.loads(completed.stdout.strip().splitlines()[-1])
     assert report["paths"] == ["riccati-ipm", "riccati-ipm"], report
-    assert report["before"] >= 5, report  # the KKT check, both kernels and their data preparation
+    assert report["learned"] == "converged", report
+    assert report["before"] >= 7, report  # the KKT check, both kernels and their data preparation, the banded LU
     assert report["added"] == [], report
