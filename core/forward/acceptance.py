@@ -19,6 +19,7 @@ import numpy as np
 from numba import njit
 
 from core.forward.conditioning import goal_curvature, stationarity_floors
+from core.forward.solvers.kernels import signatures_compiled
 from core.model.game import GameParameters, GameShape
 from core.model.indices import indices_for
 
@@ -239,7 +240,7 @@ def compile_check() -> int:
     """Compile (or load from numba's cache) the check, on a 2-step game of one robot and no couples in
     the types every answer has; returns how many signatures this call compiled (a job answered before
     the warm-up may have compiled them already, in a process that found no cache yet)."""
-    compiled_before = _compiled()
+    compiled_before = signatures_compiled(_kkt_terms, goal_curvature)
     shape = GameShape(n_robots=1, couples=(), steps=2, dims=2, goal_cost="terminal")
     params = GameParameters(
         initial_states=np.zeros((1, 4)), goals=np.ones((1, 2)), goal_weight=np.ones(1), control_weight=np.ones(1),
@@ -247,8 +248,4 @@ def compile_check() -> int:
         rotation_rate=np.zeros(0), koz_radius=np.zeros(0), dt_s=1.0,
     )
     kkt_report(shape, params, np.zeros((1, 3, 4)), np.zeros((1, 2, 2)), np.zeros((0, 2)), np.zeros((1, 2, 2)))
-    return _compiled() - compiled_before
-
-
-def _compiled() -> int:
-    return sum(_kkt_terms.stats.cache_misses.values()) + sum(goal_curvature.stats.cache_misses.values())
+    return signatures_compiled(_kkt_terms, goal_curvature) - compiled_before

@@ -14,6 +14,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
+from core.forward.solvers.kernels import signatures_compiled
+
 _jit = njit(cache=True, nogil=True, error_model="numpy")
 
 
@@ -110,14 +112,10 @@ def solve(ab: np.ndarray, pivots: np.ndarray, band: int, rhs: np.ndarray) -> np.
 def compile_band_lu() -> int:
     """Compile (or load from numba's cache) the factorization and the solve, on a 3 x 3 band in the
     types core/inverse/sensitivity.py passes; returns how many signatures this call compiled."""
-    compiled_before = _compiled()
+    compiled_before = signatures_compiled(factorize_and_solve, solve)
     prow = np.array([0, 0, 1, 1, 1, 2, 2])
     pcol = np.array([0, 1, 0, 1, 2, 1, 2])
     vals = np.array([2.0, 1.0, 1.0, 2.0, 1.0, 1.0, 2.0])
     factors, pivots, _, _, _ = factorize_and_solve(prow, pcol, vals, 3, 1, np.ones((3, 2)))
     solve(factors, pivots, 1, np.ones((3, 1)))
-    return _compiled() - compiled_before
-
-
-def _compiled() -> int:
-    return sum(sum(kernel.stats.cache_misses.values()) for kernel in (factorize_and_solve, solve))
+    return signatures_compiled(factorize_and_solve, solve) - compiled_before

@@ -187,11 +187,11 @@ def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None 
         guess = np.array(well, dtype=float)
         guess[j] = fit.theta[j] + march.index(well[j]) * step
         try:
-            found = _slice(problem, problem.evaluate(problem.project(guess)), complement, s2, COMPLEMENT_STEPS)
+            found = march.slice_at(guess, COMPLEMENT_STEPS)
             if found.log_weight < march.best_log_weight - FAR_WELL_LOG_WEIGHT:
                 continue
             if not found.trusted:
-                found = _slice(problem, problem.evaluate(problem.project(found.theta)), complement, s2, STOPPING_STEPS)
+                found = march.slice_at(found.theta, STOPPING_STEPS)
         except ForwardSolveError:
             continue
         if found.log_weight >= march.best_log_weight - STOP_LOG_WEIGHT:
@@ -231,8 +231,11 @@ class _March:
         self.slices.append(found)
         self.covered.add(self.index(found.theta[self.j]))
 
+    def slice_at(self, theta: np.ndarray, steps: int) -> _Slice:
+        """The slice through theta (projected onto the bounds), minimized over the complement in ``steps`` steps."""
+        return _slice(self.problem, self.problem.evaluate(self.problem.project(theta)), self.complement, self.s2, steps)
+
     def out_from(self, start: _Slice) -> None:
-        problem, complement, s2 = self.problem, self.complement, self.s2
         self._add(start)
         for direction in (1.0, -1.0):
             previous, before = start, None
@@ -244,10 +247,10 @@ class _March:
                 if self.index(guess[self.j]) in self.covered:
                     break  # another march's ground
                 try:
-                    found = _slice(problem, problem.evaluate(problem.project(guess)), complement, s2, COMPLEMENT_STEPS)
+                    found = self.slice_at(guess, COMPLEMENT_STEPS)
                     if found.log_weight < self.best_log_weight - STOP_LOG_WEIGHT and not found.trusted:
                         # About to stop the march on a slice whose weight may only be understated: minimize it properly.
-                        found = _slice(problem, problem.evaluate(problem.project(found.theta)), complement, s2, STOPPING_STEPS)
+                        found = self.slice_at(found.theta, STOPPING_STEPS)
                 except ForwardSolveError:
                     break
                 if self.index(found.theta[self.j]) in self.covered:

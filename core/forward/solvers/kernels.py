@@ -31,6 +31,12 @@ def ready() -> bool:
     return _ready.is_set()
 
 
+def signatures_compiled(*functions) -> int:
+    """How many signatures these numba functions compiled in this process, rather than loaded from the
+    on-disk cache: a warm-up reports the difference across its calls."""
+    return sum(sum(function.stats.cache_misses.values()) for function in functions)
+
+
 def wait_until_available(timeout_s: float = 600.0) -> None:
     """Block until the Riccati path runs (at once unless a background warm-up is still compiling): for
     work whose answers must not depend on when it ran, such as an experiment's trials. Raises

@@ -11,6 +11,7 @@ array operations cost as much as the solve.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import time
 
@@ -67,16 +68,14 @@ def _solve_compiled(shape: GameShape, params: GameParameters) -> QPSolution:
     )
     a_scaled, b_scaled, drift, x0, q_diag, r_diag, normals, offsets, u_max, state_scale, control_scale = problem
     kernel = solve_planar if shape.dims == 2 else solve_spatial
-    arguments = (a_scaled, b_scaled, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                 TOLERANCE, DUAL_TOLERANCE, MAX_ITER)
-    if r_diag.shape[0] >= BLAS_FROM_CONTROLS:
-        # The kernel multiplies through BLAS here; on blocks of a few dozen rows BLAS's threads cost more
-        # than they gain (1.6x the single-thread time on 2 cores), and they would compete with the
-        # service's other workers, one per core.
-        with _blas_threads().limit(limits=1, user_api="blas"):
-            *answer, iterations, status = kernel(*arguments)
-    else:
-        *answer, iterations, status = kernel(*arguments)
+    # Where the kernel multiplies through BLAS: on blocks of a few dozen rows BLAS's threads cost more
+    # than they gain (1.6x the single-thread time on 2 cores), and they would compete with the service's
+    # other workers, one per core.
+    one_thread = (_blas_threads().limit(limits=1, user_api="blas") if r_diag.shape[0] >= BLAS_FROM_CONTROLS
+                  else contextlib.nullcontext())
+    with one_thread:
+        *answer, iterations, status = kernel(a_scaled, b_scaled, drift, x0, q_diag, r_diag, couples, normals, offsets,
+                                             u_max, TOLERANCE, DUAL_TOLERANCE, MAX_ITER)
     z, lam_a, lam_x, objective = _template_layout(*answer, state_scale, control_scale, q_diag, r_diag, scales.cost)
     return QPSolution(
         z=z, lam_a=lam_a, lam_x=lam_x, objective=objective,
@@ -188,7 +187,7 @@ def _template_layout(x, u, y, lam_h, lam_lo, lam_hi, state_scale, control_scale,
 def compile_kernels() -> int:
     """Compile (or load from numba's on-disk cache) both kernels, planar and spatial, and the code that
     prepares and unpacks their data, by solving a 2-step game with each; returns how many this call compiled."""
-    compiled_before = _compiled()
+    compiled_before = kernels.signatures_compiled(*_KERNELS)
     for dims in (2, 3):
         nxr = 2 * dims
         shape = GameShape(n_robots=2, couples=((0, 1),), steps=2, dims=dims, goal_cost="terminal")
@@ -200,8 +199,7 @@ def compile_kernels() -> int:
             rotation_rate=np.array([0.01]), koz_radius=np.array([10.0]), dt_s=1.0,
         )
         _solve_compiled(shape, params)
-    return _compiled() - compiled_before
+    return kernels.signatures_compiled(*_KERNELS) - compiled_before
 
 
-def _compiled() -> int:
-    return sum(sum(kernel.stats.cache_misses.values()) for kernel in (solve_planar, solve_spatial, _stage_problem, _template_layout))
+_KERNELS = (solve_planar, solve_spatial, _stage_problem, _template_layout)
