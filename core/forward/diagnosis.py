@@ -142,10 +142,7 @@ def goal_misses(scenario: Scenario, params: GameParameters, misses_m: np.ndarray
     if not missing:
         return ""
     steps, dims = scenario.steps, scenario.dims
-    a = params.state_matrix
-    powers = [np.eye(a.shape[0])]
-    for _ in range(steps):
-        powers.append(a @ powers[-1])
+    powers = _matrix_powers(params.state_matrix, steps + 1)
     parts = []
     for i in missing[:WORST_COUPLES_NAMED]:
         robot = scenario.robots[i]
@@ -153,8 +150,9 @@ def goal_misses(scenario: Scenario, params: GameParameters, misses_m: np.ndarray
         gap = params.goals[i] - coast
         distance = float(np.linalg.norm(gap))
         direction = gap / distance if distance > 0 else np.zeros(dims)
-        reach = sum(float(np.abs(direction @ (powers[steps - 1 - j] @ params.input_matrices[i])[:dims]).sum())
-                    for j in range(steps)) * float(params.max_thrust[i])
+        # the sum over the thrusts' steps j of |d'(A^(K-1-j) B)_pos|_1 runs over every power below K
+        along = np.einsum("p,mpn->mn", direction, powers[:steps, :dims, :]) @ params.input_matrices[i]
+        reach = float(np.abs(along).sum()) * float(params.max_thrust[i])
         bound = distance - reach
         horizon_s = steps * scenario.dt_s
         if bound > GOAL_MISS_TOLERANCE_M:
@@ -165,3 +163,12 @@ def goal_misses(scenario: Scenario, params: GameParameters, misses_m: np.ndarray
         parts.append(f"{robot.id} ends {misses_m[i]:.3g} m from its goal ({why})")
     more = f"; and {len(missing) - WORST_COUPLES_NAMED} more robot(s)" if len(missing) > WORST_COUPLES_NAMED else ""
     return " Goals missed by more than {:g} m: {}{}.".format(GOAL_MISS_TOLERANCE_M, "; ".join(parts), more)
+
+
+def _matrix_powers(a: np.ndarray, count: int) -> np.ndarray:
+    """(count, n, n): A^0 .. A^(count-1), by doubling: a few batched products rather than count - 1 small
+    ones (a Python loop of them took 18 ms for a 2,000-step plan)."""
+    powers = np.eye(a.shape[0])[None]
+    while len(powers) < count:
+        powers = np.concatenate([powers, powers[: count - len(powers)] @ (powers[-1] @ a)])
+    return powers

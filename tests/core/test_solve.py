@@ -129,6 +129,18 @@ def test_the_reference_six_robot_game_reports_its_thrust_limited_misses():
         assert 1.0 < float(bound) <= misses[robot_id], "a lower bound on the miss, and above the tolerance"
 
 
+def test_the_miss_bound_s_matrix_powers_are_the_powers():
+    from core.forward.diagnosis import _matrix_powers
+
+    a = np.random.default_rng(3).normal(size=(4, 4)) / 2
+    for count in (1, 2, 7, 300):
+        powers = _matrix_powers(a, count)
+        assert powers.shape == (count, 4, 4)
+        for m in {0, min(1, count - 1), count // 2, count - 1}:
+            expected = np.linalg.matrix_power(a, m)
+            assert np.allclose(powers[m], expected, rtol=1e-10, atol=1e-12 * np.abs(expected).max())
+
+
 def test_min_separation_is_the_true_distance_in_3d_and_the_planar_one_has_its_own_name():
     scenario = example("3d_2robot")
     result = core.solve(scenario)
