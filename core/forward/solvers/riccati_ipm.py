@@ -22,7 +22,7 @@ from threadpoolctl import ThreadpoolController
 from core.forward.scaling import physical_scales
 from core.forward.solution import QPSolution, QPStatus
 from core.forward.solvers import kernels
-from core.forward.solvers.riccati_kernel import BLAS_FROM_CONTROLS, MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_spatial
+from core.forward.solvers.riccati_kernel import BLAS_FROM_CONTROLS, MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_planar_pair, solve_spatial
 from core.model.game import GameParameters, GameShape
 
 # Feasibility and complementarity on the scaled problem (numbers of order one, complementarity
@@ -67,7 +67,7 @@ def _solve_compiled(shape: GameShape, params: GameParameters) -> QPSolution:
         shape.steps, shape.goal_cost == "running", scales.travel_m, scales.speed_m_s, scales.cost,
     )
     a_scaled, b_scaled, drift, x0, q_diag, r_diag, normals, offsets, u_max, state_scale, control_scale = problem
-    kernel = solve_planar if shape.dims == 2 else solve_spatial
+    kernel = _kernel(shape)
     # Where the kernel multiplies through BLAS: on blocks of a few dozen rows BLAS's threads cost more
     # than they gain (1.6x the single-thread time on 2 cores), and they would compete with the service's
     # other workers, one per core.
@@ -184,22 +184,33 @@ def _template_layout(x, u, y, lam_h, lam_lo, lam_hi, state_scale, control_scale,
     return z, lam_a, lam_x, objective / cost_scale
 
 
+def _kernel(shape: GameShape):
+    # Two planar robots (the paper's game, and every forward solve of a learn on it) have a kernel of
+    # their own, with the fleet's size compiled in: its loops over the 8 states and 4 thrusts unroll
+    # (0.75x the time of the general kernel at K = 2000, answers identical to the bit).
+    if shape.dims == 2:
+        return solve_planar_pair if shape.n_robots == 2 else solve_planar
+    return solve_spatial
+
+
 def compile_kernels() -> int:
-    """Compile (or load from numba's on-disk cache) both kernels, planar and spatial, and the code that
-    prepares and unpacks their data, by solving a 2-step game with each; returns how many this call compiled."""
+    """Compile (or load from numba's on-disk cache) the three kernels (planar, planar pair, spatial) and
+    the code that prepares and unpacks their data, by solving a 2-step game with each; returns how many
+    this call compiled."""
     compiled_before = kernels.signatures_compiled(*_KERNELS)
-    for dims in (2, 3):
+    for dims, n_robots in ((2, 2), (2, 3), (3, 2)):
         nxr = 2 * dims
-        shape = GameShape(n_robots=2, couples=((0, 1),), steps=2, dims=dims, goal_cost="terminal")
-        initial = np.zeros((2, nxr))
-        initial[0, 0], initial[1, 0] = -50.0, 50.0
+        shape = GameShape(n_robots=n_robots, couples=((0, 1),), steps=2, dims=dims, goal_cost="terminal")
+        initial = np.zeros((n_robots, nxr))
+        initial[:, 0] = np.linspace(-50.0, 50.0, n_robots)
         params = GameParameters(
-            initial_states=initial, goals=-initial[:, :dims].copy(), goal_weight=np.ones(2), control_weight=np.full(2, 1e-4),
-            max_thrust=np.ones(2), state_matrix=np.eye(nxr), input_matrices=np.tile(np.eye(nxr, dims), (2, 1, 1)),
+            initial_states=initial, goals=-initial[:, :dims].copy(), goal_weight=np.ones(n_robots),
+            control_weight=np.full(n_robots, 1e-4), max_thrust=np.ones(n_robots), state_matrix=np.eye(nxr),
+            input_matrices=np.tile(np.eye(nxr, dims), (n_robots, 1, 1)),
             rotation_rate=np.array([0.01]), koz_radius=np.array([10.0]), dt_s=1.0,
         )
         _solve_compiled(shape, params)
     return kernels.signatures_compiled(*_KERNELS) - compiled_before
 
 
-_KERNELS = (solve_planar, solve_spatial, _stage_problem, _template_layout)
+_KERNELS = (solve_planar, solve_planar_pair, solve_spatial, _stage_problem, _template_layout)

@@ -24,7 +24,9 @@ the independent check however long the iterations ran.)
 
 It is compiled with numba, in explicit loops whose block sizes (the robot's state and control
 dimensions) are compile-time constants, so they unroll: the matrices have a few dozen entries,
-where a BLAS call's overhead would cost more than the arithmetic.
+where a BLAS call's overhead would cost more than the arithmetic. The fleet's size may be compiled
+in too (``fleet``; 0 reads it from the data): for two planar robots every loop over the states and
+thrusts then has constant bounds (``solve_planar_pair``).
 
 Layout: ``_solve`` is the method in prose, one call per step: ``_start``; then in every iteration
 ``_costates`` and ``_residuals`` (the convergence test), ``_barrier_weights``, ``_factorize``,
@@ -176,6 +178,13 @@ def _row_value(normals, couples, k, c, x, nxr):
             + normals[k, c, 1] * (x[k, ego + 1] - x[k, obstacle + 1]))
 
 
+@_inlined
+def _fleet_size(fleet, b):
+    """The number of robots: ``fleet`` where it is compiled in (then every loop over the fleet's states
+    has constant bounds and unrolls), else B's first dimension (fleet 0)."""
+    return fleet if fleet else b.shape[0]
+
+
 @_internal
 def _transition(a, x, k, out, nxr):
     """out = A x[k], robot by robot."""
@@ -260,12 +269,12 @@ def _start(data, ws, x0, nxr, d):
 
 
 @_internal
-def _costates(data, ws, nxr):
+def _costates(data, ws, nxr, fleet):
     """Costates from stationarity in x, backwards: y_k = A' y_{k+1} - Q_k x_k + D_k' lam_k. Returns scale_x,
     the largest term |Q_k x_k| or |D_k' lam_k|."""
     a, q_diag, normals, couples = data.a, data.q_diag, data.normals, data.couples
     x, y, lam_h = ws.x, ws.y, ws.lam_h
-    steps, n_x, n_c = x.shape[0] - 1, x.shape[1], couples.shape[0]
+    steps, n_x, n_c = x.shape[0] - 1, _fleet_size(fleet, data.b) * nxr, couples.shape[0]
     scale_x = 0.0
     for k in range(steps, 0, -1):
         for o in range(0, n_x, nxr):
@@ -308,7 +317,7 @@ def _two_product(a, b):
 
 
 @_internal
-def _exact_stationarity(data, ws, nxr, d):
+def _exact_stationarity(data, ws, nxr, d, fleet):
     """Stationarity in u evaluated in twice the working precision (the costates as double-double
     numbers, every sum and product with its rounding error carried along: Ogita, Rump & Oishi's Dot2).
 
@@ -321,7 +330,8 @@ def _exact_stationarity(data, ws, nxr, d):
     a, b, q_diag, normals, couples, r_diag = data.a, data.b, data.q_diag, data.normals, data.couples, data.r_diag
     x, u, lam_h, lam_lo, lam_hi, r_u = ws.x, ws.u, ws.lam_h, ws.lam_lo, ws.lam_hi, ws.r_u
     high, low = ws.y_high, ws.y_low
-    steps, n_x, n_c, n_robots = x.shape[0] - 1, x.shape[1], couples.shape[0], b.shape[0]
+    n_robots = _fleet_size(fleet, b)
+    steps, n_x, n_c = x.shape[0] - 1, n_robots * nxr, couples.shape[0]
     for k in range(steps, 0, -1):
         for o in range(0, n_x, nxr):
             for i in range(nxr):
@@ -369,7 +379,7 @@ def _exact_stationarity(data, ws, nxr, d):
 
 
 @_internal
-def _residuals(data, ws, scale_x, tolerance, complementarity_tolerance, nxr, d):
+def _residuals(data, ws, scale_x, tolerance, complementarity_tolerance, nxr, d, fleet):
     """Residuals of the rest of the KKT conditions: r_u = R u_k - B' y_{k+1} - lam_lo + lam_hi, r_h = G x - h - s_h,
     r_lo = u + u_max - s_lo, r_hi = u_max - u - s_hi; and the mean complementarity of each kind of row.
 
@@ -384,7 +394,8 @@ def _residuals(data, ws, scale_x, tolerance, complementarity_tolerance, nxr, d):
     x, u, y = ws.x, ws.u, ws.y
     s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
     r_u, r_h, r_lo, r_hi = ws.r_u, ws.r_h, ws.r_lo, ws.r_hi
-    steps, n_u, n_c, n_robots = u.shape[0], u.shape[1], couples.shape[0], b.shape[0]
+    n_robots = _fleet_size(fleet, b)
+    steps, n_u, n_c = u.shape[0], n_robots * d, couples.shape[0]
     primal, gap_h, gap_u, complementarity_h = 0.0, 0.0, 0.0, 0.0
     for k in range(steps, 0, -1):
         for c in range(n_c):
@@ -445,7 +456,7 @@ def _barrier_weights(ws):
 
 
 @_internal
-def _factorize(data, ws, nxr, d):
+def _factorize(data, ws, nxr, d, fleet):
     """Backward sweep for the matrices: per step the Cholesky factor L of H_uu and g = L^-1 B'P_{k+1}.
 
     With M = P_{k+1}: H_uu = R + B'MB, H_ux = B'MA and P_k = Q_k + A'(M - g'g)A, the textbook
@@ -458,7 +469,7 @@ def _factorize(data, ws, nxr, d):
     sigma_h, sigma_lo, sigma_hi = ws.sigma_h, ws.sigma_lo, ws.sigma_hi
     gains, factors, p, t, bp, huu, floors = ws.gains, ws.factors, ws.hessian, ws.scratch, ws.bp, ws.huu, ws.floors
     steps = q_diag.shape[0] - 1
-    n_robots = b.shape[0]
+    n_robots = _fleet_size(fleet, b)
     n_x, n_u = n_robots * nxr, n_robots * d
     for i in range(n_x):
         for c in range(n_x):
@@ -570,25 +581,25 @@ def _add_stage_hessian(p, k, q_diag, couples, normals, sigma_h, nxr):
 
 
 @_internal
-def _direction(data, ws, corrector, cross_weight, target_h, target_u, nxr, d):
+def _direction(data, ws, corrector, cross_weight, target_h, target_u, nxr, d, fleet):
     """The Newton direction (dx, du, ds, dlam) towards s*lam = target on the stored factorization; for the
     corrector, s*lam + cross_weight ds_aff*dlam_aff = target (the affine step's second-order term, from
     ds, dl as they stand). Returns whether du is finite, and whether the
     corrector's error in stationarity came below REFINEMENT_THRESHOLD of the residual it corrects
     within MAX_REFINEMENTS refinements."""
     _complementarity_gaps(ws, cross_weight, target_h, target_u)
-    return _solve_direction(data, ws, corrector, nxr, d)
+    return _solve_direction(data, ws, corrector, nxr, d, fleet)
 
 
 @_internal
-def _centrality_correction(data, ws, trial, target_h, target_u, nxr, d):
+def _centrality_correction(data, ws, trial, target_h, target_u, nxr, d, fleet):
     """Gondzio's centrality corrector: the direction changed so that, at step ``trial``, every s*lam comes
     within [CENTRALITY_LOW, CENTRALITY_HIGH] times its kind's target (products far below it block the
     step at the boundary; products far above it lag and stall convergence). Same returns as _direction."""
     _centrality_gaps(ws.s_h, ws.lam_h, ws.ds_h, ws.dl_h, ws.c_h, trial, target_h, 1)
     _centrality_gaps(ws.s_lo, ws.lam_lo, ws.ds_lo, ws.dl_lo, ws.c_lo, trial, target_u, 0)
     _centrality_gaps(ws.s_hi, ws.lam_hi, ws.ds_hi, ws.dl_hi, ws.c_hi, trial, target_u, 0)
-    return _solve_direction(data, ws, True, nxr, d)
+    return _solve_direction(data, ws, True, nxr, d, fleet)
 
 
 @_inlined
@@ -606,25 +617,25 @@ def _centrality_gaps(s, lam, ds, dl, gaps, trial, target, first):
 
 
 @_inlined
-def _solve_direction(data, ws, refine, nxr, d):
+def _solve_direction(data, ws, refine, nxr, d, fleet):
     """The direction for the gaps c in ws (lam ds + s dlam = -c), refined when ``refine``."""
-    _reduced_gradients(data, ws, nxr)
+    _reduced_gradients(data, ws, nxr, d, fleet)
     dx, du = ws.dx, ws.du
     accurate = True
     for refinement in range(MAX_REFINEMENTS + 1):
         # The first pass solves for the direction; each later one for the correction that the direction's
         # own error in stationarity calls for (iterative refinement on the same factorization).
-        _solve_step(data, ws, dx, du, nxr, d)
+        _solve_step(data, ws, dx, du, nxr, d, fleet)
         if refinement:
             for k in range(ws.du.shape[0]):
                 for i in range(ws.du.shape[1]):
                     ws.du[k, i] += du[k, i]
                 for i in range(ws.dx.shape[1]):
                     ws.dx[k + 1, i] += dx[k + 1, i]
-        _inequality_steps(data, ws, nxr)
+        _inequality_steps(data, ws, nxr, d, fleet)
         if not refine:
             break
-        error, residual = _stationarity_error(data, ws, nxr, d)
+        error, residual = _stationarity_error(data, ws, nxr, d, fleet)
         if not error > REFINEMENT_THRESHOLD * residual:
             break
         if refinement == MAX_REFINEMENTS:
@@ -653,7 +664,7 @@ def _complementarity_gaps(ws, cross_weight, target_h, target_u):
 
 
 @_inlined
-def _reduced_gradients(data, ws, nxr):
+def _reduced_gradients(data, ws, nxr, d, fleet):
     """From the gaps c: q_rhs = D'(c_h/s_h + sigma_h r_h) in x, r_rhs = r_u + (c_lo/s_lo + sigma_lo r_lo)
     - (c_hi/s_hi + sigma_hi r_hi) in u.
 
@@ -664,8 +675,9 @@ def _reduced_gradients(data, ws, nxr):
     r_u, r_h, r_lo, r_hi = ws.r_u, ws.r_h, ws.r_lo, ws.r_hi
     sigma_h, sigma_lo, sigma_hi = ws.sigma_h, ws.sigma_lo, ws.sigma_hi
     c_h, c_lo, c_hi, q_rhs, r_rhs = ws.c_h, ws.c_lo, ws.c_hi, ws.q_rhs, ws.r_rhs
-    steps, n_x = q_rhs.shape[0] - 1, q_rhs.shape[1]
-    n_u, n_c = r_rhs.shape[1], couples.shape[0]
+    n_robots = _fleet_size(fleet, data.b)
+    steps, n_x = q_rhs.shape[0] - 1, n_robots * nxr
+    n_u, n_c = n_robots * d, couples.shape[0]
     for k in range(1, steps + 1):
         for i in range(n_x):
             q_rhs[k, i] = 0.0
@@ -682,7 +694,7 @@ def _reduced_gradients(data, ws, nxr):
 
 
 @_inlined
-def _solve_step(data, ws, dx, du, nxr, d):
+def _solve_step(data, ws, dx, du, nxr, d, fleet):
     """Right-hand-side sweep on the stored factorization, then the forward rollout (dx_0 = 0).
 
     q_rhs[k], r_rhs[k] are the reduced gradients in x_k and u_k; with the value function's gradient
@@ -693,9 +705,8 @@ def _solve_step(data, ws, dx, du, nxr, d):
     a, b = data.a, data.b
     gains, factors, q_rhs, r_rhs = ws.gains, ws.factors, ws.q_rhs, ws.r_rhs
     linear, feedforward, predicted = ws.linear, ws.feedforward, ws.predicted
-    steps, n_x = q_rhs.shape[0] - 1, q_rhs.shape[1]
-    n_robots = b.shape[0]
-    n_u = n_robots * d
+    n_robots = _fleet_size(fleet, b)
+    steps, n_x, n_u = q_rhs.shape[0] - 1, n_robots * nxr, n_robots * d
     for c in range(n_x):
         linear[c] = q_rhs[steps, c]
     for k in range(steps - 1, -1, -1):
@@ -751,14 +762,14 @@ def _solve_step(data, ws, dx, du, nxr, d):
 
 
 @_inlined
-def _inequality_steps(data, ws, nxr):
+def _inequality_steps(data, ws, nxr, d, fleet):
     """The slacks' and multipliers' steps from (dx, du): ds = G dz + r_i, dlam = -(c + lam*ds)/s."""
     normals, couples = data.normals, data.couples
     dx, du = ws.dx, ws.du
     s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
     r_h, r_lo, r_hi, c_h, c_lo, c_hi = ws.r_h, ws.r_lo, ws.r_hi, ws.c_h, ws.c_lo, ws.c_hi
     ds_h, dl_h, ds_lo, dl_lo, ds_hi, dl_hi = ws.ds_h, ws.dl_h, ws.ds_lo, ws.dl_lo, ws.ds_hi, ws.dl_hi
-    steps, n_u, n_c = du.shape[0], du.shape[1], couples.shape[0]
+    steps, n_u, n_c = du.shape[0], _fleet_size(fleet, data.b) * d, couples.shape[0]
     for k in range(1, steps + 1):
         for c in range(n_c):
             ds_h[k, c] = _row_value(normals, couples, k, c, dx, nxr) + r_h[k, c]
@@ -772,12 +783,12 @@ def _inequality_steps(data, ws, nxr):
 
 
 @_internal
-def _stationarity_error(data, ws, nxr, d):
+def _stationarity_error(data, ws, nxr, d, fleet):
     """e_u = r_u + R du - B'dy - dl_lo + dl_hi into r_rhs, dy from x-stationarity of the direction; returns max |e_u|."""
     a, b, q_diag, normals, couples, r_diag = data.a, data.b, data.q_diag, data.normals, data.couples, data.r_diag
     dx, du, dy, r_rhs = ws.dx, ws.du, ws.dy, ws.r_rhs
-    steps, n_x, n_c = dx.shape[0] - 1, dx.shape[1], couples.shape[0]
-    n_robots = b.shape[0]
+    n_robots = _fleet_size(fleet, b)
+    steps, n_x, n_c = dx.shape[0] - 1, n_robots * nxr, couples.shape[0]
     for k in range(steps, 0, -1):
         for o in range(0, n_x, nxr):
             for i in range(nxr):
@@ -880,7 +891,7 @@ def _centring_target(ws, alpha, mu_h, mu_u):
 
 
 @_internal
-def _take_step(data, ws, alpha, nxr, d):
+def _take_step(data, ws, alpha, nxr, d, fleet):
     """(x, u, s, lam) += alpha (dx, du, ds, dlam).
 
     x + alpha dx, not the rollout of the new controls: the two differ by rounding, ~K units in the
@@ -892,7 +903,8 @@ def _take_step(data, ws, alpha, nxr, d):
     x, u, dx, du = ws.x, ws.u, ws.dx, ws.du
     s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
     ds_h, dl_h, ds_lo, dl_lo, ds_hi, dl_hi = ws.ds_h, ws.dl_h, ws.ds_lo, ws.dl_lo, ws.ds_hi, ws.dl_hi
-    steps, n_u, n_c = u.shape[0], u.shape[1], s_h.shape[1]
+    n_robots = _fleet_size(fleet, data.b)
+    steps, n_x, n_u, n_c = u.shape[0], n_robots * nxr, n_robots * d, s_h.shape[1]
     for k in range(1, steps + 1):
         for c in range(n_c):
             s_h[k, c] += alpha * ds_h[k, c]
@@ -904,19 +916,19 @@ def _take_step(data, ws, alpha, nxr, d):
             lam_lo[k, i] += alpha * dl_lo[k, i]
             s_hi[k, i] += alpha * ds_hi[k, i]
             lam_hi[k, i] += alpha * dl_hi[k, i]
-        for i in range(x.shape[1]):
+        for i in range(n_x):
             x[k + 1, i] += alpha * dx[k + 1, i]
 
 
 @_internal
-def _centre(data, ws, alpha, target_h, target_u, nxr, d):
+def _centre(data, ws, alpha, target_h, target_u, nxr, d, fleet):
     """Centrality correctors on the direction in ws while they lengthen its step ``alpha``; returns the step."""
     for _ in range(MAX_CENTRALITY_CORRECTORS):
         if alpha >= CENTRALITY_BELOW:
             break
         trial = min(1.0, CENTRALITY_STRETCH * alpha + CENTRALITY_REACH)
         _swap_direction(ws, True)
-        finite, _ = _centrality_correction(data, ws, trial, target_h, target_u, nxr, d)
+        finite, _ = _centrality_correction(data, ws, trial, target_h, target_u, nxr, d, fleet)
         corrected = _step_length(ws) if finite else 0.0
         if corrected < alpha + CENTRALITY_GAIN * (trial - alpha):
             _swap_direction(ws, False)
@@ -966,13 +978,13 @@ def _restore(ws):
 
 @_internal
 def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets,
-           u_max, tolerance, dual_tolerance, max_iterations, nxr, d):
+           u_max, tolerance, dual_tolerance, max_iterations, nxr, d, fleet):
     """Mehrotra predictor-corrector on the stage-wise QP above.
 
     Shapes: a_robot (nxr, nxr), b_robots (N, nxr, d), drift and x0 (N*nxr,), q_diag (K+1, N*nxr)
     (row 0 unused), r_diag (N*d,), couples (C, 2) robot indices, normals (K+1, C, 2) and offsets
     (K+1, C) (index 0 unused), u_max (N*d,). ``nxr`` and ``d`` are the robot's state and control
-    dimensions, compiled in as constants.
+    dimensions, compiled in as constants; ``fleet`` is N compiled in, or 0 to read N from b_robots.
 
     The equality constraints never need a residual: the states start as the rollout of the controls
     and move with them by Newton's steps, which keep the (linear) dynamics, and the dynamics
@@ -997,6 +1009,7 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
     """
     literally(nxr)
     literally(d)
+    literally(fleet)
     steps, n_x = q_diag.shape[0] - 1, q_diag.shape[1]
     data = StageData(a_robot, b_robots, drift, q_diag, couples, normals, offsets, r_diag, u_max)
     ws = _allocate(steps, n_x, r_diag.shape[0], couples.shape[0], b_robots.shape[0])
@@ -1009,9 +1022,9 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
     # has the last word).
     least_worst, kept_measure, kept_at = np.inf, np.inf, -1
     for iteration in range(max_iterations + 1):
-        scale_x = _costates(data, ws, nxr)
+        scale_x = _costates(data, ws, nxr, fleet)
         finite, mu_h, mu_u, worst, relative_dual, scale_x, scale_u = _residuals(
-            data, ws, scale_x, tolerance, tolerance * (SHARP if sharpening else 1.0), nxr, d)
+            data, ws, scale_x, tolerance, tolerance * (SHARP if sharpening else 1.0), nxr, d, fleet)
         if not finite:
             status, iterations = NUMERICAL_FAILURE, iteration
             break
@@ -1019,7 +1032,7 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
         if exact or (worst <= 1.0 and relative_dual > dual_tolerance):
             # Only stationarity is left: judge it, and aim the next step at it, evaluated exactly.
             exact = True
-            relative_dual, at_floor = _exact_stationarity(data, ws, nxr, d)
+            relative_dual, at_floor = _exact_stationarity(data, ws, nxr, d, fleet)
         measure = max(worst, relative_dual / dual_tolerance)
         if worst <= 1.0 and (relative_dual <= dual_tolerance or at_floor):
             if sharpening:
@@ -1039,43 +1052,51 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
             break
 
         _barrier_weights(ws)
-        _factorize(data, ws, nxr, d)
+        _factorize(data, ws, nxr, d, fleet)
         # Predictor (affine scaling, target mu = 0), then the corrector on the same factorization.
-        finite, _ = _direction(data, ws, False, 0.0, 0.0, 0.0, nxr, d)
+        finite, _ = _direction(data, ws, False, 0.0, 0.0, 0.0, nxr, d, fleet)
         if finite:
             affine_step = _step_length(ws)
             target_h, target_u = _centring_target(ws, affine_step, mu_h, mu_u)
             target_h = max(target_h, target_floor * tolerance * scale_x)
             target_u = max(target_u, target_floor * tolerance * scale_u)
-            finite, _ = _direction(data, ws, True, 0.0 if stalled else 1.0, target_h, target_u, nxr, d)
+            finite, _ = _direction(data, ws, True, 0.0 if stalled else 1.0, target_h, target_u, nxr, d, fleet)
         alpha = _step_length(ws) if finite else 0.0
         if finite:
-            alpha = _centre(data, ws, alpha, target_h, target_u, nxr, d)
+            alpha = _centre(data, ws, alpha, target_h, target_u, nxr, d, fleet)
         if not finite or (kept_at >= 0 and alpha < BLOCKED_STEP):
             # The barrier terms (~1/mu) outgrew double precision (a non-finite or blocked step).
             status, iterations = NUMERICAL_FAILURE, iteration
             break
         alpha *= min(max(STEP_TO_BOUNDARY, min(1.0 - max(mu_h / scale_x, mu_u / scale_u), _centred_fraction(ws, alpha))),
                      LAST_STEP_TO_BOUNDARY)
-        _take_step(data, ws, alpha, nxr, d)
+        _take_step(data, ws, alpha, nxr, d, fleet)
     if kept_at >= 0:
         _restore(ws)
-        _costates(data, ws, nxr)
+        _costates(data, ws, nxr, fleet)
         status, iterations = SOLVED, kept_at
 
     return ws.x, ws.u, ws.y, ws.lam_h, ws.lam_lo, ws.lam_hi, iterations, status
 
 
-# Entry points with the robot's block sizes fixed at compile time (state [p, v] of 2*dims, thrust of dims).
+# Entry points with the robot's block sizes fixed at compile time (state [p, v] of 2*dims, thrust of dims),
+# and, for a pair of planar robots, the fleet's size.
 @_jit
 def solve_planar(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
                  tolerance, dual_tolerance, max_iterations):
     return _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                  tolerance, dual_tolerance, max_iterations, 4, 2)
+                  tolerance, dual_tolerance, max_iterations, 4, 2, 0)
 
 
 @_jit
 def solve_spatial(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
                   tolerance, dual_tolerance, max_iterations):
     return _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                  tolerance, dual_tolerance, max_iterations, 6, 3)
+                  tolerance, dual_tolerance, max_iterations, 6, 3, 0)
+
+
+@_jit
+def solve_planar_pair(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
+                      tolerance, dual_tolerance, max_iterations):
+    return _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
+                  tolerance, dual_tolerance, max_iterations, 4, 2, 2)
