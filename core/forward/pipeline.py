@@ -66,8 +66,9 @@ class Outcome:
     notes: list[str] = field(default_factory=list)  # what each earlier path said, in order
 
 
-def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
-    """The Riccati interior point; if it does not give an accepted answer, the phase-1 certificate
+def solve_game(shape: GameShape, params: GameParameters, *, sharpen: bool = True) -> Outcome:
+    """The Riccati interior point (``sharpen``: with the complementarity the sensitivities need, see
+    riccati_ipm.solve_riccati); if it does not give an accepted answer, the phase-1 certificate
     decides whether the game is infeasible; if it is feasible, PIQP (scaled, then raw) and IPOPT
     answer in turn. Every answer is accepted only when the independent KKT check agrees. Raises
     SolverFaultError when no path gives an answer.
@@ -91,7 +92,7 @@ def solve_game(shape: GameShape, params: GameParameters) -> Outcome:
         warm_start = solution.z
         return None
 
-    equilibrium = accepted(solvers.solve_riccati(params), "riccati-ipm")
+    equilibrium = accepted(solvers.solve_riccati(params, sharpen=sharpen), "riccati-ipm")
     if equilibrium is not None:
         return Outcome(equilibrium, None, "riccati-ipm", notes)
     certificate = phase_one(shape, params)

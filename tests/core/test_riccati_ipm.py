@@ -80,6 +80,25 @@ def test_the_paper_converges_in_few_iterations_with_its_binding_row():
     assert equilibrium.hyperplane_multipliers.max() > 0
 
 
+@pytest.mark.parametrize("steps", [44, 1000])
+def test_without_sharpening_the_converged_iterate_is_the_answer(steps):
+    """core.solve asks for no sharpening: the same equilibrium to the tolerances, accepted by the check,
+    with looser complementarity (the sensitivities' degeneracy test needs the sharp one) and fewer
+    iterations run: at K = 44 sharpening succeeds (one more iteration), at K = 1000 it cannot and the
+    converged iterate is returned either way, so the same one."""
+    scenario = as_scenario(modified(paper_scenario(), steps=steps))
+    shape, params = game_shape(scenario), game_parameters(scenario)
+    solvers = solvers_for(shape)
+    sharp, plain = solvers.solve_riccati(params), solvers.solve_riccati(params, sharpen=False)
+    assert sharp.success and plain.success
+    assert unpack(shape, params, plain).kkt.is_optimal()
+    assert plain.objective == pytest.approx(sharp.objective, rel=1e-8)
+    if steps == 44:
+        assert plain.iterations < sharp.iterations
+    else:
+        assert plain.iterations == sharp.iterations and np.array_equal(plain.z, sharp.z)
+
+
 def test_an_infeasible_game_is_not_claimed_solved():
     scenario = paper_scenario()
     scenario["hyperplanes"][0]["koz_radius_m"] = 250.0  # larger than the initial separation

@@ -22,7 +22,10 @@ from threadpoolctl import ThreadpoolController
 from core.forward.scaling import physical_scales
 from core.forward.solution import QPSolution, QPStatus
 from core.forward.solvers import kernels
-from core.forward.solvers.riccati_kernel import BLAS_FROM_CONTROLS, MAX_ITERATIONS, NUMERICAL_FAILURE, SOLVED, solve_planar, solve_planar_pair, solve_spatial
+from core.forward.solvers.riccati_kernel import (
+    BLAS_FROM_CONTROLS, MAX_ITERATIONS, NUMERICAL_FAILURE, SHARPENING_ITERATIONS, SOLVED, solve_planar, solve_planar_pair,
+    solve_spatial,
+)
 from core.model.game import GameParameters, GameShape
 
 # Feasibility and complementarity on the scaled problem (numbers of order one, complementarity
@@ -41,8 +44,12 @@ _STATUS = {SOLVED: QPStatus.SOLVED, MAX_ITERATIONS: QPStatus.MAX_ITERATIONS, NUM
 _jit = njit(cache=True, nogil=True, error_model="numpy")
 
 
-def solve_riccati(shape: GameShape, params: GameParameters) -> QPSolution:
+def solve_riccati(shape: GameShape, params: GameParameters, *, sharpen: bool = True) -> QPSolution:
     """Solve the game's QP by the structured interior point; same contract as the PIQP path.
+
+    ``sharpen``: once converged, iterate on towards complementarity 1e-4 of the tolerance, so that a
+    degenerate row (binding with a zero multiplier) shows as one to the sensitivities; a plain
+    forward answer does without (riccati_kernel.SHARPENING_ITERATIONS).
 
     Declines (status NOT_READY) while a background warm-up is still compiling the kernels.
     """
@@ -50,10 +57,10 @@ def solve_riccati(shape: GameShape, params: GameParameters) -> QPSolution:
         empty = np.zeros(0)
         return QPSolution(z=empty, lam_a=empty, lam_x=empty, objective=float("nan"), status=QPStatus.NOT_READY,
                           solver="riccati-ipm", iterations=None, solve_ms=0.0)
-    return _solve_compiled(shape, params)
+    return _solve_compiled(shape, params, sharpen)
 
 
-def _solve_compiled(shape: GameShape, params: GameParameters) -> QPSolution:
+def _solve_compiled(shape: GameShape, params: GameParameters, sharpen: bool) -> QPSolution:
     start = time.perf_counter()
     scales = physical_scales(shape, params)
     couples = np.array(shape.couples, dtype=np.int64).reshape(-1, 2)
@@ -75,7 +82,8 @@ def _solve_compiled(shape: GameShape, params: GameParameters) -> QPSolution:
                   else contextlib.nullcontext())
     with one_thread:
         *answer, iterations, status = kernel(a_scaled, b_scaled, drift, x0, q_diag, r_diag, couples, normals, offsets,
-                                             u_max, TOLERANCE, DUAL_TOLERANCE, MAX_ITER)
+                                             u_max, TOLERANCE, DUAL_TOLERANCE, MAX_ITER,
+                                             SHARPENING_ITERATIONS if sharpen else 0)
     z, lam_a, lam_x, objective = _template_layout(*answer, state_scale, control_scale, q_diag, r_diag, scales.cost)
     return QPSolution(
         z=z, lam_a=lam_a, lam_x=lam_x, objective=objective,
@@ -209,7 +217,7 @@ def compile_kernels() -> int:
             input_matrices=np.tile(np.eye(nxr, dims), (n_robots, 1, 1)),
             rotation_rate=np.array([0.01]), koz_radius=np.array([10.0]), dt_s=1.0,
         )
-        _solve_compiled(shape, params)
+        _solve_compiled(shape, params, True)
     return kernels.signatures_compiled(*_KERNELS) - compiled_before
 
 

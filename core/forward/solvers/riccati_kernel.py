@@ -65,10 +65,12 @@ STALL_FACTOR, BLOCKED_STEP = 1e3, 0.1
 # lower than TARGET_FLOOR times its tolerance: further down, the barrier terms ~lam^2/(s*lam) only
 # cost precision in the value Hessians (rounding in P - g'g grows with them) and gain nothing.
 TARGET_FLOOR = 0.1
-# Once converged, up to SHARPENING_ITERATIONS more iterations aim complementarity at SHARP times its
-# tolerance (targets floored SHARP lower): a row binding with a zero multiplier then shows margin and
-# multiplier (each ~sqrt of their product) ~1e-7 of their scales, below core/inverse/sensitivity.py's
-# DEGENERACY_LEVEL. Where the directions lose accuracy first (long horizons), the converged iterate stands.
+# Once converged, up to SHARPENING_ITERATIONS more iterations (when the caller asks: the sensitivities
+# need them, a plain answer does not) aim complementarity at SHARP times its tolerance (targets floored
+# SHARP lower): a row binding with a zero multiplier then shows margin and multiplier (each ~sqrt of
+# their product) ~1e-7 of their scales, below core/inverse/sensitivity.py's DEGENERACY_LEVEL. Where the
+# directions lose accuracy first (long horizons), the converged iterate stands: at K = 2000 all 8 are
+# spent in vain, 28% of the solve.
 SHARP, SHARPENING_ITERATIONS = 1e-4, 8
 # A corrector whose error in stationarity exceeds REFINEMENT_THRESHOLD times the residual it corrects is
 # refined on the same factorization, at most MAX_REFINEMENTS times.
@@ -978,13 +980,15 @@ def _restore(ws):
 
 @_internal
 def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets,
-           u_max, tolerance, dual_tolerance, max_iterations, nxr, d, fleet):
+           u_max, tolerance, dual_tolerance, max_iterations, sharpening_iterations, nxr, d, fleet):
     """Mehrotra predictor-corrector on the stage-wise QP above.
 
     Shapes: a_robot (nxr, nxr), b_robots (N, nxr, d), drift and x0 (N*nxr,), q_diag (K+1, N*nxr)
     (row 0 unused), r_diag (N*d,), couples (C, 2) robot indices, normals (K+1, C, 2) and offsets
     (K+1, C) (index 0 unused), u_max (N*d,). ``nxr`` and ``d`` are the robot's state and control
     dimensions, compiled in as constants; ``fleet`` is N compiled in, or 0 to read N from b_robots.
+    ``sharpening_iterations``: at most this many iterations after convergence towards SHARP
+    complementarity (0: none).
 
     The equality constraints never need a residual: the states start as the rollout of the controls
     and move with them by Newton's steps, which keep the (linear) dynamics, and the dynamics
@@ -1045,7 +1049,7 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
         elif not sharpening and measure <= STALL_FACTOR and measure < kept_measure:
             _keep(ws)
             kept_measure, kept_at = measure, iteration
-        if sharpening and iteration - converged_at >= SHARPENING_ITERATIONS:
+        if sharpening and iteration - converged_at >= sharpening_iterations:
             break
         stalled, least_worst = worst > PROGRESS * least_worst, min(worst, least_worst)
         if iteration == max_iterations:
@@ -1083,20 +1087,20 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
 # and, for a pair of planar robots, the fleet's size.
 @_jit
 def solve_planar(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                 tolerance, dual_tolerance, max_iterations):
+                 tolerance, dual_tolerance, max_iterations, sharpening_iterations):
     return _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                  tolerance, dual_tolerance, max_iterations, 4, 2, 0)
+                  tolerance, dual_tolerance, max_iterations, sharpening_iterations, 4, 2, 0)
 
 
 @_jit
 def solve_spatial(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                  tolerance, dual_tolerance, max_iterations):
+                  tolerance, dual_tolerance, max_iterations, sharpening_iterations):
     return _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                  tolerance, dual_tolerance, max_iterations, 6, 3, 0)
+                  tolerance, dual_tolerance, max_iterations, sharpening_iterations, 6, 3, 0)
 
 
 @_jit
 def solve_planar_pair(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                      tolerance, dual_tolerance, max_iterations):
+                      tolerance, dual_tolerance, max_iterations, sharpening_iterations):
     return _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                  tolerance, dual_tolerance, max_iterations, 4, 2, 2)
+                  tolerance, dual_tolerance, max_iterations, sharpening_iterations, 4, 2, 2)
