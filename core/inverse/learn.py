@@ -13,11 +13,12 @@ without intervals. Otherwise each learned omega and rho gets:
 
 - its local Cramer-Rao sd at the estimate, sqrt(diag(s^2 (J'J)^-1)), s^2 = 1 when the request gives
   the noise sds (the residual is whitened) and ||r||^2 / (m - n) otherwise;
-- a 95% interval: for an inexact `auto` fit, the equal-tailed quantiles of the flat-prior posterior
-  along the omega-rho valley (core.inverse.posterior), because the valley's alias minima (the plane
-  binding at two steps) lie within a few sd of the truth and the local curvature knows nothing of
-  them (Gauss-Newton intervals covered 78% at sigma 2); otherwise (an exact fit with the sd
-  estimated, or `adam`) the Gauss-Newton interval theta +- t_{0.975, m-n} sqrt(diag cov), with the
+- a 95% interval: for an inexact `auto` fit, the values a 95% profile likelihood-ratio test does not
+  reject, each candidate's critical value simulated at it on the slices of the omega-rho valley
+  (core.inverse.posterior; interval_method "valley_posterior"), because the valley's alias minima
+  (the plane binding at two steps) lie within a few sd of the truth and the local curvature knows
+  nothing of them (Gauss-Newton intervals covered 78% at sigma 2); otherwise (an exact fit with the
+  sd estimated, or `adam`) the Gauss-Newton interval theta +- t_{0.975, m-n} sqrt(diag cov), with the
   normal quantile when the sd is given.
 
 docs/estimation.md says why this estimator, and what the calibration study measured.
@@ -217,7 +218,7 @@ def _uncertainty(problem: InverseProblem, trace: Trace, floor: _Floor, *, poster
         found = valley_posterior(problem, trace.best, variance(trace.best), wells=[theta for _, theta in trace.scanned])
         if found is not None and np.all(np.isfinite(found.mean)):
             intervals, method = found.intervals(CONFIDENCE_LEVEL), "valley_posterior"
-            note = f"; 95% intervals from the posterior along the omega-rho valley ({len(found.weights)} slices)"
+            note = f"; 95% likelihood-ratio intervals along the omega-rho valley ({len(found.weights)} slices)"
             note += _polish(problem, trace, found.lowest, variance(trace.best), floor)
     best = trace.best
     s2 = variance(best)

@@ -1,4 +1,4 @@
-"""The flat-prior posterior of theta along the omega-rho valley: what `auto`'s 95% intervals are read from.
+"""The valley along omega-rho, sliced: the flat-prior posterior, and the likelihood-ratio intervals `auto` reports.
 
 With Gaussian noise on the whitened residual (core.inverse.problem) of variance s^2, the likelihood
 is exp(-||r(theta)||^2 / (2 s^2)), so under a flat prior the posterior is
@@ -9,8 +9,7 @@ Why not the Gauss–Newton interval at the fit: on the paper scenario the valley
 where the plane binds at two consecutive steps instead of one. Their noiseless loss is only 14.5 and
 21.5 m^2 above the truth's (omega 0.0160 and 0.0141 against 0.0150), within a few local sds of it, so
 the local curvature at the fit misses probability that is really there (Gauss–Newton intervals
-covered 64-83% at sigma 2-20 in the calibration study). The posterior's equal-tailed quantiles account for every minimum;
-with one sharp minimum they reduce to the Gauss–Newton interval.
+covered 64-83% at sigma 2-20 in the calibration study).
 
 The integral is a profile quadrature. The slices fix one parameter theta_j (a rotation rate, see
 _slicing_coordinate) at equal steps t_i = theta_hat_j + i h, h = SLICE_SPACING_SD marginal sds,
@@ -20,12 +19,25 @@ is integrated by Laplace:
 
     w_i ∝ exp(-L*_i / (2 s^2)) det(B'J'JB)^(-1/2),    theta | t_i ~ N(theta*_i, s^2 B (B'J'JB)^-1 B').
 
-The posterior is the mixture sum_i w_i N(theta*_i, C_i), whose mean, covariance and marginal
-quantiles are returned.
+The posterior is the mixture sum_i w_i N(theta*_i, C_i), whose mean, covariance and equal-tailed
+credible intervals are returned.
+
+Intervals. The credible intervals are not what `auto` reports: at sigma = 2 on the paper scenario
+they covered the truth in 88% / 87% (omega / rho) of 300 trials. Noise that moves the fit towards an
+alias also makes that alias fit better, so the alias takes posterior mass and the interval's other
+end closes in on the fit, past the truth. Posterior.intervals are confidence intervals instead: the
+values of a parameter that a profile likelihood-ratio test at level 95% does not reject. The test's
+statistic, (min L with the parameter held - min L) / s^2, is chi-square(1) in one regular well, but
+with an alias within reach its 95% point is higher (a second well can undercut the truth's), and
+where, depends on the aliases' place. So each candidate's critical value is simulated at the
+candidate itself (a parametric bootstrap: data drawn around the fit constrained to it), through the
+slices' own linear models of the residual, with no forward solve (_LikelihoodRatioSet). With one
+sharp minimum this is the Gauss–Newton interval.
 """
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -57,8 +69,19 @@ STEP_SHRINKS = (1.0, 0.5)
 # ... and a slice about to stop the march, if not trusted, gets this many more.
 STOPPING_STEPS = 3
 TRUSTED_DECREASE = 1.0
-# Cells per slice spacing of the refined mixture that the quantiles are read from (Posterior.intervals).
+# Cells per slice spacing of the refined mixture that the quantiles are read from (Posterior.credible_intervals).
 REFINE = 8
+# The likelihood-ratio intervals (Posterior.intervals): cells per slice spacing of the interpolated
+# models (the minimum over cells half a spacing apart is within 1/16 s^2 of a quadratic well's floor),
+# noise draws per candidate's critical value (its 95% point to ~0.3 of a chi-square's 3.84: noise of
+# ~0.08 sd in an interval's ends, which moves the coverage by under 0.001, a second-order effect), and
+# candidates per non-slicing parameter over the range where the profile is within PROFILE_REACH s^2 of
+# the minimum (PROFILE_CRITICAL_POINTS of them simulated, the critical value interpolated between).
+CELLS_PER_SPACING = 2
+DRAWS = 500
+PROFILE_POINTS = 41
+PROFILE_CRITICAL_POINTS = 11
+PROFILE_REACH = 25.0
 
 
 @dataclass
@@ -73,6 +96,9 @@ class Posterior:
     step: float  # the slices' spacing in it
     evaluations: int  # forward solves spent
     lowest: tuple[float, np.ndarray]  # the lowest slice minimum (loss, theta): the valley's best fit seen
+    residuals: np.ndarray  # (S, m): each slice's whitened residual at its minimizer (its linear model's value)
+    jacobians: np.ndarray  # (S, m, n): ... and its whitened Jacobian
+    s2: float  # the noise variance of the whitened residual the slices were weighed with
 
     @property
     def mean(self) -> np.ndarray:
@@ -84,7 +110,15 @@ class Posterior:
         return np.einsum("s,sij->ij", self.weights, self.covariances) + (self.weights[:, None] * spread).T @ spread
 
     def intervals(self, level: float = 0.95) -> np.ndarray:
-        """(n, 2) equal-tailed intervals of each marginal: its (1-level)/2 and (1+level)/2 quantiles.
+        """(n, 2) confidence intervals: per parameter, the hull of the values that a level-``level``
+        profile likelihood-ratio test does not reject, its critical value simulated at each candidate
+        value (module docstring, "Intervals"; _LikelihoodRatioSet). No forward solves: the slices'
+        Gauss–Newton models stand in for the forward map."""
+        found = _LikelihoodRatioSet.of(self)
+        return self.credible_intervals(level) if found is None else found.intervals(level)
+
+    def credible_intervals(self, level: float = 0.95) -> np.ndarray:
+        """(n, 2) equal-tailed credible intervals of each marginal: its (1-level)/2 and (1+level)/2 quantiles.
 
         The moments need nothing more than the slices: equally spaced samples of a smooth density
         carry its mean and variance. A marginal's CDF does: between slices the posterior is
@@ -125,6 +159,241 @@ class Posterior:
         return fine / fine.sum(), means, spread
 
 
+class _LikelihoodRatioSet:
+    """The Neyman construction behind Posterior.intervals, on the valley's slices.
+
+    Each slice i carries a linear model of the whitened residual, r(theta) ~ r_i + J_i (theta - theta_i),
+    exact in the complement on a piece and good over a slice spacing in theta_j. CELLS_PER_SPACING
+    cells per spacing interpolate the models between neighbouring slices (linearly in theta_j); a cell
+    c's loss at theta_j = t_c is then its model minimized over the complement, L_c = ||P_c r_c||^2, P_c
+    the projection off the span of J_c B. Everything is in units of s^2.
+
+    For theta_j: the statistic at cell c is Lambda_c = L_c - min L (the profile likelihood ratio; the
+    minimum over the cells, each free to move within its own half spacing along theta_j, _Projected),
+    and the critical value at a slice k is the LEVEL quantile of the same statistic on data simulated
+    at slice k's fit, y = x(theta_k) + s e: the cells' losses are quadratic in e, so a draw costs dot
+    products. Between slices the critical value is interpolated. For another parameter p: the
+    statistic at p = v is the loss minimized over the cells and the rest of the complement with p
+    fixed, less the minimum; the data are simulated at that constrained fit. A candidate is kept when
+    its statistic is at most its critical value; the interval is the kept candidates' hull, its ends
+    interpolated linearly.
+
+    The draws are of e projected onto the span W of the slices' residuals and Jacobian columns (no
+    loss differs outside it), so a draw is dim W normals; the same draws serve every candidate, seeded
+    by the data (_seed_of).
+    """
+
+    def __init__(self, posterior: Posterior, keep: np.ndarray) -> None:
+        j, step = posterior.coordinate, posterior.step
+        s = np.sqrt(posterior.s2)
+        order = np.flatnonzero(keep)[np.argsort(posterior.means[keep, j])]
+        theta, residual, jacobian = posterior.means[order], posterior.residuals[order] / s, posterior.jacobians[order] / s
+        m, n = jacobian.shape[1:]
+        # Cells: every slice, and CELLS_PER_SPACING - 1 between neighbours one spacing apart (one march's ground).
+        pieces, is_slice = [], []
+        for i in range(len(order)):
+            pieces.append((i, i, 0.0))
+            is_slice.append(True)
+            if i + 1 < len(order) and theta[i + 1, j] - theta[i, j] <= step * (1 + 1e-6):
+                for f in np.arange(1, CELLS_PER_SPACING) / CELLS_PER_SPACING:
+                    pieces.append((i, i + 1, float(f)))
+                    is_slice.append(False)
+        lo, hi, f = (np.array(column) for column in zip(*pieces, strict=True))
+        mix = lambda a: (1 - f).reshape(-1, *[1] * (a.ndim - 1)) * a[lo] + f.reshape(-1, *[1] * (a.ndim - 1)) * a[hi]
+        # Coordinates in an orthonormal basis W of every residual and Jacobian column: the losses' dependence
+        # on the noise is through W'e alone.
+        stack = np.concatenate([residual.T, jacobian.transpose(1, 0, 2).reshape(m, -1)], axis=1)
+        basis = np.linalg.qr(stack)[0]
+        self.j, self.n, self.step = j, n, step
+        self.theta = mix(theta)
+        self.residual = mix(residual @ basis)
+        self.jacobian = mix(np.einsum("md,smn->sdn", basis, jacobian))
+        self.is_slice = np.array(is_slice)
+        self.spacing = step / CELLS_PER_SPACING
+        self.draws = np.random.default_rng(_seed_of(residual)).standard_normal((basis.shape[1], DRAWS))
+        self.complement = [k for k in range(n) if k != j]
+        self.global_fit = _Projected(self.residual, self._orthonormal(self.complement), self.jacobian[:, :, j],
+                                     self.spacing / 2, self.draws)
+        self.minimum = float(self.global_fit.observed().min())
+
+    @classmethod
+    def of(cls, posterior: Posterior) -> _LikelihoodRatioSet | None:
+        """The set on the slices of positive weight (a singular slice has none); None with fewer than two."""
+        keep = posterior.weights > 0
+        return cls(posterior, keep) if keep.sum() >= 2 else None
+
+    def _orthonormal(self, columns: list[int]) -> np.ndarray:
+        """(C, d, len(columns)): per cell, an orthonormal basis of the span of those Jacobian columns."""
+        if not columns:
+            return np.zeros(self.jacobian.shape[:2] + (0,))
+        return np.linalg.qr(self.jacobian[:, :, columns])[0]
+
+    def intervals(self, level: float) -> np.ndarray:
+        out = np.full((self.n, 2), np.nan)
+        out[self.j] = self._slicing_interval(level)
+        for p in self.complement:
+            out[p] = self._profile_interval(p, level)
+        return out
+
+    @staticmethod
+    def _critical(statistic: np.ndarray, level: float) -> float:
+        """The level quantile of the simulated statistic (an order statistic: no interpolation needed at this
+        many draws)."""
+        rank = min(int(np.ceil(level * len(statistic))) - 1, len(statistic) - 1)
+        return float(np.partition(statistic, rank)[rank])
+
+    def _slicing_interval(self, level: float) -> tuple[float, float]:
+        slices = np.flatnonzero(self.is_slice)
+        critical = []
+        for k in map(int, slices):
+            null = self.global_fit.fitted(k, offset=False)  # the candidate is theta_j = t_k itself
+            # At its own fit the cell's residual is in its span, so its loss is -||U_k'e||^2 (less ||e||^2).
+            own = -np.einsum("kN,kN->N", self.global_fit.span_draws[k], self.global_fit.span_draws[k], dtype=np.float64)
+            critical.append(self._critical(own - self.global_fit.simulated(null).min(axis=0), level))
+        t = self.theta[:, self.j]
+        cut = np.interp(t, t[slices], critical)
+        return _kept_hull(t, self.global_fit.observed(offset=False) - self.minimum - cut, self.spacing)
+
+    def _profile_interval(self, p: int, level: float) -> tuple[float, float]:
+        rest = [k for k in self.complement if k != p]
+        held = _Projected(self.residual, self._orthonormal(rest), self.jacobian[:, :, self.j], self.spacing / 2, self.draws,
+                          direction=self.jacobian[:, :, p],
+                          origin=self.theta[:, p])
+        # The candidates: PROFILE_POINTS values of p over the range where some cell's profile is within
+        # PROFILE_REACH of the minimum. Beyond it nothing is kept: a critical value that high would be the
+        # 1 - 1e-6 point of a chi-square with one degree of freedom.
+        low, high = held.reach(self.minimum + PROFILE_REACH)
+        values = np.linspace(low, high, PROFILE_POINTS)
+        statistic = np.array([held.observed(v).min() for v in values]) - self.minimum
+        # The critical value moves with the null's place in the valley, not with the data's noise: simulated at
+        # PROFILE_CRITICAL_POINTS of the candidates and interpolated between them.
+        simulated_at = sorted({int(np.argmin(statistic))} | {
+            int(i) for i in np.linspace(0, PROFILE_POINTS - 1, PROFILE_CRITICAL_POINTS).round() if statistic[int(i)] <= PROFILE_REACH})
+        critical = []
+        for i in simulated_at:
+            null = held.fitted(int(np.argmin(held.observed(values[i]))), values[i])
+            critical.append(self._critical(held.simulated(null, values[i]).min(axis=0) - self.global_fit.simulated(null).min(axis=0), level))
+        cut = np.interp(values, values[simulated_at], critical)
+        return _kept_hull(values, statistic - cut, values[1] - values[0])
+
+
+class _Projected:
+    """The cells' losses with parameters minimized out by their linear models, as quadratics in the
+    simulated noise. At cell c, for data residual b + e (e the noise; b = 0, e = 0: the observed data):
+
+        min over delta, |tau| <= half  of  ||a_c + U_c delta + tau u_c - b - e||^2 - ||e||^2,
+
+    a_c = r_c (+ g_c (v - origin_c) with a held parameter at v along ``direction`` g), U_c an orthonormal
+    basis of the free complement's columns, and tau the slicing coordinate's offset from the cell's,
+    within the cell (the linear model's reach). The offset matters with a parameter held: across a
+    tilted valley the loss at a fixed value of it rises much faster in theta_j than along the floor,
+    so cells half a marginal sd apart would miss its minimum by several s^2."""
+
+    def __init__(self, residual: np.ndarray, span: np.ndarray, along: np.ndarray, half: float, draws: np.ndarray, *,
+                 direction: np.ndarray | None = None, origin: np.ndarray | None = None) -> None:
+        self.residual, self.span, self.draws, self.half = residual, span, draws, half
+        self.direction = np.zeros_like(residual) if direction is None else direction
+        self.origin = np.zeros(len(residual)) if origin is None else origin
+        # Everything a candidate needs is a few numbers per cell: the loss is quadratic in the held value v.
+        dot = lambda x, y: np.einsum("cd,cd->c", x, y)
+        self.rr, self.rg, self.gg = dot(residual, residual), dot(residual, self.direction), dot(self.direction, self.direction)
+        self.r_span, self.g_span = self._on_span(residual), self._on_span(self.direction)
+        self.along = along - np.matmul(self.span, self._on_span(along)[..., None])[..., 0]
+        self.along2 = dot(self.along, self.along)
+        self.ur, self.ug = dot(self.along, residual), dot(self.along, self.direction)
+        # The draws' terms in single precision (the losses' differences are tens of s^2: 1e-5 of them is
+        # far below the quantiles' sampling error), which halves the simulation's time.
+        self.residual_draws = (residual @ draws).astype(np.float32)
+        self.direction_draws = (self.direction @ draws).astype(np.float32)
+        self.along_draws = (self.along @ draws).astype(np.float32)
+        self.span_draws = np.matmul(self.span.transpose(0, 2, 1), draws).astype(np.float32)
+        self.along2_single = self.along2.astype(np.float32)
+
+    def _on_span(self, x: np.ndarray) -> np.ndarray:
+        """U_c'x per cell: x one vector (d,) for all cells, or one per cell (C, d); (C, k)."""
+        transposed = self.span.transpose(0, 2, 1)
+        return np.matmul(transposed, x) if x.ndim == 1 else np.matmul(transposed, x[..., None])[..., 0]
+
+    def _with_offset(self, loss: np.ndarray, slope: np.ndarray) -> np.ndarray:
+        """loss + min over |tau| <= half of (2 tau slope + tau^2 ||u||^2), per cell (rows)."""
+        curvature = (self.along2 if slope.ndim == 1 else self.along2_single[:, None])
+        tau = np.clip(-slope / np.maximum(curvature, np.finfo(np.float32).tiny), -self.half, self.half)
+        return loss + tau * (2 * slope + tau * curvature)
+
+    def _shift(self, v: float) -> np.ndarray:
+        return v - self.origin
+
+    def observed(self, v: float = 0.0, *, offset: bool = True) -> np.ndarray:
+        """(C,) each cell's minimized loss on the observed data (at the cell's own theta_j unless ``offset``)."""
+        shift = self._shift(v)
+        projected = self.r_span + shift[:, None] * self.g_span
+        loss = self.rr + shift * (2 * self.rg + shift * self.gg) - np.einsum("ck,ck->c", projected, projected)
+        return self._with_offset(loss, self.ur + shift * self.ug) if offset else loss
+
+    def fitted(self, cell: int, v: float = 0.0, *, offset: bool = True) -> np.ndarray:
+        """The residual of the cell's constrained fit to the observed data (at the cell's own theta_j
+        unless ``offset``): where data are simulated."""
+        a = self.residual[cell] + self._shift(v)[cell] * self.direction[cell]
+        span = self.span[cell]
+        off = a - span @ (span.T @ a)
+        if not offset:
+            return off
+        u = self.along[cell]
+        tau = float(np.clip(-(u @ a) / max(self.along2[cell], np.finfo(float).tiny), -self.half, self.half))
+        return off + tau * u
+
+    def reach(self, loss: float) -> tuple[float, float]:
+        """The range of the held parameter over which some cell's loss, at its own theta_j, is at most ``loss``."""
+        aa = self.rr - np.einsum("ck,ck->c", self.r_span, self.r_span)
+        ag = self.rg - np.einsum("ck,ck->c", self.r_span, self.g_span)
+        gg = np.maximum(self.gg - np.einsum("ck,ck->c", self.g_span, self.g_span), np.finfo(float).tiny)
+        centre = self.origin - ag / gg
+        floor = aa - ag**2 / gg
+        half = np.sqrt(np.maximum(loss - floor, 0.0) / gg)
+        near = floor <= loss
+        return float((centre - half)[near].min()), float((centre + half)[near].max())
+
+    def simulated(self, null: np.ndarray, v: float = 0.0, *, offset: bool = True) -> np.ndarray:
+        """(C, DRAWS) each cell's minimized loss (less ||e||^2) on data y = x(null) + e (at the cell's own
+        theta_j unless ``offset``): with a = r_c + g_c (v - origin_c) - null,
+        ||a||^2 - 2 a.e - ||U'a - U'e||^2, then the offset along theta_j."""
+        single = lambda x: x.astype(np.float32)
+        shift = self._shift(v)
+        aa = (self.rr + shift * (2 * self.rg + shift * self.gg) - 2 * (self.residual @ null + shift * (self.direction @ null))
+              + null @ null)
+        a_span = self.r_span + shift[:, None] * self.g_span - self._on_span(null)
+        a_draws = self.residual_draws + single(shift)[:, None] * self.direction_draws - single(null @ self.draws)[None]
+        projected = single(a_span)[:, :, None] - self.span_draws
+        loss = single(aa)[:, None] - 2 * a_draws - np.einsum("ckN,ckN->cN", projected, projected)
+        if not offset:
+            return loss
+        slope = self.ur + shift * self.ug - self.along @ null
+        return self._with_offset(loss, single(slope)[:, None] - self.along_draws)
+
+
+def _seed_of(residuals: np.ndarray) -> int:
+    """The draws' seed, from the data: the same data give the same intervals, while the draws' sampling
+    error is independent from one data set to the next (one seed for all would shift every interval
+    the same way: on 300 trials at sigma = 1, 500 draws from one seed narrowed them all by 6%)."""
+    return int.from_bytes(hashlib.blake2b(np.ascontiguousarray(residuals).tobytes(), digest_size=8).digest(), "little")
+
+
+def _kept_hull(x: np.ndarray, excess: np.ndarray, spacing: float) -> tuple[float, float]:
+    """The hull of {x : excess <= 0} over sorted candidates x, each end interpolated linearly to the
+    crossing when its outer neighbour is adjacent (within ``spacing``), else the last kept candidate."""
+    kept = np.flatnonzero(excess <= 0)
+    if len(kept) == 0:  # nothing kept (the test rejects even the best cell): the best alone
+        best = x[int(np.argmin(excess))]
+        return float(best), float(best)
+    first, last = kept[0], kept[-1]
+    low, high = x[first], x[last]
+    if first > 0 and x[first] - x[first - 1] <= spacing * (1 + 1e-6):
+        low = x[first - 1] + (x[first] - x[first - 1]) * excess[first - 1] / (excess[first - 1] - excess[first])
+    if last + 1 < len(x) and x[last + 1] - x[last] <= spacing * (1 + 1e-6):
+        high = x[last] + (x[last + 1] - x[last]) * excess[last] / (excess[last] - excess[last + 1])
+    return float(low), float(high)
+
+
 def _mixture_quantile(weights: np.ndarray, centres: np.ndarray, variances: np.ndarray, q: float) -> float:
     sds = np.sqrt(np.maximum(variances, 0.0))
     floor = 1e-12 * max(float(np.abs(centres).max()), 1e-300)
@@ -142,6 +411,8 @@ class _Slice:
     loss: float
     tangent: np.ndarray  # d theta*/d theta_j: how the complement's minimizer moves along the slices
     trusted: bool  # the minimum is the model's near its minimum, not an understated best reached
+    residual: np.ndarray  # the whitened residual at theta, by the Gauss–Newton model where theta is the model's
+    jacobian: np.ndarray  # the whitened Jacobian it was modelled with
 
 
 def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None = None, *,
@@ -209,6 +480,9 @@ def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None 
         step=step,
         evaluations=problem.forward_solves - solves_before,
         lowest=(lowest.loss, lowest.theta),
+        residuals=np.array([s.residual for s in slices]),
+        jacobians=np.array([s.jacobian for s in slices]),
+        s2=s2,
     )
 
 
@@ -288,8 +562,10 @@ def _slice(problem: InverseProblem, evaluation: Evaluation, complement: np.ndarr
     """
     current = evaluation
     n = len(current.theta)
+    assert current.jacobian is not None  # problem.evaluate computes it unless told not to
     if complement.shape[1] == 0:
-        return _Slice(-current.loss / (2 * s2), current.theta, np.zeros((n, n)), current.loss, np.zeros(n), True)
+        return _Slice(-current.loss / (2 * s2), current.theta, np.zeros((n, n)), current.loss, np.zeros(n), True,
+                      current.residual, current.jacobian)
     for _ in range(steps):
         model = _complement_model(current, complement)
         if model is None or model[2] <= TRUSTED_DECREASE * s2:
@@ -305,8 +581,10 @@ def _slice(problem: InverseProblem, evaluation: Evaluation, complement: np.ndarr
         else:
             break
     model = _complement_model(current, complement)
+    jac = current.jacobian
+    assert jac is not None
     if model is None:
-        return _Slice(-np.inf, current.theta, np.zeros((n, n)), current.loss, np.zeros(n), False)
+        return _Slice(-np.inf, current.theta, np.zeros((n, n)), current.loss, np.zeros(n), False, current.residual, jac)
     inverse, delta, decrease = model
     theta, loss = current.theta, current.loss
     trusted = decrease <= TRUSTED_DECREASE * s2
@@ -315,12 +593,11 @@ def _slice(problem: InverseProblem, evaluation: Evaluation, complement: np.ndarr
     sign, logdet = np.linalg.slogdet(inverse)
     log_weight = -loss / (2 * s2) + 0.5 * logdet if sign > 0 else -np.inf
     # Along the slices, the complement's minimizer moves by -(B'J'JB)^-1 B'J'J e_j per unit of theta_j.
-    jac = current.jacobian
-    assert jac is not None  # _complement_model used it
     axis = np.ones(n)
     axis[complement.any(axis=1)] = 0.0
     tangent = axis - complement @ (inverse @ ((jac @ complement).T @ (jac @ axis)))
-    return _Slice(log_weight, theta, s2 * complement @ inverse @ complement.T, loss, tangent, trusted)
+    residual = current.residual + jac @ (theta - current.theta)
+    return _Slice(log_weight, theta, s2 * complement @ inverse @ complement.T, loss, tangent, trusted, residual, jac)
 
 
 def _complement_model(evaluation: Evaluation, complement: np.ndarray) -> tuple[np.ndarray, np.ndarray, float] | None:
