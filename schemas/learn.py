@@ -274,9 +274,10 @@ class LearnDiagnostics(BaseModel):
     learn_ms: float = Field(description="Wall time of the whole learn, in ms.")
     forward_solves: int = Field(description="Forward equilibria solved while learning.")
     degenerate_rows: int = Field(description="Binding rows with a near-zero multiplier at the answer (one-sided derivative).")
-    interval_method: Literal["gauss_newton", "valley_posterior"] | None = Field(None, description=(
-        "How the 95% intervals were formed: the Gauss-Newton covariance where the linearization holds over the interval, "
-        "else the quantiles of the flat-prior posterior along the omega-rho valley; null without intervals."))
+    interval_method: Literal["gauss_newton", "likelihood_ratio"] | None = Field(None, description=(
+        "How the 95% intervals were formed: the Gauss-Newton covariance where the linearization holds over the interval "
+        "(an exact fit, or adam); else likelihood_ratio: the values a 95% profile likelihood-ratio test does not reject, "
+        "each one's critical value simulated at it along the omega-rho valley; null without intervals."))
     noise: NoiseReport | None = Field(None, description="The noise level behind the intervals and bounds, and the fit's test against it.")
 
 

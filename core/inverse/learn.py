@@ -15,7 +15,7 @@ without intervals. Otherwise each learned omega and rho gets:
   the noise sds (the residual is whitened) and ||r||^2 / (m - n) otherwise;
 - a 95% interval: for an inexact `auto` fit, the values a 95% profile likelihood-ratio test does not
   reject, each candidate's critical value simulated at it on the slices of the omega-rho valley
-  (core.inverse.posterior; interval_method "valley_posterior"), because the valley's alias minima
+  (core.inverse.posterior; interval_method "likelihood_ratio"), because the valley's alias minima
   (the plane binding at two steps) lie within a few sd of the truth and the local curvature knows
   nothing of them (Gauss-Newton intervals covered 78% at sigma 2); otherwise (an exact fit with the
   sd estimated, or `adam`) the Gauss-Newton interval theta +- t_{0.975, m-n} sqrt(diag cov), with the
@@ -184,7 +184,7 @@ class _Uncertainty:
 
     intervals: np.ndarray | None  # (n, 2), NaN rows: none
     crb_sd: np.ndarray | None  # (n,)
-    method: str | None  # "gauss_newton" | "valley_posterior"
+    method: str | None  # "gauss_newton" | "likelihood_ratio"
     noise: NoiseReport | None
     poor: bool
     note: str
@@ -217,7 +217,7 @@ def _uncertainty(problem: InverseProblem, trace: Trace, floor: _Floor, *, poster
             progress(0.9, "integrating the posterior along the valley")
         found = valley_posterior(problem, trace.best, variance(trace.best), wells=[theta for _, theta in trace.scanned])
         if found is not None and np.all(np.isfinite(found.mean)):
-            intervals, method = found.intervals(CONFIDENCE_LEVEL), "valley_posterior"
+            intervals, method = found.intervals(CONFIDENCE_LEVEL), "likelihood_ratio"
             note = f"; 95% likelihood-ratio intervals along the omega-rho valley ({len(found.weights)} slices)"
             note += _polish(problem, trace, found.lowest, variance(trace.best), floor)
     best = trace.best

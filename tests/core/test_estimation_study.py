@@ -40,7 +40,7 @@ def test_a_trial_row_and_its_summary_read_back(tmp_path):
 
     truth = core.solve(study.paper_scenario())
     row = study.run_trial(2.0, Trial(level=0, repetition=0, seed=7), truth)
-    assert row["status"] in ("converged", "max_iterations") and row["interval_method"] == "valley_posterior"
+    assert row["status"] in ("converged", "max_iterations") and row["interval_method"] == "likelihood_ratio"
     summary = study.summarize([row], (SD_PER_SIGMA, 0.31), np.array([-1e-3, 1e-3]), np.array([1e3, 1e3]))
     study.write_csv(tmp_path / "trials.csv", study.TRIAL_COLUMNS, [row])
     with (tmp_path / "trials.csv").open() as handle:

@@ -87,7 +87,7 @@ def test_auto_reports_the_fit_with_posterior_intervals_that_hold_the_aliases():
     plane = result.hyperplanes[0]
     assert result.loss_history[-1] == min(result.loss_history)  # the fit, not a mean away from it
     assert abs(omega - 0.016) < 2e-4, (omega, rho, result.message)
-    assert result.diagnostics.interval_method == "valley_posterior"
+    assert result.diagnostics.interval_method == "likelihood_ratio"
     assert plane.rotation_rate_ci95[0] <= PAPER_TRUTH[0] <= plane.rotation_rate_ci95[1]
     assert plane.koz_radius_ci95[0] <= PAPER_TRUTH[1] <= plane.koz_radius_ci95[1]
     assert plane.rotation_rate_ci95[0] <= omega <= plane.rotation_rate_ci95[1]
