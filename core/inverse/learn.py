@@ -217,7 +217,9 @@ def _uncertainty(problem: InverseProblem, trace: Trace, floor: _Floor, *, poster
             progress(0.9, "integrating the posterior along the valley")
         found = valley_posterior(problem, trace.best, variance(trace.best), wells=[theta for _, theta in trace.scanned])
         if found is not None and np.all(np.isfinite(found.mean)):
-            intervals, method = found.intervals(CONFIDENCE_LEVEL), "likelihood_ratio"
+            # An initial state's interval is never reported: its profile would only cost time (it grows with n^2).
+            reported = [j for j, entry in enumerate(problem.entries) if entry.kind != "initial_state"]
+            intervals, method = found.intervals(CONFIDENCE_LEVEL, reported), "likelihood_ratio"
             note = f"; 95% likelihood-ratio intervals along the omega-rho valley ({len(found.weights)} slices)"
             note += _polish(problem, trace, found.lowest, variance(trace.best), floor)
     best = trace.best
@@ -417,8 +419,12 @@ def _result(request: LearnRequest, problem: InverseProblem, trace: Trace, starte
     message = trace.message + report.note
     if intervals is not None and best.jacobian is not None:
         intervals = np.array(intervals, dtype=float)
-        intervals[undetermined(problem, best) | _one_sided(problem, best)] = np.nan
-        blind = [_describe(e) for e, row in zip(problem.entries, intervals, strict=True) if not np.all(np.isfinite(row))]
+        unknown = undetermined(problem, best) | _one_sided(problem, best)
+        intervals[unknown] = np.nan
+        # Initial states get no interval in the result (and none is computed for them), so only an
+        # undetermined one is named.
+        blind = [_describe(e) for e, row, no in zip(problem.entries, intervals, unknown, strict=True)
+                 if (no if e.kind == "initial_state" else not np.all(np.isfinite(row)))]
         if blind:
             message += (f"; no interval for {', '.join(blind)}: the data do not determine "
                         f"{'it' if len(blind) == 1 else 'them'} (e.g. a couple whose plane never binds)")

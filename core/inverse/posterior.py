@@ -109,13 +109,14 @@ class Posterior:
         spread = self.means - self.mean
         return np.einsum("s,sij->ij", self.weights, self.covariances) + (self.weights[:, None] * spread).T @ spread
 
-    def intervals(self, level: float = 0.95) -> np.ndarray:
+    def intervals(self, level: float = 0.95, wanted: Sequence[int] | None = None) -> np.ndarray:
         """(n, 2) confidence intervals: per parameter, the hull of the values that a level-``level``
         profile likelihood-ratio test does not reject, its critical value simulated at each candidate
         value (module docstring, "Intervals"; _LikelihoodRatioSet). No forward solves: the slices'
-        Gauss–Newton models stand in for the forward map."""
+        Gauss–Newton models stand in for the forward map. Only the ``wanted`` parameters' (default
+        all; NaN rows for the others): each costs a profile, whose simulation grows with n."""
         found = _LikelihoodRatioSet.of(self)
-        return self.credible_intervals(level) if found is None else found.intervals(level)
+        return self.credible_intervals(level) if found is None else found.intervals(level, wanted)
 
     def credible_intervals(self, level: float = 0.95) -> np.ndarray:
         """(n, 2) equal-tailed credible intervals of each marginal: its (1-level)/2 and (1+level)/2 quantiles.
@@ -228,11 +229,14 @@ class _LikelihoodRatioSet:
             return np.zeros(self.jacobian.shape[:2] + (0,))
         return np.linalg.qr(self.jacobian[:, :, columns])[0]
 
-    def intervals(self, level: float) -> np.ndarray:
+    def intervals(self, level: float, wanted: Sequence[int] | None = None) -> np.ndarray:
+        wanted = set(range(self.n) if wanted is None else wanted)
         out = np.full((self.n, 2), np.nan)
-        out[self.j] = self._slicing_interval(level)
+        if self.j in wanted:
+            out[self.j] = self._slicing_interval(level)
         for p in self.complement:
-            out[p] = self._profile_interval(p, level)
+            if p in wanted:
+                out[p] = self._profile_interval(p, level)
         return out
 
     @staticmethod

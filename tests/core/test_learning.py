@@ -179,6 +179,18 @@ def test_initial_state_is_learnable():
     assert_recovers(result)
 
 
+def test_a_noisy_learn_of_the_initial_state_gives_omega_and_rho_their_intervals_and_names_no_blind_state():
+    truth = paper_scenario()
+    observation = observation_of(truth, noise_m=1.0, seed=31)
+    result = core.learn({"scenario": with_hyperplanes(truth, *PAPER_TRUTH), "observation": observation,
+                         "learn": {"parameters": ["rotation_rate", "koz_radius", "initial_state"]}})
+    assert result.diagnostics.interval_method == "likelihood_ratio"
+    plane = result.hyperplanes[0]
+    assert plane.rotation_rate_ci95 is not None and plane.koz_radius_ci95 is not None
+    assert plane.rotation_rate_ci95[0] < plane.rotation_rate_rad_s < plane.rotation_rate_ci95[1]
+    assert "no interval for" not in result.message
+
+
 def test_progress_is_reported_and_cancel_stops():
     seen = []
     core.learn(paper_request(), progress=lambda fraction, message: seen.append((fraction, message)))

@@ -222,3 +222,8 @@ def test_likelihood_ratio_interval_is_the_neyman_construction_with_an_alias():
     intervals = posterior.intervals(0.95)
     np.testing.assert_allclose(intervals[0], reference_x, atol=LR_TOLERANCE_SD * sd)
     np.testing.assert_allclose(intervals[1], reference_y, atol=LR_TOLERANCE_SD * sd / 2)
+    # Asked for one parameter's interval, the set computes that one alone, the same as among all.
+    for wanted in (0, 1):
+        alone = posterior.intervals(0.95, [wanted])
+        np.testing.assert_array_equal(alone[wanted], intervals[wanted])
+        assert np.all(np.isnan(alone[1 - wanted]))
