@@ -4,8 +4,8 @@
 
 Baseline ("naive"): the same model written directly in CasADi Opti and solved by IPOPT with its
 defaults, built and solved per call (benchmarks/naive_opti.py). Ratios are baseline median / ours.
-A second table times the QP solve alone on both fast paths (as core.solve runs them: no sharpening
-after convergence, which only the sensitivities need), the Riccati interior point
+A second table times the QP solve alone on both fast paths (as core.solve runs them: the answer's
+short sharpening after convergence, not the sensitivities' full one), the Riccati interior point
 (core/forward/solvers/riccati_ipm.py) and PIQP on the CasADi template (core/forward/solvers/piqp_workspace.py), interleaved call
 by call so both see the same machine. A third table shows how core.solve grows with the horizon K
 and the fleet N (Table I's dt 5 s throughout): the paper scenario for N = 2, the reference layout
@@ -81,14 +81,14 @@ def main() -> None:
         shape, params = game_shape(scenario), game_parameters(scenario)
         solvers = solvers_for(shape)
         p = params.pack(build_template(shape).layout)
-        solve_riccati, solve_piqp = lambda: solvers.solve_riccati(params, sharpen=False), lambda: solvers.solve_piqp(p, params)
+        solve_riccati, solve_piqp = lambda: solvers.solve_riccati(params, for_sensitivities=False), lambda: solvers.solve_piqp(p, params)
         solve_riccati(), solve_piqp()  # warm-up
         riccati, piqp = [], []
         for _ in range(args.repeats):  # interleaved
             riccati.append(once_ms(solve_riccati))
             piqp.append(once_ms(solve_piqp))
         r_med, p_med = statistics.median(riccati), statistics.median(piqp)
-        qp_rows.append((name, solvers.solve_riccati(params, sharpen=False).iterations, r_med, solvers.solve_piqp(p, params).iterations,
+        qp_rows.append((name, solvers.solve_riccati(params, for_sensitivities=False).iterations, r_med, solvers.solve_piqp(p, params).iterations,
                         p_med, p_med / r_med))
 
     header = (f"| {'scenario':38s} | status | path | keepout median (ms) | p10-p90 (ms) | "
@@ -119,7 +119,7 @@ def scaling_table(fleets, horizons) -> None:
             samples = [once_ms(lambda: core.solve(scenario))
                        for _ in range(max(1, min(50, int(SCALING_SAMPLES_BUDGET_S * 1e3 / max(first_ms, 1e-3)))))]
             shape, params = game_shape(scenario), game_parameters(scenario)
-            iterations = solvers_for(shape).solve_riccati(params, sharpen=False).iterations
+            iterations = solvers_for(shape).solve_riccati(params, for_sensitivities=False).iterations
             median = statistics.median(samples)
             print(f"| {n_robots} ({len(scenario.hyperplanes)}) | {steps} | {result.status} | {result.diagnostics.solver} | "
                   f"{iterations} | {median:.1f} | {len(samples)} | {median / steps:.3f} |", flush=True)

@@ -66,8 +66,8 @@ class Outcome:
     notes: list[str] = field(default_factory=list)  # what each earlier path said, in order
 
 
-def solve_game(shape: GameShape, params: GameParameters, *, sharpen: bool = True) -> Outcome:
-    """The Riccati interior point (``sharpen``: with the complementarity the sensitivities need, see
+def solve_game(shape: GameShape, params: GameParameters, *, for_sensitivities: bool = True) -> Outcome:
+    """The Riccati interior point (``for_sensitivities``: with the complementarity they need, see
     riccati_ipm.solve_riccati); if it does not give an accepted answer, the phase-1 certificate
     decides whether the game is infeasible; if it is feasible, PIQP (scaled, then raw) and IPOPT
     answer in turn. Every answer is accepted only when the independent KKT check agrees. Raises
@@ -92,7 +92,7 @@ def solve_game(shape: GameShape, params: GameParameters, *, sharpen: bool = True
         warm_start = solution.z
         return None
 
-    equilibrium = accepted(solvers.solve_riccati(params, sharpen=sharpen), "riccati-ipm")
+    equilibrium = accepted(solvers.solve_riccati(params, for_sensitivities=for_sensitivities), "riccati-ipm")
     if equilibrium is not None:
         return Outcome(equilibrium, None, "riccati-ipm", notes)
     certificate = phase_one(shape, params)

@@ -31,7 +31,7 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
     started = time.perf_counter()
     shape, params = game_shape(scenario), game_parameters(scenario)
     try:
-        outcome = solve_game(shape, params, sharpen=False)  # nothing here is differentiated
+        outcome = solve_game(shape, params, for_sensitivities=False)  # nothing here is differentiated
     except SolverFaultError as fault:
         return SolveResult(
             status="failed",

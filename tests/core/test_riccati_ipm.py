@@ -81,22 +81,34 @@ def test_the_paper_converges_in_few_iterations_with_its_binding_row():
 
 
 @pytest.mark.parametrize("steps", [44, 1000])
-def test_without_sharpening_the_converged_iterate_is_the_answer(steps):
-    """core.solve asks for no sharpening: the same equilibrium to the tolerances, accepted by the check,
-    with looser complementarity (the sensitivities' degeneracy test needs the sharp one) and fewer
-    iterations run: at K = 44 sharpening succeeds (one more iteration), at K = 1000 it cannot and the
-    converged iterate is returned either way, so the same one."""
+def test_an_answer_s_short_sharpening_gives_the_sensitivities_iterate_where_sharpening_is_quick_or_impossible(steps):
+    """core.solve's answers get at most ANSWER_SHARPENING_ITERATIONS: at K = 44 sharpening succeeds in one
+    and the two iterates are the same; at K = 1000 it cannot succeed and the converged iterate is
+    returned either way."""
     scenario = as_scenario(modified(paper_scenario(), steps=steps))
     shape, params = game_shape(scenario), game_parameters(scenario)
     solvers = solvers_for(shape)
-    sharp, plain = solvers.solve_riccati(params), solvers.solve_riccati(params, sharpen=False)
-    assert sharp.success and plain.success
-    assert unpack(shape, params, plain).kkt.is_optimal()
-    assert plain.objective == pytest.approx(sharp.objective, rel=1e-8)
-    if steps == 44:
-        assert plain.iterations < sharp.iterations
-    else:
-        assert plain.iterations == sharp.iterations and np.array_equal(plain.z, sharp.z)
+    sharp, answer = solvers.solve_riccati(params), solvers.solve_riccati(params, for_sensitivities=False)
+    assert sharp.success and answer.success and unpack(shape, params, answer).kkt.is_optimal()
+    assert answer.iterations == sharp.iterations and np.array_equal(answer.z, sharp.z)
+
+
+def test_where_sharpening_takes_longer_the_answer_leaves_out_only_rows_of_negligible_force():
+    """At K = 114 sharpening needs more than the answer's budget: the same equilibrium to the tolerances,
+    and the rows listed as binding (margin <= 1e-6 m) only for the sensitivities are rows that bind with
+    a multiplier below 1e-4 of the contact's (their margin is ~sqrt of the complementarity tolerance
+    in the answer)."""
+    scenario = as_scenario(modified(paper_scenario(), steps=114))
+    shape, params = game_shape(scenario), game_parameters(scenario)
+    solvers = solvers_for(shape)
+    sharp, answer = (unpack(shape, params, solvers.solve_riccati(params, for_sensitivities=flag)) for flag in (True, False))
+    assert answer.kkt.is_optimal() and sharp.kkt.is_optimal()
+    binding = {name: set(np.flatnonzero(e.kkt.margins[0] <= ACCEPTANCE_TOLERANCE)) for name, e in (("sharp", sharp), ("answer", answer))}
+    extra = binding["sharp"] - binding["answer"]
+    assert binding["answer"] <= binding["sharp"] and extra, "a row the short sharpening leaves out"
+    force = sharp.hyperplane_multipliers[0]
+    assert force[sorted(extra)].max() <= 1e-4 * force.max()
+    assert answer.kkt.margins[0][sorted(extra)].max() <= 1e-2  # metres: close, not far, from binding
 
 
 def test_an_infeasible_game_is_not_claimed_solved():

@@ -23,7 +23,7 @@ from core.forward.scaling import physical_scales
 from core.forward.solution import QPSolution, QPStatus
 from core.forward.solvers import kernels
 from core.forward.solvers.riccati_kernel import (
-    BLAS_FROM_CONTROLS, MAX_ITERATIONS, NUMERICAL_FAILURE, SHARPENING_ITERATIONS, SOLVED, solve_planar, solve_planar_pair,
+    ANSWER_SHARPENING_ITERATIONS, BLAS_FROM_CONTROLS, MAX_ITERATIONS, NUMERICAL_FAILURE, SHARPENING_ITERATIONS, SOLVED, solve_planar, solve_planar_pair,
     solve_spatial,
 )
 from core.model.game import GameParameters, GameShape
@@ -44,12 +44,14 @@ _STATUS = {SOLVED: QPStatus.SOLVED, MAX_ITERATIONS: QPStatus.MAX_ITERATIONS, NUM
 _jit = njit(cache=True, nogil=True, error_model="numpy")
 
 
-def solve_riccati(shape: GameShape, params: GameParameters, *, sharpen: bool = True) -> QPSolution:
+def solve_riccati(shape: GameShape, params: GameParameters, *, for_sensitivities: bool = True) -> QPSolution:
     """Solve the game's QP by the structured interior point; same contract as the PIQP path.
 
-    ``sharpen``: once converged, iterate on towards complementarity 1e-4 of the tolerance, so that a
-    degenerate row (binding with a zero multiplier) shows as one to the sensitivities; a plain
-    forward answer does without (riccati_kernel.SHARPENING_ITERATIONS).
+    Once converged, the kernel iterates on towards complementarity 1e-4 of the tolerance, so that a
+    row binding with a zero multiplier shows a margin below 1e-6 m instead of ~1e-3 m: for the
+    sensitivities (``for_sensitivities``), which must tell such a row, up to SHARPENING_ITERATIONS;
+    for an answer, up to ANSWER_SHARPENING_ITERATIONS, which suffice wherever sharpening succeeds
+    (riccati_kernel).
 
     Declines (status NOT_READY) while a background warm-up is still compiling the kernels.
     """
@@ -57,10 +59,10 @@ def solve_riccati(shape: GameShape, params: GameParameters, *, sharpen: bool = T
         empty = np.zeros(0)
         return QPSolution(z=empty, lam_a=empty, lam_x=empty, objective=float("nan"), status=QPStatus.NOT_READY,
                           solver="riccati-ipm", iterations=None, solve_ms=0.0)
-    return _solve_compiled(shape, params, sharpen)
+    return _solve_compiled(shape, params, for_sensitivities)
 
 
-def _solve_compiled(shape: GameShape, params: GameParameters, sharpen: bool) -> QPSolution:
+def _solve_compiled(shape: GameShape, params: GameParameters, for_sensitivities: bool) -> QPSolution:
     start = time.perf_counter()
     scales = physical_scales(shape, params)
     couples = np.array(shape.couples, dtype=np.int64).reshape(-1, 2)
@@ -83,7 +85,7 @@ def _solve_compiled(shape: GameShape, params: GameParameters, sharpen: bool) -> 
     with one_thread:
         *answer, iterations, status = kernel(a_scaled, b_scaled, drift, x0, q_diag, r_diag, couples, normals, offsets,
                                              u_max, TOLERANCE, DUAL_TOLERANCE, MAX_ITER,
-                                             SHARPENING_ITERATIONS if sharpen else 0)
+                                             SHARPENING_ITERATIONS if for_sensitivities else ANSWER_SHARPENING_ITERATIONS)
     z, lam_a, lam_x, objective = _template_layout(*answer, state_scale, control_scale, q_diag, r_diag, scales.cost)
     return QPSolution(
         z=z, lam_a=lam_a, lam_x=lam_x, objective=objective,

@@ -65,13 +65,15 @@ STALL_FACTOR, BLOCKED_STEP = 1e3, 0.1
 # lower than TARGET_FLOOR times its tolerance: further down, the barrier terms ~lam^2/(s*lam) only
 # cost precision in the value Hessians (rounding in P - g'g grows with them) and gain nothing.
 TARGET_FLOOR = 0.1
-# Once converged, up to SHARPENING_ITERATIONS more iterations (when the caller asks: the sensitivities
-# need them, a plain answer does not) aim complementarity at SHARP times its tolerance (targets floored
-# SHARP lower): a row binding with a zero multiplier then shows margin and multiplier (each ~sqrt of
-# their product) ~1e-7 of their scales, below core/inverse/sensitivity.py's DEGENERACY_LEVEL. Where the
-# directions lose accuracy first (long horizons), the converged iterate stands: at K = 2000 all 8 are
-# spent in vain, 28% of the solve.
-SHARP, SHARPENING_ITERATIONS = 1e-4, 8
+# Once converged, up to SHARPENING_ITERATIONS more iterations aim complementarity at SHARP times its
+# tolerance (targets floored SHARP lower): a row binding with a zero multiplier then shows margin and
+# multiplier (each ~sqrt of their product) ~1e-7 of their scales, below core/inverse/sensitivity.py's
+# DEGENERACY_LEVEL, and a margin below 1e-6 m instead of ~1e-3 m. Where the directions lose accuracy
+# first (long horizons), the converged iterate stands, and the iterations were spent in vain (at
+# K = 2000 all 8, 28% of the solve). Where it succeeds it mostly takes one or two (of 809 of a learn's
+# solves: one in 797, two in 5, three to six in 3), so a plain answer (core.solve) gets
+# ANSWER_SHARPENING_ITERATIONS; the sensitivities keep the full budget.
+SHARP, SHARPENING_ITERATIONS, ANSWER_SHARPENING_ITERATIONS = 1e-4, 8, 2
 # A corrector whose error in stationarity exceeds REFINEMENT_THRESHOLD times the residual it corrects is
 # refined on the same factorization, at most MAX_REFINEMENTS times.
 MAX_REFINEMENTS, REFINEMENT_THRESHOLD = 2, 1e-3

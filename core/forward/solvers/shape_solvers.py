@@ -142,9 +142,9 @@ class Solvers:
             scales = Scales(np.ones(self.template.shape.n_variables), np.ones(n_rows), 1.0)
         return self._piqp_workspace.solve(p, scales)
 
-    def solve_riccati(self, params: GameParameters, *, sharpen: bool = True) -> QPSolution:
+    def solve_riccati(self, params: GameParameters, *, for_sensitivities: bool = True) -> QPSolution:
         """The structured interior point on the same QP (riccati_ipm.py)."""
-        return solve_riccati(self.shape, params, sharpen=sharpen)
+        return solve_riccati(self.shape, params, for_sensitivities=for_sensitivities)
 
     def solve_ipopt(self, p: np.ndarray, z_start: np.ndarray | None = None) -> QPSolution:
         t = self.template
