@@ -90,7 +90,8 @@ class LearnSettings(StrictModel):
     )
     shared: bool = Field(False, description="One (omega, rho) for all couples.")
     method: Literal["auto", "adam"] = Field("auto", description=(
-        "auto: contact-curve scan, then Levenberg-Marquardt, posterior mean along the omega-rho valley; adam: the paper's Algorithm 1."))
+        "auto: contact-curve scan, then Levenberg-Marquardt to the maximum-likelihood fit, likelihood-ratio intervals along the "
+        "omega-rho valley; adam: the paper's Algorithm 1."))
     max_iterations: int = Field(100, ge=1, le=100_000, description="Most optimizer iterations.")
     tolerance: float = Field(1e-6, gt=0.0, description="auto: stop when the relative step falls below this; adam (when set): when ||grad loss|| does.")
     learning_rates: dict[str, float] | None = Field(None, description=(

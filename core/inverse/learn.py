@@ -214,13 +214,18 @@ def _uncertainty(problem: InverseProblem, trace: Trace, floor: _Floor, *, poster
     intervals, method, note = None, None, ""
     if posterior and (sd_given or not _exact_fit(problem, trace.best)):
         if progress is not None:
-            progress(0.9, "integrating the posterior along the valley")
+            progress(0.9, "slicing the omega-rho valley for the intervals")
         found = valley_posterior(problem, trace.best, variance(trace.best), wells=[theta for _, theta in trace.scanned])
         if found is not None and np.all(np.isfinite(found.mean)):
             # An initial state's interval is never reported: its profile would only cost time (it grows with n^2).
             reported = [j for j, entry in enumerate(problem.entries) if entry.kind != "initial_state"]
-            intervals, method = found.intervals(CONFIDENCE_LEVEL, reported), "likelihood_ratio"
-            note = f"; 95% likelihood-ratio intervals along the omega-rho valley ({len(found.weights)} slices)"
+            intervals = found.intervals(CONFIDENCE_LEVEL, reported)
+            if intervals is not None:
+                method = "likelihood_ratio"
+                note = f"; 95% likelihood-ratio intervals along the omega-rho valley ({len(found.weights)} slices)"
+            else:
+                note = (f"; Gauss-Newton intervals: the omega-rho valley's {int((found.weights > 0).sum())} slice(s) "
+                        "could not carry a likelihood-ratio set (fewer than two, or beyond its size budget)")
             note += _polish(problem, trace, found.lowest, variance(trace.best), floor)
     best = trace.best
     s2 = variance(best)

@@ -73,15 +73,21 @@ TRUSTED_DECREASE = 1.0
 REFINE = 8
 # The likelihood-ratio intervals (Posterior.intervals): cells per slice spacing of the interpolated
 # models (the minimum over cells half a spacing apart is within 1/16 s^2 of a quadratic well's floor),
-# noise draws per candidate's critical value (its 95% point to ~0.3 of a chi-square's 3.84: noise of
-# ~0.08 sd in an interval's ends, which moves the coverage by under 0.001, a second-order effect), and
-# candidates per non-slicing parameter over the range where the profile is within PROFILE_REACH s^2 of
-# the minimum (PROFILE_CRITICAL_POINTS of them simulated, the critical value interpolated between).
+# noise draws per candidate's critical value (its 95% point to ~0.3 of a chi-square's 3.84: ~0.1 sd
+# of noise in an end inside a well, but an alias whose statistic lies within that of its cut is kept
+# or not by the draws, and the end then moves by whole sds), and candidates per non-slicing parameter
+# over the range where the profile is within PROFILE_REACH s^2 of the minimum (PROFILE_CRITICAL_POINTS
+# of them simulated, the critical value interpolated between, then simulated at the cut's crossings).
 CELLS_PER_SPACING = 2
 DRAWS = 500
 PROFILE_POINTS = 41
 PROFILE_CRITICAL_POINTS = 11
 PROFILE_REACH = 25.0
+# Rounds of simulating at the candidates either side of the cut's crossings (each round only those not yet simulated).
+MAX_CROSSING_ROUNDS = 4
+# The set is built in an orthonormal basis of the slices' residuals and Jacobian columns (data x
+# slices x (parameters + 1) doubles); beyond this many entries (~400 MB) the intervals are Gauss–Newton's.
+MAX_BASIS_ENTRIES = 50_000_000
 
 
 @dataclass
@@ -109,14 +115,15 @@ class Posterior:
         spread = self.means - self.mean
         return np.einsum("s,sij->ij", self.weights, self.covariances) + (self.weights[:, None] * spread).T @ spread
 
-    def intervals(self, level: float = 0.95, wanted: Sequence[int] | None = None) -> np.ndarray:
+    def intervals(self, level: float = 0.95, wanted: Sequence[int] | None = None) -> np.ndarray | None:
         """(n, 2) confidence intervals: per parameter, the hull of the values that a level-``level``
         profile likelihood-ratio test does not reject, its critical value simulated at each candidate
         value (module docstring, "Intervals"; _LikelihoodRatioSet). No forward solves: the slices'
         Gauss–Newton models stand in for the forward map. Only the ``wanted`` parameters' (default
-        all; NaN rows for the others): each costs a profile, whose simulation grows with n."""
+        all; NaN rows for the others): each costs a profile, whose simulation grows with n. None when
+        the set cannot be built (fewer than two slices of positive weight, or too large: _LikelihoodRatioSet.of)."""
         found = _LikelihoodRatioSet.of(self)
-        return self.credible_intervals(level) if found is None else found.intervals(level, wanted)
+        return None if found is None else found.intervals(level, wanted)
 
     def credible_intervals(self, level: float = 0.95) -> np.ndarray:
         """(n, 2) equal-tailed credible intervals of each marginal: its (1-level)/2 and (1+level)/2 quantiles.
@@ -208,7 +215,7 @@ class _LikelihoodRatioSet:
         self.j, self.n, self.step = j, n, step
         self.theta = mix(theta)
         self.residual = mix(residual @ basis)
-        self.jacobian = mix(np.einsum("md,smn->sdn", basis, jacobian))
+        self.jacobian = mix(basis.T @ jacobian)  # a batched BLAS product (einsum's loop took 9x as long at m = 10^4)
         self.is_slice = np.array(is_slice)
         self.spacing = step / CELLS_PER_SPACING
         self.draws = np.random.default_rng(_seed_of(residual)).standard_normal((basis.shape[1], DRAWS))
@@ -219,9 +226,13 @@ class _LikelihoodRatioSet:
 
     @classmethod
     def of(cls, posterior: Posterior) -> _LikelihoodRatioSet | None:
-        """The set on the slices of positive weight (a singular slice has none); None with fewer than two."""
+        """The set on the slices of positive weight (a singular slice has none); None with fewer than two,
+        or when the basis of their residuals and Jacobian columns would exceed MAX_BASIS_ENTRIES."""
         keep = posterior.weights > 0
-        return cls(posterior, keep) if keep.sum() >= 2 else None
+        m, n = posterior.jacobians.shape[1:]
+        if keep.sum() < 2 or m * keep.sum() * (n + 1) > MAX_BASIS_ENTRIES:
+            return None
+        return cls(posterior, keep)
 
     def _orthonormal(self, columns: list[int]) -> np.ndarray:
         """(C, d, len(columns)): per cell, an orthonormal basis of the span of those Jacobian columns."""
@@ -270,15 +281,24 @@ class _LikelihoodRatioSet:
         values = np.linspace(low, high, PROFILE_POINTS)
         statistic = np.array([held.observed(v).min() for v in values]) - self.minimum
         # The critical value moves with the null's place in the valley, not with the data's noise: simulated at
-        # PROFILE_CRITICAL_POINTS of the candidates and interpolated between them.
-        simulated_at = sorted({int(np.argmin(statistic))} | {
-            int(i) for i in np.linspace(0, PROFILE_POINTS - 1, PROFILE_CRITICAL_POINTS).round() if statistic[int(i)] <= PROFILE_REACH})
-        critical = []
-        for i in simulated_at:
-            null = held.fitted(int(np.argmin(held.observed(values[i]))), values[i])
-            critical.append(self._critical(held.simulated(null, values[i]).min(axis=0) - self.global_fit.simulated(null).min(axis=0), level))
-        cut = np.interp(values, values[simulated_at], critical)
-        return _kept_hull(values, statistic - cut, values[1] - values[0])
+        # PROFILE_CRITICAL_POINTS of the candidates and interpolated between them, then at both candidates
+        # of every crossing of the cut (it jumps where an alias comes into reach, and a straight line
+        # between points a sd apart misplaced an end by 0.8 sd), until every crossing's are simulated.
+        critical: dict[int, float] = {}
+        wanted = {int(np.argmin(statistic))} | {
+            int(i) for i in np.linspace(0, PROFILE_POINTS - 1, PROFILE_CRITICAL_POINTS).round() if statistic[int(i)] <= PROFILE_REACH}
+        for _ in range(MAX_CROSSING_ROUNDS):
+            for i in sorted(wanted - critical.keys()):
+                null = held.fitted(int(np.argmin(held.observed(values[i]))), values[i])
+                simulated = held.simulated(null, values[i]).min(axis=0) - self.global_fit.simulated(null).min(axis=0)
+                critical[i] = self._critical(simulated, level)
+            at = sorted(critical)
+            excess = statistic - np.interp(values, values[at], [critical[i] for i in at])
+            crossings = np.flatnonzero((excess[:-1] <= 0) != (excess[1:] <= 0))
+            wanted = {int(i) for c in crossings for i in (c, c + 1)}
+            if wanted <= critical.keys():
+                break
+        return _kept_hull(values, excess, values[1] - values[0])
 
 
 class _Projected:
@@ -379,7 +399,10 @@ def _seed_of(residuals: np.ndarray) -> int:
     """The draws' seed, from the data: the same data give the same intervals, while the draws' sampling
     error is independent from one data set to the next (one seed for all would shift every interval
     the same way: on 300 trials at sigma = 1, 500 draws from one seed narrowed them all by 6%)."""
-    return int.from_bytes(hashlib.blake2b(np.ascontiguousarray(residuals).tobytes(), digest_size=8).digest(), "little")
+    # Hashed in single precision, so that rounding in the last bits of a double (another machine's BLAS,
+    # another thread count) does not change the draws.
+    single = np.ascontiguousarray(residuals, dtype=np.float32)
+    return int.from_bytes(hashlib.blake2b(single.tobytes(), digest_size=8).digest(), "little")
 
 
 def _kept_hull(x: np.ndarray, excess: np.ndarray, spacing: float) -> tuple[float, float]:

@@ -78,10 +78,10 @@ def test_auto_result_carries_intervals_trajectory_and_diagnostics(paper_auto):
     assert paper_auto.initial_state is None
 
 
-def test_auto_reports_the_fit_with_posterior_intervals_that_hold_the_aliases():
+def test_auto_reports_the_fit_with_likelihood_ratio_intervals_that_hold_the_aliases():
     """sigma 5, noise-study seed 10: the least-squares fit is an alias (omega 0.0160, rho 24.7, where
-    the plane binds at two steps). `auto` reports the fit itself (maximum likelihood), with the valley
-    posterior's intervals, which reach over the valley's other minima and so hold the truth too."""
+    the plane binds at two steps). `auto` reports the fit itself (maximum likelihood), with
+    likelihood-ratio intervals along the valley, which reach over its other minima and so hold the truth too."""
     result = core.learn(paper_request(observation_of(paper_scenario(), noise_m=5.0, seed=10)))
     omega, rho = learned(result)
     plane = result.hyperplanes[0]

@@ -1,10 +1,13 @@
 """The valley posterior: against closed-form Gaussians and a numerically integrated double well; its
 likelihood-ratio intervals against the Gauss–Newton interval and a brute-force Neyman construction."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.special import ndtri
 
+import core.inverse.posterior as posterior_module
 from core.inverse.posterior import valley_posterior
 from core.inverse.problem import Evaluation
 
@@ -68,6 +71,9 @@ def test_linear_least_squares_posterior_is_the_gaussian():
     # omega must not be read off slices half a marginal sd apart.)
     standard = (posterior.intervals(0.95) - fit_theta[:, None]) / sd[:, None]
     np.testing.assert_allclose(standard, gauss_newton, atol=LR_TOLERANCE_SD)
+    # With one slice of weight left there is no set to build, and no interval is made up from it.
+    lone = dataclasses.replace(posterior, weights=np.where(np.arange(len(posterior.weights)) == np.argmax(posterior.weights), 1.0, 0.0))
+    assert lone.intervals(0.95) is None
 
 
 def _double_well(k: float, points: int):
@@ -163,12 +169,15 @@ def _real_cubic_roots(p, q):
     return roots
 
 
-def test_likelihood_ratio_interval_is_the_neyman_construction_with_an_alias():
+def test_likelihood_ratio_interval_is_the_neyman_construction_with_an_alias(monkeypatch):
     """Data (k x^2, eps x, c (y - x/2)) observed at x = 1: a second well at x = -1 fits worse by 4 eps^2
     = 3.9 s^2, just outside the chi-square(1) cut-off 3.84, but close enough to undercut the truth's well
     now and then, so the test's 95% point is higher (~4.9) and the alias is kept. The reference is the
     Neyman construction by brute force: at each candidate x0 (y profiled out exactly), the statistic's
-    95% point over data simulated at the constrained fit, the loss minimized over x in closed form."""
+    95% point over data simulated at the constrained fit, the loss minimized over x in closed form.
+    Both simulate their critical values, so both ends carry Monte Carlo error: with the set's 500 draws
+    ~0.1-0.2 sd, more than the tolerance, so the set draws 32 times as many here."""
+    monkeypatch.setattr(posterior_module, "DRAWS", 32 * posterior_module.DRAWS)
     k, eps, c = 2.5, 0.8, 10.0
     noise = _noise(30)
     residual = lambda t: np.concatenate([noise, [k * (t[0] ** 2 - 1), eps * (t[0] - 1), c * (t[1] - t[0] / 2)]])

@@ -199,3 +199,19 @@ def test_random_shapes_are_solved_exactly_or_certified_by_the_pipeline():
 def test_the_fleet_cases_take_the_kernels_blas_products(name):
     scenario = as_scenario(CASES[name]())
     assert len(scenario.robots) * scenario.dims >= BLAS_FROM_CONTROLS
+
+
+def test_the_two_robot_kernel_is_the_general_one_with_the_fleet_compiled_in(monkeypatch):
+    """solve_planar_pair unrolls the loops over two robots' states; the arithmetic is the same, so the
+    answer is identical to the bit."""
+    from core.forward.solvers import riccati_ipm, riccati_kernel
+
+    scenario = as_scenario(modified(paper_scenario(), steps=60))
+    shape, params = game_shape(scenario), game_parameters(scenario)
+    assert riccati_ipm._kernel(shape) is riccati_kernel.solve_planar_pair
+    pair = riccati_ipm.solve_riccati(shape, params)
+    monkeypatch.setattr(riccati_ipm, "_kernel", lambda _shape: riccati_kernel.solve_planar)
+    general = riccati_ipm.solve_riccati(shape, params)
+    assert pair.success and pair.iterations == general.iterations
+    for ours, theirs in ((pair.z, general.z), (pair.lam_a, general.lam_a), (pair.lam_x, general.lam_x)):
+        assert np.array_equal(ours, theirs)
