@@ -241,12 +241,12 @@ class _LikelihoodRatioSet:
         return np.linalg.qr(self.jacobian[:, :, columns])[0]
 
     def intervals(self, level: float, wanted: Sequence[int] | None = None) -> np.ndarray:
-        wanted = set(range(self.n) if wanted is None else wanted)
+        asked = set(range(self.n) if wanted is None else wanted)
         out = np.full((self.n, 2), np.nan)
-        if self.j in wanted:
+        if self.j in asked:
             out[self.j] = self._slicing_interval(level)
         for p in self.complement:
-            if p in wanted:
+            if p in asked:
                 out[p] = self._profile_interval(p, level)
         return out
 

@@ -23,7 +23,14 @@ from core.forward.scaling import physical_scales
 from core.forward.solution import QPSolution, QPStatus
 from core.forward.solvers import kernels
 from core.forward.solvers.riccati_kernel import (
-    ANSWER_SHARPENING_ITERATIONS, BLAS_FROM_CONTROLS, MAX_ITERATIONS, NUMERICAL_FAILURE, SHARPENING_ITERATIONS, SOLVED, solve_planar, solve_planar_pair,
+    ANSWER_SHARPENING_ITERATIONS,
+    BLAS_FROM_CONTROLS,
+    MAX_ITERATIONS,
+    NUMERICAL_FAILURE,
+    SHARPENING_ITERATIONS,
+    SOLVED,
+    solve_planar,
+    solve_planar_pair,
     solve_spatial,
 )
 from core.model.game import GameParameters, GameShape
