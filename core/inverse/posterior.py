@@ -279,7 +279,8 @@ class _LikelihoodRatioSet:
         # 1 - 1e-6 point of a chi-square with one degree of freedom.
         low, high = held.reach(self.minimum + PROFILE_REACH)
         values = np.linspace(low, high, PROFILE_POINTS)
-        statistic = np.array([held.observed(v).min() for v in values]) - self.minimum
+        observed = [held.observed(v) for v in values]  # (C,) per candidate: the statistic, and where its null lies
+        statistic = np.array([cells.min() for cells in observed]) - self.minimum
         # The critical value moves with the null's place in the valley, not with the data's noise: simulated at
         # PROFILE_CRITICAL_POINTS of the candidates and interpolated between them, then at both candidates
         # of every crossing of the cut (it jumps where an alias comes into reach, and a straight line
@@ -289,7 +290,7 @@ class _LikelihoodRatioSet:
             int(i) for i in np.linspace(0, PROFILE_POINTS - 1, PROFILE_CRITICAL_POINTS).round() if statistic[int(i)] <= PROFILE_REACH}
         for _ in range(MAX_CROSSING_ROUNDS):
             for i in sorted(wanted - critical.keys()):
-                null = held.fitted(int(np.argmin(held.observed(values[i]))), values[i])
+                null = held.fitted(int(np.argmin(observed[i])), values[i])
                 simulated = held.simulated(null, values[i]).min(axis=0) - self.global_fit.simulated(null).min(axis=0)
                 critical[i] = self._critical(simulated, level)
             at = sorted(critical)

@@ -1,6 +1,6 @@
 """The compiled Riccati kernels' readiness: loaded once per process, compiled once per machine.
 
-numba compiles the kernels on first use (about 20 s each, planar and spatial) and caches the machine
+numba compiles the kernels on first use (about 20 s each: planar, planar pair and spatial) and caches the machine
 code on disk. A library call simply waits for that. A server cannot: its workers load the kernels
 in a background thread (``load(..., background=True)``) and, until they are ready, the Riccati path
 declines and the pipeline answers with its other paths. A file lock makes one process compile

@@ -57,8 +57,8 @@ def solve_riccati(shape: GameShape, params: GameParameters, *, for_sensitivities
     Once converged, the kernel iterates on towards complementarity 1e-4 of the tolerance, so that a
     row binding with a zero multiplier shows a margin below 1e-6 m instead of ~1e-3 m: for the
     sensitivities (``for_sensitivities``), which must tell such a row, up to SHARPENING_ITERATIONS;
-    for an answer, up to ANSWER_SHARPENING_ITERATIONS, which suffice wherever sharpening succeeds
-    (riccati_kernel).
+    for an answer, up to ANSWER_SHARPENING_ITERATIONS, which is where sharpening mostly succeeds if it
+    can, while on long horizons, where it cannot, few are lost (riccati_kernel).
 
     Declines (status NOT_READY) while a background warm-up is still compiling the kernels.
     """
