@@ -74,12 +74,20 @@ REFINE = 8
 # The likelihood-ratio intervals (Posterior.intervals): cells per slice spacing of the interpolated
 # models (the minimum over cells half a spacing apart is within 1/16 s^2 of a quadratic well's floor),
 # noise draws per candidate's critical value (its 95% point to ~0.3 of a chi-square's 3.84: ~0.1 sd
-# of noise in an end inside a well, but an alias whose statistic lies within that of its cut is kept
-# or not by the draws, and the end then moves by whole sds), and candidates per non-slicing parameter
+# of noise in an end inside a well; an alias whose statistic lies within that of its cut gets more, see
+# NEAR_CUT_Z, since the end moves by whole sds with its decision), and candidates per non-slicing parameter
 # over the range where the profile is within PROFILE_REACH s^2 of the minimum (PROFILE_CRITICAL_POINTS
 # of them simulated, the critical value interpolated between, then simulated at the cut's crossings).
 CELLS_PER_SPACING = 2
 DRAWS = 500
+# A candidate whose statistic lies within NEAR_CUT_Z binomial sds of the rank its critical value is read
+# at (at 500 draws: within the 466th to 485th of the simulated statistics) is undecided by the draws: its
+# critical value is read from DRAWS_NEAR_CUT[0] more as well, and if still undecided from DRAWS_NEAR_CUT[1]
+# more again (2500 in all narrow the band 2.2x). Such candidates are few (the ends, and an alias about as
+# likely as the cut: ~4 a learn at sigma = 5), yet the extra draws take the intervals' time from 11.5 to
+# 19.5 ms at sigma = 5 (a learn's median moved by less than the machine's noise, ~2 ms in 140).
+NEAR_CUT_Z = 2.0
+DRAWS_NEAR_CUT = (500, 1500)
 PROFILE_POINTS = 41
 PROFILE_CRITICAL_POINTS = 11
 PROFILE_REACH = 25.0
@@ -188,7 +196,7 @@ class _LikelihoodRatioSet:
 
     The draws are of e projected onto the span W of the slices' residuals and Jacobian columns (no
     loss differs outside it), so a draw is dim W normals; the same draws serve every candidate, seeded
-    by the data (_seed_of).
+    by the data (_seed_of), and a candidate they leave undecided gets more (NEAR_CUT_Z).
     """
 
     def __init__(self, posterior: Posterior, keep: np.ndarray) -> None:
@@ -218,7 +226,12 @@ class _LikelihoodRatioSet:
         self.jacobian = mix(basis.T @ jacobian)  # a batched BLAS product (einsum's loop took 9x as long at m = 10^4)
         self.is_slice = np.array(is_slice)
         self.spacing = step / CELLS_PER_SPACING
-        self.draws = np.random.default_rng(_seed_of(residual)).standard_normal((basis.shape[1], DRAWS))
+        rng = np.random.default_rng(_seed_of(residual))
+        self.draws = rng.standard_normal((basis.shape[1], DRAWS))
+        self._rng = rng
+        self._near_cut: list[np.ndarray] = []  # each stage's extra draws, from the same stream when first needed
+        self._global_near_cut: list[_Projected] = []
+        self.refined = 0  # extra stages simulated, over all candidates
         self.complement = [k for k in range(n) if k != j]
         self.global_fit = _Projected(self.residual, self._orthonormal(self.complement), self.jacobian[:, :, j],
                                      self.spacing / 2, self.draws)
@@ -257,17 +270,70 @@ class _LikelihoodRatioSet:
         rank = min(int(np.ceil(level * len(statistic))) - 1, len(statistic) - 1)
         return float(np.partition(statistic, rank)[rank])
 
+    @staticmethod
+    def _band(simulated: np.ndarray, level: float) -> tuple[float, float]:
+        """The simulated statistics NEAR_CUT_Z binomial sds either side of the rank the critical value is read at:
+        a statistic between them is undecided by these draws."""
+        n = len(simulated)
+        spread = NEAR_CUT_Z * np.sqrt(n * level * (1 - level))
+        low, high = (min(max(int(np.ceil(level * n + z * spread)) - 1, 0), n - 1) for z in (-1, 1))
+        ordered = np.partition(simulated, (low, high))
+        return float(ordered[low]), float(ordered[high])
+
+    @classmethod
+    def _undecided(cls, observed: float, simulated: np.ndarray, level: float) -> bool:
+        low, high = cls._band(simulated, level)
+        return low <= observed <= high
+
+    def _draws_near_cut(self, stage: int) -> np.ndarray:
+        while len(self._near_cut) <= stage:
+            self._near_cut.append(self._rng.standard_normal((self.draws.shape[0], DRAWS_NEAR_CUT[len(self._near_cut)])))
+        return self._near_cut[stage]
+
+    def _critical_value(self, observed: float, simulate, level: float) -> float:
+        """The critical value from ``simulate(stage)`` (the statistic per draw; stage None: the set's draws,
+        else that stage's extra ones), with each further stage while the draws so far leave it undecided."""
+        simulated = simulate(None)
+        for stage in range(len(DRAWS_NEAR_CUT)):
+            if not self._undecided(observed, simulated, level):
+                break
+            self.refined += 1
+            simulated = np.concatenate([simulated, simulate(stage)])
+        return self._critical(simulated, level)
+
     def _slicing_interval(self, level: float) -> tuple[float, float]:
         slices = np.flatnonzero(self.is_slice)
-        critical = []
-        for k in map(int, slices):
-            null = self.global_fit.fitted(k, offset=False)  # the candidate is theta_j = t_k itself
-            # At its own fit the cell's residual is in its span, so its loss is -||U_k'e||^2 (less ||e||^2).
-            own = -np.einsum("kN,kN->N", self.global_fit.span_draws[k], self.global_fit.span_draws[k], dtype=np.float64)
-            critical.append(self._critical(own - self.global_fit.simulated(null).min(axis=0), level))
+        statistic = self.global_fit.observed(offset=False) - self.minimum
         t = self.theta[:, self.j]
-        cut = np.interp(t, t[slices], critical)
-        return _kept_hull(t, self.global_fit.observed(offset=False) - self.minimum - cut, self.spacing)
+
+        def simulate(k: int, stage: int | None) -> np.ndarray:
+            null = self.global_fit.fitted(k, offset=False)  # the candidate is theta_j = t_k itself
+            fit = self.global_fit if stage is None else self._global_fit_at(stage)
+            # At its own fit the cell's residual is in its span, so its loss is -||U_k'e||^2 (less ||e||^2).
+            own = -np.einsum("kN,kN->N", fit.span_draws[k], fit.span_draws[k], dtype=np.float64)
+            return own - fit.simulated(null).min(axis=0)
+
+        simulated = [simulate(int(k), None) for k in slices]
+        # Cells between slices take their cut, and its band, interpolated from the two slices': where such a
+        # cell is undecided (an alias's floor can lie between slices), both slices get the extra draws.
+        for stage in range(len(DRAWS_NEAR_CUT)):
+            bands = np.array([self._band(values, level) for values in simulated])
+            low, high = (np.interp(t, t[slices], bands[:, side]) for side in (0, 1))
+            wanted = _bracketing(slices, np.flatnonzero((low <= statistic) & (statistic <= high)))
+            if not wanted:
+                break
+            for i in wanted:
+                self.refined += 1
+                simulated[i] = np.concatenate([simulated[i], simulate(int(slices[i]), stage)])
+        cut = np.interp(t, t[slices], [self._critical(values, level) for values in simulated])
+        return _kept_hull(t, statistic - cut, self.spacing)
+
+    def _global_fit_at(self, stage: int) -> _Projected:
+        """The global fit's model on a stage's extra draws, built once."""
+        while len(self._global_near_cut) <= stage:
+            self._global_near_cut.append(_Projected(self.residual, self.global_fit.span, self.jacobian[:, :, self.j],
+                                                    self.spacing / 2, self._draws_near_cut(len(self._global_near_cut))))
+        return self._global_near_cut[stage]
 
     def _profile_interval(self, p: int, level: float) -> tuple[float, float]:
         rest = [k for k in self.complement if k != p]
@@ -288,11 +354,26 @@ class _LikelihoodRatioSet:
         critical: dict[int, float] = {}
         wanted = {int(np.argmin(statistic))} | {
             int(i) for i in np.linspace(0, PROFILE_POINTS - 1, PROFILE_CRITICAL_POINTS).round() if statistic[int(i)] <= PROFILE_REACH}
+        held_near_cut: list[_Projected] = []
+
+        def on(stage):
+            if stage is None:
+                return held, self.global_fit
+            while len(held_near_cut) <= stage:
+                held_near_cut.append(_Projected(self.residual, held.span, self.jacobian[:, :, self.j], self.spacing / 2,
+                                                self._draws_near_cut(len(held_near_cut)),
+                                                direction=self.jacobian[:, :, p], origin=self.theta[:, p]))
+            return held_near_cut[stage], self._global_fit_at(stage)
+
         for _ in range(MAX_CROSSING_ROUNDS):
             for i in sorted(wanted - critical.keys()):
                 null = held.fitted(int(np.argmin(observed[i])), values[i])
-                simulated = held.simulated(null, values[i]).min(axis=0) - self.global_fit.simulated(null).min(axis=0)
-                critical[i] = self._critical(simulated, level)
+
+                def simulate(stage, null=null, v=values[i]):
+                    constrained, free = on(stage)
+                    return constrained.simulated(null, v).min(axis=0) - free.simulated(null).min(axis=0)
+
+                critical[i] = self._critical_value(float(statistic[i]), simulate, level)
             at = sorted(critical)
             excess = statistic - np.interp(values, values[at], [critical[i] for i in at])
             crossings = np.flatnonzero((excess[:-1] <= 0) != (excess[1:] <= 0))
@@ -394,6 +475,15 @@ class _Projected:
             return loss
         slope = self.ur + shift * self.ug - self.along @ null
         return self._with_offset(loss, single(slope)[:, None] - self.along_draws)
+
+
+def _bracketing(slices: np.ndarray, cells: np.ndarray) -> list[int]:
+    """The positions in ``slices`` (sorted cell indices) of the slices each of ``cells`` is, or lies between."""
+    positions: set[int] = set()
+    for cell, after in zip(cells, np.searchsorted(slices, cells), strict=True):
+        on_slice = after < len(slices) and slices[after] == cell
+        positions.update(int(p) for p in ((after,) if on_slice else (after - 1, after)) if 0 <= p < len(slices))
+    return sorted(positions)
 
 
 def _seed_of(residuals: np.ndarray) -> int:

@@ -169,15 +169,13 @@ def _real_cubic_roots(p, q):
     return roots
 
 
-def test_likelihood_ratio_interval_is_the_neyman_construction_with_an_alias(monkeypatch):
+def _alias_past_the_cut():
     """Data (k x^2, eps x, c (y - x/2)) observed at x = 1: a second well at x = -1 fits worse by 4 eps^2
     = 3.9 s^2, just outside the chi-square(1) cut-off 3.84, but close enough to undercut the truth's well
     now and then, so the test's 95% point is higher (~4.9) and the alias is kept. The reference is the
     Neyman construction by brute force: at each candidate x0 (y profiled out exactly), the statistic's
     95% point over data simulated at the constrained fit, the loss minimized over x in closed form.
-    Both simulate their critical values, so both ends carry Monte Carlo error: with the set's 500 draws
-    ~0.1-0.2 sd, more than the tolerance, so the set draws 32 times as many here."""
-    monkeypatch.setattr(posterior_module, "DRAWS", 32 * posterior_module.DRAWS)
+    Returns the posterior, the reference intervals of x and y, and x's local sd."""
     k, eps, c = 2.5, 0.8, 10.0
     noise = _noise(30)
     residual = lambda t: np.concatenate([noise, [k * (t[0] ** 2 - 1), eps * (t[0] - 1), c * (t[1] - t[0] / 2)]])
@@ -227,7 +225,14 @@ def test_likelihood_ratio_interval_is_the_neyman_construction_with_an_alias(monk
     reference_y = hull(excess_y, np.linspace(-0.8, 0.8, 321))
     assert reference_x[0] < -1  # the alias is in the set, though outside the chi-square(1) cut-off
     assert 4 * eps**2 / s2 > 3.84
+    return posterior, reference_x, reference_y, sd
 
+
+def test_likelihood_ratio_interval_is_the_neyman_construction_with_an_alias(monkeypatch):
+    """Both the set and the reference simulate their critical values, so both ends carry Monte Carlo
+    error: the set draws 32 times as many as it does by default here."""
+    monkeypatch.setattr(posterior_module, "DRAWS", 32 * posterior_module.DRAWS)
+    posterior, reference_x, reference_y, sd = _alias_past_the_cut()
     intervals = posterior.intervals(0.95)
     np.testing.assert_allclose(intervals[0], reference_x, atol=LR_TOLERANCE_SD * sd)
     np.testing.assert_allclose(intervals[1], reference_y, atol=LR_TOLERANCE_SD * sd / 2)
@@ -236,3 +241,26 @@ def test_likelihood_ratio_interval_is_the_neyman_construction_with_an_alias(monk
         alone = posterior.intervals(0.95, [wanted])
         np.testing.assert_array_equal(alone[wanted], intervals[wanted])
         assert np.all(np.isnan(alone[1 - wanted]))
+
+
+def test_extra_draws_near_the_cut_bring_the_default_draws_to_the_neyman_construction(monkeypatch):
+    """At the default 500 draws, a candidate whose statistic lies within the draws' sampling band of its
+    critical value is undecided: the ends, and the alias here. Those get 500, then 1500 more draws. Over
+    12 draw sets (the seed varied), every end of either interval is then within tolerance (in x's sds)
+    of the brute-force construction, the worst 0.21 sd; without the extra draws half the sets miss it,
+    by up to 0.41 sd. (Over 40 sets: 1 against 15 beyond the tolerance, the worst 0.27 against 0.47 sd.)"""
+    posterior, reference_x, reference_y, sd = _alias_past_the_cut()
+    misses, default = {}, posterior_module.NEAR_CUT_Z
+    for near_cut_z in (default, -1.0):  # -1: an empty band, never more draws
+        monkeypatch.setattr(posterior_module, "NEAR_CUT_Z", near_cut_z)
+        worst, refined = [], 0
+        for seed in range(12):
+            monkeypatch.setattr(posterior_module, "_seed_of", lambda residuals, seed=seed: 1000 + seed)
+            lr_set = posterior_module._LikelihoodRatioSet.of(posterior)
+            intervals = lr_set.intervals(0.95)
+            worst.append(max(np.abs(intervals[0] - reference_x).max() / sd, np.abs(intervals[1] - reference_y).max() / sd))
+            refined += lr_set.refined
+        misses[near_cut_z] = (max(worst), refined)
+    with_extra, without = misses[default], misses[-1.0]
+    assert with_extra[0] <= LR_TOLERANCE_SD and with_extra[1] > 0
+    assert without[0] > LR_TOLERANCE_SD and without[1] == 0
