@@ -201,6 +201,19 @@ def test_the_fleet_cases_take_the_kernels_blas_products(name):
     assert len(scenario.robots) * scenario.dims >= BLAS_FROM_CONTROLS
 
 
+def test_a_fleet_through_blas_stays_exact_over_a_long_horizon():
+    """8 planar robots (16 thrusts: the BLAS products) for 400 steps. The recursion for P must keep it
+    exactly symmetric: an asymmetric part of rounding grows as A'EA (open loop; the feedback does not
+    damp it) and enters the gains through B'P, built from P's rows. Computed in whole rows and not
+    mirrored, this case ended in a numerical failure with a KKT residual of 4e-6."""
+    scenario = as_scenario(modified(reference_scenario(8, koz_radius=5.0), steps=400))
+    shape, params = game_shape(scenario), game_parameters(scenario)
+    assert len(scenario.robots) * scenario.dims >= BLAS_FROM_CONTROLS
+    riccati = solvers_for(shape).solve_riccati(params)
+    assert riccati.success, riccati.verdict
+    assert unpack(shape, params, riccati).kkt.residual <= 1e-6
+
+
 def test_the_two_robot_kernel_is_the_general_one_with_the_fleet_compiled_in(monkeypatch):
     """solve_planar_pair unrolls the loops over two robots' states; the arithmetic is the same, so the
     answer is identical to the bit."""

@@ -465,8 +465,7 @@ def _factorize(data, ws, nxr, d, fleet):
 
     With M = P_{k+1}: H_uu = R + B'MB, H_ux = B'MA and P_k = Q_k + A'(M - g'g)A, the textbook
     recursion with H_ux' H_uu^-1 H_ux = A'g'gA. Only the running P is kept (the right-hand-side
-    sweeps need g and L alone); for a few thrusts only its lower triangle is computed, for many
-    (BLAS_FROM_CONTROLS) whole rows, most of them by BLAS. Every innermost loop runs
+    sweeps need g and L alone), and only its lower triangle is computed. Every innermost loop runs
     along a row, so it vectorizes; arrays are indexed in place rather than through row views, whose
     reference counting would cost more than the loops.
     """
@@ -530,35 +529,27 @@ def _factorize(data, ws, nxr, d, fleet):
                     gains[k, i, c] *= scale
         if k == 0:
             break
+        # M - g'g, lower triangle, mirrored (for many thrusts g'g as one product, into the scratch t).
         if n_u >= BLAS_FROM_CONTROLS:
-            # P_k = A'(M - g'g)A in whole rows, with BLAS products where the block structure allows:
-            # (M - g'g)A is one product of P's rows, cut into a robot's state blocks, with A's block. In
-            # compiled loops that product's 4-term sums, and the mirroring, were ~10% of a 20-robot solve.
             np.dot(gains[k].T, gains[k], t)
             for i in range(n_x):
-                for c in range(n_x):
+                for c in range(i + 1):
                     p[i, c] -= t[i, c]
-            np.dot(p.reshape((n_x * n_robots, nxr)), a, t.reshape((n_x * n_robots, nxr)))
-            for o in range(0, n_x, nxr):
-                for i in range(nxr):
-                    row = o + i
-                    for c in range(n_x):
-                        p[row, c] = 0.0
-                    for m in range(nxr):
-                        coefficient = a[m, i]
-                        for c in range(n_x):
-                            p[row, c] += coefficient * t[o + m, c]
         else:
-            # M - g'g, lower triangle, mirrored.
             for m in range(n_u):
                 for i in range(n_x):
                     coefficient = gains[k, m, i]
                     for c in range(i + 1):
                         p[i, c] -= coefficient * gains[k, m, c]
-            for i in range(n_x):
-                for c in range(i):
-                    p[c, i] = p[i, c]
-            # t = (M - g'g) A, block column by block column (A is block diagonal).
+        for i in range(n_x):
+            for c in range(i):
+                p[c, i] = p[i, c]
+        # t = (M - g'g) A, block column by block column (A is block diagonal): for many thrusts one product
+        # of P's rows, cut into a robot's state blocks, with A's block (in compiled loops its 4-term sums
+        # were ~10% of a 20-robot solve).
+        if n_u >= BLAS_FROM_CONTROLS:
+            np.dot(p.reshape((n_x * n_robots, nxr)), a, t.reshape((n_x * n_robots, nxr)))
+        else:
             for i in range(n_x):
                 for o in range(0, n_x, nxr):
                     for j in range(nxr):
@@ -566,19 +557,20 @@ def _factorize(data, ws, nxr, d, fleet):
                         for m in range(nxr):
                             acc += p[i, o + m] * a[m, j]
                         t[i, o + j] = acc
-            # P_k = A' t (lower triangle, mirrored) + the stage's own Hessian.
-            for o in range(0, n_x, nxr):
-                for i in range(nxr):
-                    row = o + i
+        # P_k = A' t (lower triangle, mirrored: P stays exactly symmetric, which a recursion over a thousand
+        # steps needs) + the stage's own Hessian.
+        for o in range(0, n_x, nxr):
+            for i in range(nxr):
+                row = o + i
+                for c in range(row + 1):
+                    p[row, c] = 0.0
+                for m in range(nxr):
+                    coefficient = a[m, i]
                     for c in range(row + 1):
-                        p[row, c] = 0.0
-                    for m in range(nxr):
-                        coefficient = a[m, i]
-                        for c in range(row + 1):
-                            p[row, c] += coefficient * t[o + m, c]
-            for i in range(n_x):
-                for c in range(i):
-                    p[c, i] = p[i, c]
+                        p[row, c] += coefficient * t[o + m, c]
+        for i in range(n_x):
+            for c in range(i):
+                p[c, i] = p[i, c]
         _add_stage_hessian(p, k, q_diag, couples, normals, sigma_h, nxr)
 
 
