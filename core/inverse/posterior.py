@@ -84,8 +84,8 @@ DRAWS = 500
 # at (at 500 draws: within the 466th to 485th of the simulated statistics) is undecided by the draws: its
 # critical value is read from DRAWS_NEAR_CUT[0] more as well, and if still undecided from DRAWS_NEAR_CUT[1]
 # more again (2500 in all narrow the band 2.2x). Such candidates are few (the ends, and an alias about as
-# likely as the cut: ~4 a learn at sigma = 5), yet the extra draws take the intervals' time from 11.5 to
-# 19.5 ms at sigma = 5 (a learn's median moved by less than the machine's noise, ~2 ms in 140).
+# likely as the cut: ~4 a learn at sigma = 5), yet the extra draws take the intervals' time from 12 to
+# 21 ms at sigma = 5 (a learn's median moved by less than the machine's noise, ~2 ms in 140).
 NEAR_CUT_Z = 2.0
 DRAWS_NEAR_CUT = (500, 1500)
 PROFILE_POINTS = 41
@@ -290,16 +290,17 @@ class _LikelihoodRatioSet:
             self._near_cut.append(self._rng.standard_normal((self.draws.shape[0], DRAWS_NEAR_CUT[len(self._near_cut)])))
         return self._near_cut[stage]
 
-    def _critical_value(self, observed: float, simulate, level: float) -> float:
+    def _critical_value(self, observed: float, simulate, level: float) -> tuple[float, tuple[float, float]]:
         """The critical value from ``simulate(stage)`` (the statistic per draw; stage None: the set's draws,
-        else that stage's extra ones), with each further stage while the draws so far leave it undecided."""
+        else that stage's extra ones), with each further stage while the draws so far leave it undecided;
+        and the band of the draws it was read from."""
         simulated = simulate(None)
         for stage in range(len(DRAWS_NEAR_CUT)):
             if not self._undecided(observed, simulated, level):
                 break
             self.refined += 1
             simulated = np.concatenate([simulated, simulate(stage)])
-        return self._critical(simulated, level)
+        return self._critical(simulated, level), self._band(simulated, level)
 
     def _slicing_interval(self, level: float) -> tuple[float, float]:
         slices = np.flatnonzero(self.is_slice)
@@ -352,6 +353,7 @@ class _LikelihoodRatioSet:
         # of every crossing of the cut (it jumps where an alias comes into reach, and a straight line
         # between points a sd apart misplaced an end by 0.8 sd), until every crossing's are simulated.
         critical: dict[int, float] = {}
+        bands: dict[int, tuple[float, float]] = {}
         wanted = {int(np.argmin(statistic))} | {
             int(i) for i in np.linspace(0, PROFILE_POINTS - 1, PROFILE_CRITICAL_POINTS).round() if statistic[int(i)] <= PROFILE_REACH}
         held_near_cut: list[_Projected] = []
@@ -373,11 +375,15 @@ class _LikelihoodRatioSet:
                     constrained, free = on(stage)
                     return constrained.simulated(null, v).min(axis=0) - free.simulated(null).min(axis=0)
 
-                critical[i] = self._critical_value(float(statistic[i]), simulate, level)
+                critical[i], bands[i] = self._critical_value(float(statistic[i]), simulate, level)
             at = sorted(critical)
             excess = statistic - np.interp(values, values[at], [critical[i] for i in at])
             crossings = np.flatnonzero((excess[:-1] <= 0) != (excess[1:] <= 0))
-            wanted = {int(i) for c in crossings for i in (c, c + 1)}
+            # ... and at every candidate undecided by the band interpolated to it (an alias just past an
+            # interpolated cut crosses nothing), which is then simulated, with more draws if still undecided.
+            band_low, band_high = (np.interp(values, values[at], [bands[i][side] for i in at]) for side in (0, 1))
+            wanted = {int(i) for c in crossings for i in (c, c + 1)} | {
+                int(i) for i in np.flatnonzero((band_low <= statistic) & (statistic <= band_high))}
             if wanted <= critical.keys():
                 break
         return _kept_hull(values, excess, values[1] - values[0])
