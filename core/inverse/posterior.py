@@ -285,10 +285,14 @@ class _LikelihoodRatioSet:
         low, high = cls._band(simulated, level)
         return low <= observed <= high
 
-    def _draws_near_cut(self, stage: int) -> np.ndarray:
+    def _at_stage(self, models: list[_Projected], stage: int, build) -> _Projected:
+        """``models[stage]``: a model on that stage's extra draws, ``build(draws)``, each built when first
+        needed (the draws too, from the data-seeded stream, stage by stage)."""
         while len(self._near_cut) <= stage:
             self._near_cut.append(self._rng.standard_normal((self.draws.shape[0], DRAWS_NEAR_CUT[len(self._near_cut)])))
-        return self._near_cut[stage]
+        while len(models) <= stage:
+            models.append(build(self._near_cut[len(models)]))
+        return models[stage]
 
     def _critical_value(self, observed: float, simulate, level: float) -> tuple[float, tuple[float, float]]:
         """The critical value from ``simulate(stage)`` (the statistic per draw; stage None: the set's draws,
@@ -330,11 +334,9 @@ class _LikelihoodRatioSet:
         return _kept_hull(t, statistic - cut, self.spacing)
 
     def _global_fit_at(self, stage: int) -> _Projected:
-        """The global fit's model on a stage's extra draws, built once."""
-        while len(self._global_near_cut) <= stage:
-            self._global_near_cut.append(_Projected(self.residual, self.global_fit.span, self.jacobian[:, :, self.j],
-                                                    self.spacing / 2, self._draws_near_cut(len(self._global_near_cut))))
-        return self._global_near_cut[stage]
+        """The global fit's model on a stage's extra draws."""
+        return self._at_stage(self._global_near_cut, stage, lambda draws: _Projected(
+            self.residual, self.global_fit.span, self.jacobian[:, :, self.j], self.spacing / 2, draws))
 
     def _profile_interval(self, p: int, level: float) -> tuple[float, float]:
         rest = [k for k in self.complement if k != p]
@@ -361,11 +363,10 @@ class _LikelihoodRatioSet:
         def on(stage):
             if stage is None:
                 return held, self.global_fit
-            while len(held_near_cut) <= stage:
-                held_near_cut.append(_Projected(self.residual, held.span, self.jacobian[:, :, self.j], self.spacing / 2,
-                                                self._draws_near_cut(len(held_near_cut)),
-                                                direction=self.jacobian[:, :, p], origin=self.theta[:, p]))
-            return held_near_cut[stage], self._global_fit_at(stage)
+            constrained = self._at_stage(held_near_cut, stage, lambda draws: _Projected(
+                self.residual, held.span, self.jacobian[:, :, self.j], self.spacing / 2, draws,
+                direction=self.jacobian[:, :, p], origin=self.theta[:, p]))
+            return constrained, self._global_fit_at(stage)
 
         for _ in range(MAX_CROSSING_ROUNDS):
             for i in sorted(wanted - critical.keys()):
