@@ -16,6 +16,7 @@ import core
 from benchmarks.naive_opti import solve_with_opti
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE
 from core.forward.conditioning import stationarity_floors
+from core.forward.solvers.shape_solvers import solvers_for
 from core.model.scenario import as_scenario, game_parameters, game_shape
 from tests.builders import paper_scenario
 
@@ -162,3 +163,14 @@ def test_the_fast_path_answers_the_reference_six_robots_at_long_horizons(steps):
     assert result.diagnostics.solver == "riccati-ipm", result.diagnostics.notes
     assert result.diagnostics.kkt_residual <= ACCEPTANCE_TOLERANCE
     assert result.diagnostics.objective == pytest.approx(_ipopt_objective(scenario), rel=OBJECTIVE_RTOL)
+
+
+def test_an_iterate_that_stops_improving_ends_the_iterations():
+    """At K = 266 with a fixed plane, exact stationarity settles within STALL_FACTOR of its tolerance but
+    above it: the kernel ran on to iteration 119 of 120 before the stagnation stop, and now returns the
+    best iterate STAGNANT_ITERATIONS after it stopped improving, accepted by the check and at IPOPT's
+    objective."""
+    scenario = as_scenario(_paper(266, FIXED))
+    solution = solvers_for(game_shape(scenario)).solve_riccati(game_parameters(scenario), for_sensitivities=False)
+    assert solution.success and solution.iterations <= 40
+    _assert_the_fast_path_answers(266, FIXED)
