@@ -251,7 +251,9 @@ class LearnedHyperplane(BaseModel):
     rotation_rate_rad_s: float = Field(description="Learned omega, in rad/s.")
     koz_radius_m: float = Field(description="Learned rho, in m.")
     rotation_rate_ci95: list[float] | None = Field(None, description="95% interval [low, high] of omega, in rad/s.")
-    koz_radius_ci95: list[float] | None = Field(None, description="95% interval [low, high] of rho, in m.")
+    koz_radius_ci95: list[float] | None = Field(None, description=(
+        "95% interval [low, high] of rho, in m, within rho's domain: a low end of 0.001 m (the least radius learned) "
+        "means the data do not bound rho from below."))
     rotation_rate_crb_sd_rad_s: float | None = Field(None, description=(
         "Local Cramer-Rao standard deviation of omega at the estimate, at the noise sd used: the least an unbiased "
         "estimator could reach with these data, linearized there, in rad/s."))

@@ -234,6 +234,11 @@ def _uncertainty(problem: InverseProblem, trace: Trace, floor: _Floor, *, poster
     if intervals is None and crb is not None:
         quantile = NORMAL_QUANTILE_95 if sd_given else float(student_t.ppf(0.5 + CONFIDENCE_LEVEL / 2, m - n))
         intervals, method = np.stack([best.theta - quantile * crb, best.theta + quantile * crb], axis=1), "gauss_newton"
+    if intervals is not None:
+        # Cut to the parameters' domain (rho >= MIN_KOZ_RADIUS_M, where the learner projects every step): at high
+        # noise both methods reach below it (the calibration study's sigma = 20: 23 of 100 rho intervals, down to
+        # -9544 m). A confidence set keeps its coverage when cut so, since the truth always lies inside.
+        intervals = np.stack([problem.project(intervals[:, 0]), problem.project(intervals[:, 1])], axis=1)
     return _Uncertainty(intervals, crb, method, _noise_report(problem, s2, test), False, note)
 
 

@@ -9,7 +9,7 @@ from scipy.optimize import lsq_linear
 import core
 from core.experiments.trials import trials_of
 from core.inverse.noise_floor import free_fit
-from core.inverse.problem import InverseProblem
+from core.inverse.problem import MIN_KOZ_RADIUS_M, InverseProblem
 from schemas import LearnRequest
 from tests.builders import observation_of, paper_scenario, with_hyperplanes
 
@@ -102,6 +102,16 @@ def test_a_fit_far_above_the_given_noise_is_a_poor_fit_without_intervals():
     honest = core.learn(paper_request(observation_of(paper_scenario(), noise_m=1.0, seed=3),
                                       noise={"position_sd_m": 1.0, "velocity_sd_m_s": 1.0}))
     assert honest.status == "converged" and honest.diagnostics.noise.fit_p_value > 1e-3
+
+
+@pytest.mark.parametrize("seed, method", [(349058842, "likelihood_ratio"), (4214376376, "gauss_newton")])
+def test_rho_s_interval_stays_inside_its_domain_at_high_noise(seed, method):
+    """Two of the calibration study's sigma = 20 trials whose rho interval reached below zero (-5.4 and -13.9 m),
+    one by each method: the interval is cut at the domain's edge and still holds the truth."""
+    result = core.learn(paper_request(observation_of(paper_scenario(), noise_m=20.0, seed=seed)))
+    assert result.status == "converged" and result.diagnostics.interval_method == method
+    low, high = result.hyperplanes[0].koz_radius_ci95
+    assert low == MIN_KOZ_RADIUS_M and low <= PAPER_TRUTH[1] <= high
 
 
 def test_positions_only_ignores_the_velocities():
