@@ -238,7 +238,10 @@ def _uncertainty(problem: InverseProblem, trace: Trace, floor: _Floor, *, poster
         # Cut to the parameters' domain (rho >= MIN_KOZ_RADIUS_M, where the learner projects every step): at high
         # noise both methods reach below it (the calibration study's sigma = 20: 23 of 100 rho intervals, down to
         # -9544 m). A confidence set keeps its coverage when cut so, since the truth always lies inside.
-        intervals = np.stack([problem.project(intervals[:, 0]), problem.project(intervals[:, 1])], axis=1)
+        low, high = problem.project(intervals[:, 0]), problem.project(intervals[:, 1])
+        outside = intervals[:, 1] < low  # wholly outside the domain: no interval, rather than a point at its edge
+        intervals = np.stack([low, high], axis=1)
+        intervals[outside] = np.nan
     return _Uncertainty(intervals, crb, method, _noise_report(problem, s2, test), False, note)
 
 

@@ -166,10 +166,10 @@ def test_the_fast_path_answers_the_reference_six_robots_at_long_horizons(steps):
 
 
 def test_an_iterate_that_stops_improving_ends_the_iterations():
-    """At K = 266 with a fixed plane, exact stationarity settles within STALL_FACTOR of its tolerance but
-    above it: the kernel ran on to iteration 119 of 120 before the stagnation stop, and now returns the
-    best iterate STAGNANT_ITERATIONS after it stopped improving, accepted by the check and at IPOPT's
-    objective."""
+    """At K = 266 with a fixed plane only exact stationarity is left, at ~100x its tolerance, and it stops
+    improving: the kernel ran to its limit of 120 iterations before the stagnation stop, and now answers
+    with the best iterate STAGNANT_ITERATIONS after it last improved (iterations counts those run),
+    accepted by the check and at IPOPT's objective."""
     scenario = as_scenario(_paper(266, FIXED))
     solution = solvers_for(game_shape(scenario)).solve_riccati(game_parameters(scenario), for_sensitivities=False)
     assert solution.success and solution.iterations <= 40

@@ -42,7 +42,7 @@ from core.model.game import GameParameters, GameShape
 # floor near 1e-9 on the paper, where the goal and thrust curvatures differ by 4e8.
 TOLERANCE = 1e-10
 DUAL_TOLERANCE = 1e-9
-# The paper takes 17 iterations (20 at K = 2000, 82 at K = 90, at most 57 on K = 1, 6, ..., 1996), the
+# The paper takes 17 iterations (20 at K = 2000, 101 at K = 90, at most 66 on K = 1, 6, ..., 1996), the
 # reference 6-robot game 17, the reference layout at dt 5 s 23 at K = 44 and 58 at K = 2000, 20 robots
 # x 190 couples 52 at K = 44 and 102 at K = 2000; infeasible games run to this limit before the
 # phase-1 certificate and PIQP take over.

@@ -57,11 +57,11 @@ SOLVED, MAX_ITERATIONS, NUMERICAL_FAILURE = 0, 1, 2
 # precision to which any check in double precision can see it.
 FLOOR_FACTOR = 1.0
 # When the Newton step is no longer finite, is blocked below BLOCKED_STEP by the boundary once an
-# iterate came within STALL_FACTOR of every tolerance, the best such iterate has not been bettered by
-# a factor PROGRESS for STAGNANT_ITERATIONS, or the iterations run out, the best iterate that came
-# within STALL_FACTOR counts as solved (rounding, not progress, then decides the steps); the
-# independent KKT check has the last word. Without the stagnation stop, a paper horizon whose exact
-# stationarity sat at ~20x its tolerance spent 90 iterations there (K = 756: 120 in all, now 33).
+# iterate came within STALL_FACTOR of every tolerance, or the iterations run out, the best iterate that
+# came within STALL_FACTOR counts as solved (rounding, not progress, then decides the steps); the
+# independent KKT check has the last word. So it does when only stationarity is left, evaluated exactly,
+# and the best iterate has not been bettered by a factor PROGRESS in STAGNANT_ITERATIONS: paper horizons
+# whose exact stationarity sat at 16-340x its tolerance spent ~90 iterations there (K = 756: 120 in all).
 STALL_FACTOR, BLOCKED_STEP, STAGNANT_ITERATIONS = 1e3, 0.1, 8
 # Each kind of complementarity (hyperplane rows, thrust bounds) is driven towards its own target no
 # lower than TARGET_FLOOR times its tolerance: further down, the barrier terms ~lam^2/(s*lam) only
@@ -1034,7 +1034,9 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
     # The kept iterate: the converged one while sharpening, before that the best one within STALL_FACTOR
     # of every tolerance, which is the answer if precision runs out first (the independent KKT check
     # has the last word).
-    least_worst, kept_measure, kept_at, progressed_at = np.inf, np.inf, -1, 0
+    least_worst, kept_measure, kept_at = np.inf, np.inf, -1
+    # The kept measure when it last fell by a factor PROGRESS, and the iteration it did.
+    progress_measure, progressed_at = np.inf, 0
     for iteration in range(max_iterations + 1):
         scale_x = _costates(data, ws, nxr, fleet)
         finite, mu_h, mu_u, worst, relative_dual, scale_x, scale_u = _residuals(
@@ -1058,10 +1060,10 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
             sharpening, target_floor, least_worst = True, SHARP * TARGET_FLOOR, np.inf
         elif not sharpening and measure <= STALL_FACTOR and measure < kept_measure:
             _keep(ws)
-            if measure < PROGRESS * kept_measure:
-                progressed_at = iteration
             kept_measure, kept_at = measure, iteration
-        if not sharpening and kept_at >= 0 and iteration - progressed_at >= STAGNANT_ITERATIONS:
+        if kept_measure < PROGRESS * progress_measure:
+            progress_measure, progressed_at = kept_measure, iteration
+        elif not sharpening and kept_at >= 0 and exact and worst <= 1.0 and iteration - progressed_at >= STAGNANT_ITERATIONS:
             status, iterations = MAX_ITERATIONS, iteration
             break
         if sharpening and iteration - converged_at >= sharpening_iterations:
@@ -1093,7 +1095,8 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
     if kept_at >= 0:
         _restore(ws)
         _costates(data, ws, nxr, fleet)
-        status, iterations = SOLVED, kept_at
+        # Where sharpening failed, the answer is the converged iterate; elsewhere the iterations run.
+        status, iterations = SOLVED, kept_at if sharpening else iterations
 
     return ws.x, ws.u, ws.y, ws.lam_h, ws.lam_lo, ws.lam_hi, iterations, status
 
