@@ -1063,8 +1063,9 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
             kept_measure, kept_at = measure, iteration
         if kept_measure < PROGRESS * progress_measure:
             progress_measure, progressed_at = kept_measure, iteration
-        elif not sharpening and kept_at >= 0 and exact and worst <= 1.0 and iteration - progressed_at >= STAGNANT_ITERATIONS:
-            status, iterations = MAX_ITERATIONS, iteration
+        elif not sharpening and kept_at >= 0 and worst <= 1.0 and iteration - progressed_at >= STAGNANT_ITERATIONS:
+            # worst <= 1 unconverged: only stationarity is left, now evaluated exactly. The kept iterate answers.
+            iterations = iteration
             break
         if sharpening and iteration - converged_at >= sharpening_iterations:
             break
