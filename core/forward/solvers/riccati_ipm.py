@@ -21,7 +21,7 @@ from threadpoolctl import ThreadpoolController
 
 from core.forward.scaling import physical_scales
 from core.forward.solution import QPSolution, QPStatus
-from core.forward.solvers import kernels
+from core.forward.solvers import blas, kernels
 from core.forward.solvers.riccati_kernel import (
     ANSWER_SHARPENING_ITERATIONS,
     BLAS_FROM_CONTROLS,
@@ -93,13 +93,19 @@ def _solve_compiled(shape: GameShape, params: GameParameters, for_sensitivities:
     with one_thread:
         *answer, iterations, status = kernel(a_scaled, b_scaled, drift, x0, q_diag, r_diag, couples, normals, offsets,
                                              u_max, TOLERANCE, DUAL_TOLERANCE, MAX_ITER,
-                                             SHARPENING_ITERATIONS if for_sensitivities else ANSWER_SHARPENING_ITERATIONS)
+                                             SHARPENING_ITERATIONS if for_sensitivities else ANSWER_SHARPENING_ITERATIONS,
+                                             _blas_routines())
     z, lam_a, lam_x, objective = _template_layout(*answer, state_scale, control_scale, q_diag, r_diag, scales.cost)
     return QPSolution(
         z=z, lam_a=lam_a, lam_x=lam_x, objective=objective,
         status=_STATUS[status], solver="riccati-ipm",
         iterations=int(iterations), solve_ms=(time.perf_counter() - start) * 1e3,
     )
+
+
+@functools.cache
+def _blas_routines() -> np.ndarray:
+    return blas.routines()
 
 
 @functools.cache

@@ -42,6 +42,8 @@ from collections import namedtuple
 import numpy as np
 from numba import literally, njit
 
+from core.forward.solvers.blas import GEMV, POTRF, SYRK, TRSM, add_product, add_transposed_product, cholesky_lower, lower_minus_gram, solve_lower
+
 # Fraction of the distance to the boundary an iterate may travel: raised towards 1 as mu -> 0 for
 # fast final convergence, but never 1, which would put a slack or multiplier exactly on zero; and
 # raised only as far as no slack-multiplier pair falls below CENTRED times its kind's mean after
@@ -96,10 +98,13 @@ PROGRESS = 0.9
 # there a corrector costs more (a sweep and its refinements) than the iterations it saves.
 MAX_CENTRALITY_CORRECTORS, CENTRALITY_LOW, CENTRALITY_HIGH, CENTRALITY_BELOW = 2, 0.1, 10.0, 0.5
 CENTRALITY_STRETCH, CENTRALITY_REACH, CENTRALITY_GAIN = 1.5, 0.1, 0.1
-# From this many thrust components in the fleet (8 planar robots), the sweep's big products, L^-1 B'P,
-# g'g and (M - g'g)A, go to BLAS: for 20 planar robots they were half the factorization in loops, and BLAS's kernels
-# do them ~4x faster. Below, a BLAS call's overhead costs more than the arithmetic. Callers hold BLAS to
-# one thread (riccati_ipm.py): at these sizes its threads cost more than they gain.
+# From this many thrust components in the fleet (8 planar robots), the sweeps' dense algebra goes to BLAS
+# and LAPACK (core/forward/solvers/blas.py): H_uu's Cholesky factor, L^-1 B'P by a triangular solve, P - g'g
+# by a symmetric rank-k update, (M - g'g)A, and the right-hand-side sweeps' products with the gains: for 20
+# planar robots the products were half the factorization in loops, and the routines do them ~4x faster; a
+# triangular solve and a symmetric update do half a general product's arithmetic, and sums along rows are
+# what compiled loops cannot vectorize. Below, a call's overhead costs more than the arithmetic. Callers hold
+# BLAS to one thread (riccati_ipm.py): at these sizes its threads cost more than they gain.
 BLAS_FROM_CONTROLS = 16
 
 # The entry points, callable from Python.
@@ -116,7 +121,7 @@ _inlined = njit(cache=True, nogil=True, error_model="numpy", no_cpython_wrapper=
 # The stage data: A (nxr, nxr) of one robot, B (N, nxr, d) per robot, drift (N*nxr,), the state
 # Hessian's diagonal q (K+1, N*nxr), the couples (C, 2), their unit normals (K+1, C, 2) on the
 # positions (components 0 and 1 of a robot's block) and offsets (K+1, C), r (N*d,) and u_max (N*d,).
-StageData = namedtuple("StageData", ("a", "b", "drift", "q_diag", "couples", "normals", "offsets", "r_diag", "u_max"))
+StageData = namedtuple("StageData", ("a", "b", "drift", "q_diag", "couples", "normals", "offsets", "r_diag", "u_max", "blas"))
 
 # Shapes: states (K+1, N*nxr), controls and box rows (K, N*d), hyperplane rows (K+1, C) (row 0, x_0's,
 # is unused), y (K+2, N*nxr) (y_{K+1} = 0 closes the backward recursion) and its double-double twin
@@ -127,8 +132,8 @@ Workspace = namedtuple("Workspace", (
     # residuals of stationarity in u and of the inequality rows; barrier weights lam/s
     "r_u", "r_h", "r_lo", "r_hi", "sigma_h", "sigma_lo", "sigma_hi",
     # the factorization: per step L^-1 B'P_{k+1} and the Cholesky factor L of H_uu; the value
-    # Hessian being swept and its scratch, B'P and H_uu
-    "gains", "factors", "hessian", "scratch", "bp", "huu", "floors",
+    # Hessian being swept and its scratch, B'P and H_uu, the pivots' floors and H_uu's diagonal
+    "gains", "factors", "hessian", "scratch", "bp", "huu", "floors", "pivots",
     # the right-hand side: complementarity residuals c and the reduced gradients; the sweep's vectors
     "c_h", "c_lo", "c_hi", "q_rhs", "r_rhs", "linear", "feedforward", "predicted",
     # the direction
@@ -232,7 +237,7 @@ def _allocate(steps, n_x, n_u, n_c, n_robots):
         sigma_h=np.zeros(rows), sigma_lo=np.zeros(controls), sigma_hi=np.zeros(controls),
         gains=np.zeros((steps, n_u, n_x)), factors=np.zeros((steps, n_u, n_u)),
         hessian=np.zeros((n_x, n_x)), scratch=np.zeros((n_x, n_x)), bp=np.zeros((n_u, n_x)),
-        huu=np.zeros((n_u, n_u)), floors=np.zeros(n_u),
+        huu=np.zeros((n_u, n_u)), floors=np.zeros(n_u), pivots=np.zeros(n_u),
         c_h=np.zeros(rows), c_lo=np.zeros(controls), c_hi=np.zeros(controls), q_rhs=np.zeros(states),
         r_rhs=np.zeros(controls), linear=np.zeros(n_x), feedforward=np.zeros(controls), predicted=np.zeros(n_x),
         dx=np.zeros(states), du=np.zeros(controls), ds_h=np.zeros(rows), dl_h=np.zeros(rows),
@@ -474,6 +479,7 @@ def _factorize(data, ws, nxr, d, fleet):
     a, b, q_diag, r_diag, couples, normals = data.a, data.b, data.q_diag, data.r_diag, data.couples, data.normals
     sigma_h, sigma_lo, sigma_hi = ws.sigma_h, ws.sigma_lo, ws.sigma_hi
     gains, factors, p, t, bp, huu, floors = ws.gains, ws.factors, ws.hessian, ws.scratch, ws.bp, ws.huu, ws.floors
+    pivots = ws.pivots
     steps = q_diag.shape[0] - 1
     n_robots = _fleet_size(fleet, b)
     n_x, n_u = n_robots * nxr, n_robots * d
@@ -481,8 +487,12 @@ def _factorize(data, ws, nxr, d, fleet):
         for c in range(n_x):
             p[i, c] = 0.0
     _add_stage_hessian(p, steps, q_diag, couples, normals, sigma_h, nxr)
+    many = n_u >= BLAS_FROM_CONTROLS
     for k in range(steps - 1, -1, -1):
-        # bp = B'P (n_u, n_x): row r*d+j is sum_m b[r, m, j] P[r*nxr + m, :] (P symmetric).
+        # bp = B'P (n_u, n_x): row r*d+j is sum_m b[r, m, j] P[r*nxr + m, :] (P symmetric). For many thrusts
+        # straight into gains[k], which the triangular solve below turns into g in place.
+        if many:
+            bp = gains[k]
         for r in range(n_robots):
             for j in range(d):
                 i = r * d + j
@@ -502,23 +512,34 @@ def _factorize(data, ws, nxr, d, fleet):
                     huu[i, r * d + j] = acc
             floors[i] = r_diag[i] + sigma_lo[k, i] + sigma_hi[k, i]
             huu[i, i] += floors[i]
-        _cholesky(huu, floors, factors, k)
-        # gains[k] <- L^-1 B'P: by substitution, row by row; for many thrusts, L^-1 explicitly (n_u^3/6,
-        # in huu, no longer needed) and one matrix product.
-        if n_u >= BLAS_FROM_CONTROLS:
+        if many:
+            # LAPACK's Cholesky in place (huu's lower triangle; the upper keeps H_uu), unless a pivot came
+            # below its floor (see _cholesky), which takes the floored factorization instead.
             for i in range(n_u):
-                for c in range(n_u):
-                    huu[i, c] = 0.0
-                for m in range(i):
-                    coefficient = factors[k, i, m]
-                    for c in range(m + 1):
-                        huu[i, c] -= coefficient * huu[m, c]
-                scale = factors[k, i, i]
-                for c in range(i):
-                    huu[i, c] *= scale
-                huu[i, i] = scale
-            np.dot(huu, bp, gains[k])
+                pivots[i] = huu[i, i]
+            factored = cholesky_lower(data.blas[POTRF], huu)
+            for i in range(n_u):
+                factored = factored and huu[i, i] * huu[i, i] >= floors[i]
+            if factored:
+                for i in range(n_u):
+                    for c in range(i):
+                        factors[k, i, c] = huu[i, c]
+                    factors[k, i, i] = 1.0 / huu[i, i]
+            else:
+                for i in range(n_u):
+                    for c in range(i):
+                        huu[i, c] = huu[c, i]
+                    huu[i, i] = pivots[i]
+                _cholesky(huu, floors, factors, k)
+                for i in range(n_u):
+                    for c in range(i):
+                        huu[i, c] = factors[k, i, c]
+                    huu[i, i] = 1.0 / factors[k, i, i]
+            # gains[k] <- L^-1 B'P by BLAS's triangular solve, on L with its true diagonal in huu's lower triangle.
+            solve_lower(data.blas[TRSM], huu, gains[k])
         else:
+            _cholesky(huu, floors, factors, k)
+            # gains[k] <- L^-1 B'P: by substitution, row by row.
             for i in range(n_u):
                 for c in range(n_x):
                     gains[k, i, c] = bp[i, c]
@@ -531,12 +552,9 @@ def _factorize(data, ws, nxr, d, fleet):
                     gains[k, i, c] *= scale
         if k == 0:
             break
-        # M - g'g, lower triangle, mirrored (for many thrusts g'g as one product, into the scratch t).
-        if n_u >= BLAS_FROM_CONTROLS:
-            np.dot(gains[k].T, gains[k], t)
-            for i in range(n_x):
-                for c in range(i + 1):
-                    p[i, c] -= t[i, c]
+        # M - g'g, lower triangle, mirrored (for many thrusts by BLAS's symmetric rank-k update).
+        if many:
+            lower_minus_gram(data.blas[SYRK], p, gains[k])
         else:
             for m in range(n_u):
                 for i in range(n_x):
@@ -549,7 +567,7 @@ def _factorize(data, ws, nxr, d, fleet):
         # t = (M - g'g) A, block column by block column (A is block diagonal): for many thrusts one product
         # of P's rows, cut into a robot's state blocks, with A's block (in compiled loops its 4-term sums
         # were ~10% of a 20-robot solve).
-        if n_u >= BLAS_FROM_CONTROLS:
+        if many:
             np.dot(p.reshape((n_x * n_robots, nxr)), a, t.reshape((n_x * n_robots, nxr)))
         else:
             for i in range(n_x):
@@ -719,6 +737,7 @@ def _solve_step(data, ws, dx, du, nxr, d, fleet):
     linear, feedforward, predicted = ws.linear, ws.feedforward, ws.predicted
     n_robots = _fleet_size(fleet, b)
     steps, n_x, n_u = q_rhs.shape[0] - 1, n_robots * nxr, n_robots * d
+    many = n_u >= BLAS_FROM_CONTROLS
     for c in range(n_x):
         linear[c] = q_rhs[steps, c]
     for k in range(steps - 1, -1, -1):
@@ -735,10 +754,13 @@ def _solve_step(data, ws, dx, du, nxr, d, fleet):
                 acc -= factors[k, i, j] * feedforward[k, j]
             feedforward[k, i] = acc * factors[k, i, i]
         if k >= 1:  # p_k = q_k + A'(p_{k+1} - g' v)
-            for i in range(n_u):
-                coefficient = feedforward[k, i]
-                for c in range(n_x):
-                    linear[c] -= coefficient * gains[k, i, c]
+            if many:
+                add_transposed_product(data.blas[GEMV], -1.0, gains[k], feedforward[k], linear)
+            else:
+                for i in range(n_u):
+                    coefficient = feedforward[k, i]
+                    for c in range(n_x):
+                        linear[c] -= coefficient * gains[k, i, c]
             for o in range(0, n_x, nxr):
                 for i in range(nxr):
                     acc = q_rhs[k, o + i]
@@ -752,11 +774,16 @@ def _solve_step(data, ws, dx, du, nxr, d, fleet):
     for k in range(steps):
         _transition(a, dx, k, predicted, nxr)
         # du = -L'^-1 (g A dx_k + v), from the last row up.
-        for i in range(n_u):
-            acc = feedforward[k, i]
-            for c in range(n_x):
-                acc += gains[k, i, c] * predicted[c]
-            du[k, i] = acc
+        if many:
+            for i in range(n_u):
+                du[k, i] = feedforward[k, i]
+            add_product(data.blas[GEMV], 1.0, gains[k], predicted, du[k])
+        else:
+            for i in range(n_u):
+                acc = feedforward[k, i]
+                for c in range(n_x):
+                    acc += gains[k, i, c] * predicted[c]
+                du[k, i] = acc
         for i in range(n_u - 1, -1, -1):
             acc = du[k, i]
             for j in range(i + 1, n_u):
@@ -990,7 +1017,7 @@ def _restore(ws):
 
 @_internal
 def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets,
-           u_max, tolerance, dual_tolerance, max_iterations, sharpening_iterations, nxr, d, fleet):
+           u_max, tolerance, dual_tolerance, max_iterations, sharpening_iterations, blas_routines, nxr, d, fleet):
     """Mehrotra predictor-corrector on the stage-wise QP above.
 
     Shapes: a_robot (nxr, nxr), b_robots (N, nxr, d), drift and x0 (N*nxr,), q_diag (K+1, N*nxr)
@@ -1025,7 +1052,7 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
     literally(d)
     literally(fleet)
     steps, n_x = q_diag.shape[0] - 1, q_diag.shape[1]
-    data = StageData(a_robot, b_robots, drift, q_diag, couples, normals, offsets, r_diag, u_max)
+    data = StageData(a_robot, b_robots, drift, q_diag, couples, normals, offsets, r_diag, u_max, blas_routines)
     ws = _allocate(steps, n_x, r_diag.shape[0], couples.shape[0], b_robots.shape[0])
     _start(data, ws, x0, nxr, d)
 
@@ -1106,20 +1133,20 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
 # and, for a pair of planar robots, the fleet's size.
 @_jit
 def solve_planar(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                 tolerance, dual_tolerance, max_iterations, sharpening_iterations):
+                 tolerance, dual_tolerance, max_iterations, sharpening_iterations, blas_routines):
     return _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                  tolerance, dual_tolerance, max_iterations, sharpening_iterations, 4, 2, 0)
+                  tolerance, dual_tolerance, max_iterations, sharpening_iterations, blas_routines, 4, 2, 0)
 
 
 @_jit
 def solve_spatial(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                  tolerance, dual_tolerance, max_iterations, sharpening_iterations):
+                  tolerance, dual_tolerance, max_iterations, sharpening_iterations, blas_routines):
     return _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                  tolerance, dual_tolerance, max_iterations, sharpening_iterations, 6, 3, 0)
+                  tolerance, dual_tolerance, max_iterations, sharpening_iterations, blas_routines, 6, 3, 0)
 
 
 @_jit
 def solve_planar_pair(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                      tolerance, dual_tolerance, max_iterations, sharpening_iterations):
+                      tolerance, dual_tolerance, max_iterations, sharpening_iterations, blas_routines):
     return _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offsets, u_max,
-                  tolerance, dual_tolerance, max_iterations, sharpening_iterations, 4, 2, 2)
+                  tolerance, dual_tolerance, max_iterations, sharpening_iterations, blas_routines, 4, 2, 2)
