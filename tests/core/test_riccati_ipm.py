@@ -6,7 +6,7 @@ import pytest
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE, kkt_report
 from core.forward.pipeline import unpack
 from core.forward.solution import QPStatus
-from core.forward.solvers.riccati_kernel import BLAS_FROM_CONTROLS
+from core.forward.solvers.riccati_kernel import BLAS_FROM_CONTROLS, RAISED_START_FROM_CONTROLS
 from core.forward.solvers.shape_solvers import solvers_for
 from core.forward.template import build_template
 from core.model.scenario import as_scenario, game_parameters, game_shape
@@ -212,6 +212,19 @@ def test_a_fleet_through_blas_stays_exact_over_a_long_horizon():
     riccati = solvers_for(shape).solve_riccati(params)
     assert riccati.success, riccati.verdict
     assert unpack(shape, params, riccati).kkt.residual <= 1e-6
+
+
+def test_a_dense_fleet_starts_its_near_rows_at_unit_complementarity():
+    """20 robots x 190 couples at K = 44 (the rows' start slacks mostly below 1): with every multiplier
+    starting at 1 the kernel took 52 iterations, ~20 of them blocked at the boundary; starting the near
+    rows at 1/s it takes 31, to an answer the independent check accepts."""
+    scenario = as_scenario(modified(reference_scenario(20, koz_radius=5.0), steps=44, dt_s=5.0))
+    shape, params = game_shape(scenario), game_parameters(scenario)
+    assert len(scenario.robots) * scenario.dims >= RAISED_START_FROM_CONTROLS
+    riccati = solvers_for(shape).solve_riccati(params, for_sensitivities=False)
+    assert riccati.success, riccati.verdict
+    assert riccati.iterations <= 36
+    assert unpack(shape, params, riccati).kkt.residual <= ACCEPTANCE_TOLERANCE
 
 
 def test_the_two_robot_kernel_is_the_general_one_with_the_fleet_compiled_in(monkeypatch):

@@ -44,7 +44,7 @@ TOLERANCE = 1e-10
 DUAL_TOLERANCE = 1e-9
 # The paper takes 17 iterations (20 at K = 2000, 101 at K = 90, at most 66 on K = 1, 6, ..., 1996), the
 # reference 6-robot game 17, the reference layout at dt 5 s 23 at K = 44 and 58 at K = 2000, 20 robots
-# x 190 couples 52 at K = 44 and 102 at K = 2000; infeasible games run to this limit before the
+# x 190 couples 31 at K = 44 and 109 at K = 2000; infeasible games run to this limit before the
 # phase-1 certificate and PIQP take over.
 MAX_ITER = 120
 _STATUS = {SOLVED: QPStatus.SOLVED, MAX_ITERATIONS: QPStatus.MAX_ITERATIONS, NUMERICAL_FAILURE: QPStatus.NUMERICAL_FAILURE}

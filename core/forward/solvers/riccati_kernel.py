@@ -86,6 +86,14 @@ MAX_REFINEMENTS, REFINEMENT_THRESHOLD = 2, 1e-3
 # zero slack at the solution and a start far from it costs iterations (a floor of 1.0 takes about
 # 1.5 times as many on the reference set-ups).
 INITIAL_ROW_SLACK = 0.1
+# In fleets of RAISED_START_FROM_CONTROLS thrust components or more (8 planar robots), a row whose start
+# slack s is below 1 (near its boundary, or past it at INITIAL_ROW_SLACK) starts its multiplier at 1/s,
+# complementarity 1 as at s = 1, instead of 1: dense fleets start with many such rows, and multipliers
+# of 1 there blocked the steps at the boundary for ~20 iterations (20 robots x 190 couples at K = 44:
+# 52 -> 31 iterations; 44 fleet set-ups of 8-20 planar and 6-8 spatial robots, K = 15-150: 1459 -> 1271,
+# the same answers). For two robots it cost the long horizons (paper K = 2000: 20 -> 28 iterations), so
+# there every start is 1.
+RAISED_START_FROM_CONTROLS = 16
 # Mehrotra's second-order term can hold an iterate in place: a row whose affine step overshoots its
 # boundary (1 + sqrt 5)/2 times blocks that step at its inverse, and the term then cancels the row's
 # whole decrease; or iterates cycle. An iterate whose worst residual is not below PROGRESS times the
@@ -256,7 +264,7 @@ def _allocate(steps, n_x, n_u, n_c, n_robots):
 @_internal
 def _start(data, ws, x0, nxr, d):
     """The starting point: u = 0 and its rollout, box slacks exact, row slacks max(G x - h, INITIAL_ROW_SLACK),
-    every multiplier 1."""
+    every multiplier 1 (a fleet's row multipliers max(1, 1/s), see RAISED_START_FROM_CONTROLS)."""
     normals, couples, offsets, u_max = data.normals, data.couples, data.offsets, data.u_max
     x, u, s_h, lam_h, s_lo, lam_lo, s_hi, lam_hi = ws.x, ws.u, ws.s_h, ws.lam_h, ws.s_lo, ws.lam_lo, ws.s_hi, ws.lam_hi
     steps, n_x, n_u, n_c = u.shape[0], x.shape[1], u.shape[1], s_h.shape[1]
@@ -276,7 +284,7 @@ def _start(data, ws, x0, nxr, d):
         for c in range(n_c):
             # Row 0 stands for x_0, which has no rows: never used, it stays at s = lam = 1.
             s_h[k, c] = max(_row_value(normals, couples, k, c, x, nxr) - offsets[k, c], INITIAL_ROW_SLACK) if k else 1.0
-            lam_h[k, c] = 1.0
+            lam_h[k, c] = max(1.0, 1.0 / s_h[k, c]) if n_u >= RAISED_START_FROM_CONTROLS else 1.0
 
 
 @_internal
