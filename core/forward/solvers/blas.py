@@ -9,9 +9,10 @@ compiled loops evaluate one term after another (strict floating point forbids re
 
 The routines are called through their addresses, passed in at run time (``routines()``) rather than
 compiled in, so that the compiled kernels stay cacheable across processes, whose addresses differ.
-The Fortran interface takes every argument by reference, so each scalar travels in a one-element
-array. A C-ordered array is, to Fortran, its own transpose: each wrapper says what that makes of its
-operands.
+numba's on-disk cache keys a compiled kernel on its own file only: after an edit here, clear the
+kernels' cache (or touch riccati_kernel.py) for them to see it. The Fortran interface takes every
+argument by reference, so each scalar travels in a one-element array. A C-ordered array is, to
+Fortran, its own transpose: each wrapper says what that makes of its operands.
 """
 
 from __future__ import annotations
@@ -38,7 +39,9 @@ def _fortran_call(typingctx, address, arrays):
     """Call the void routine at ``address`` with the data pointer of every array of the tuple ``arrays``."""
     if not isinstance(address, types.Integer) or not isinstance(arrays, types.BaseTuple):
         return None
-    if not all(isinstance(each, types.Array) for each in arrays.types):
+    # Fortran reads each operand as one contiguous block: a strided view would be read wrongly, so it
+    # does not compile.
+    if not all(isinstance(each, types.Array) and each.layout == "C" for each in arrays.types):
         return None
 
     def codegen(context, builder, signature, arguments):
