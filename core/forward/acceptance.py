@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from core.forward.conditioning import goal_curvature, stationarity_floors
+from core.forward.conditioning import MAX_STATIONARITY_FLOOR, goal_curvature, rounding_floors
 from core.forward.solvers.kernels import signatures_compiled
 from core.model.game import GameParameters, GameShape
 from core.model.indices import indices_for
@@ -36,30 +36,53 @@ class KKTReport:
     dual_infeasibility: float  # most negative hyperplane multiplier, relative to the multipliers' scale
     complementarity: float  # max |mu * H| and |nu * slack|, relative like stationarity
     margins: np.ndarray | None = field(default=None, repr=False)  # (C, K) H_{c,k}, as checked
-    # Per robot (N,): its stationarity, and the floor rounding sets it (core/forward/conditioning.py).
+    # Per robot (N,): its stationarity, and the floor rounding sets it (core/forward/conditioning.py), uncapped.
     stationarity_by_robot: np.ndarray | None = field(default=None, repr=False)
-    stationarity_floors: np.ndarray | None = field(default=None, repr=False)
+    rounding_floors: np.ndarray | None = field(default=None, repr=False)
 
     @property
     def residual(self) -> float:
         return max(self.stationarity, self.primal_infeasibility_m, self.dual_infeasibility, self.complementarity)
 
+    @property
+    def stationarity_floors(self) -> np.ndarray | None:
+        """Per robot: what the check alone accepts of its stationarity, its rounding floor capped."""
+        return None if self.rounding_floors is None else np.minimum(self.rounding_floors, MAX_STATIONARITY_FLOOR)
+
     def is_optimal(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> bool:
         """Every residual at most ``tolerance``; a robot's stationarity may instead be at most its floor,
         where rounding alone reads more than ``tolerance`` (any double-precision answer would)."""
-        if max(self.primal_infeasibility_m, self.dual_infeasibility, self.complementarity) > tolerance:
-            return False
-        if self.stationarity <= tolerance:
-            return True
-        if self.stationarity_by_robot is None or self.stationarity_floors is None:
-            return False
-        return bool(np.all(self.stationarity_by_robot <= np.maximum(tolerance, self.stationarity_floors)))
+        return self._others_hold(tolerance) and not self._unresolved(tolerance, self.stationarity_floors)
+
+    def is_optimal_but_unresolvable(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> bool:
+        """Not is_optimal only because some robots' stationarity, though within their rounding floor,
+        is above the cap the check alone accepts: no double-precision answer can be judged by it there."""
+        return (not self.is_optimal(tolerance) and self._others_hold(tolerance)
+                and not self._unresolved(tolerance, self.rounding_floors))
+
+    def unresolvable_robots(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> list[int]:
+        """The robots whose stationarity is above what the check alone accepts (see is_optimal_but_unresolvable)."""
+        floors = self.stationarity_floors
+        if self.stationarity_by_robot is None or floors is None:
+            return []
+        return [int(r) for r in np.flatnonzero(self.stationarity_by_robot > np.maximum(tolerance, floors))]
 
     def robots_at_floor(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> list[int]:
-        """The robots whose stationarity passes only by their rounding floor."""
+        """The robots whose stationarity passes only by their rounding floor (or beyond, see above)."""
         if self.stationarity_by_robot is None:
             return []
         return [int(r) for r in np.flatnonzero(self.stationarity_by_robot > tolerance)]
+
+    def _others_hold(self, tolerance: float) -> bool:
+        return max(self.primal_infeasibility_m, self.dual_infeasibility, self.complementarity) <= tolerance
+
+    def _unresolved(self, tolerance: float, floors: np.ndarray | None) -> bool:
+        """Whether some robot's stationarity is above both ``tolerance`` and its entry of ``floors``."""
+        if self.stationarity <= tolerance:
+            return False
+        if self.stationarity_by_robot is None or floors is None:
+            return True
+        return bool(np.any(self.stationarity_by_robot > np.maximum(tolerance, floors)))
 
 
 def hyperplane_normals(shape: GameShape, params: GameParameters) -> np.ndarray:
@@ -100,7 +123,7 @@ def kkt_report(
         shape.goal_cost == "running",
     )
     return KKTReport(float(stationarity.max(initial=0.0)), primal, dual, complementarity, margins,
-                     stationarity_by_robot=stationarity, stationarity_floors=stationarity_floors(shape, params))
+                     stationarity_by_robot=stationarity, rounding_floors=rounding_floors(shape, params))
 
 
 @njit(cache=True, error_model="numpy", inline="always")

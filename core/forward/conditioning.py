@@ -26,7 +26,8 @@ from core.model.game import GameParameters, GameShape
 
 ROUNDING = np.finfo(float).eps / 2
 # The check's evaluation is compensated, so its reading of an answer is exact whatever kappa is; the
-# floor only says how small a reading an answer can reach. It never loosens the check past this.
+# floor only says how small a reading an answer can reach. The check alone never loosens past this:
+# a robot whose floor is higher is accepted only where a second solver agrees (core/forward/pipeline.py).
 MAX_STATIONARITY_FLOOR = 1e-3
 
 
@@ -40,10 +41,16 @@ def goal_conditioning(shape: GameShape, params: GameParameters) -> np.ndarray:
     return kappa
 
 
-def stationarity_floors(shape: GameShape, params: GameParameters) -> np.ndarray:
+def rounding_floors(shape: GameShape, params: GameParameters) -> np.ndarray:
     """Per robot (N,): the relative stationarity no double-precision answer can be expected to beat,
-    kappa * eps / 2, capped at MAX_STATIONARITY_FLOOR."""
-    return np.minimum(ROUNDING * goal_conditioning(shape, params), MAX_STATIONARITY_FLOOR)
+    kappa * eps / 2 (uncapped: above MAX_STATIONARITY_FLOOR the check alone cannot resolve the answer)."""
+    return ROUNDING * goal_conditioning(shape, params)
+
+
+def stationarity_floors(shape: GameShape, params: GameParameters) -> np.ndarray:
+    """Per robot (N,): what the KKT check alone accepts of its relative stationarity where that is
+    above the tolerance: its rounding floor, capped at MAX_STATIONARITY_FLOOR."""
+    return np.minimum(rounding_floors(shape, params), MAX_STATIONARITY_FLOOR)
 
 
 @njit(cache=True, error_model="numpy")

@@ -2,7 +2,9 @@
 
 Each path's answer becomes an Equilibrium only when the independent KKT check
 (core/forward/acceptance.py) passes at ACCEPTANCE_TOLERANCE; otherwise the next path runs, and
-the phase-1 certificate decides between 'infeasible' and the IPOPT fallback.
+the phase-1 certificate decides between 'infeasible' and the IPOPT fallback. An answer that fails
+the check only where rounding leaves it unable to judge (core/forward/confirmation.py) is accepted
+once a solver of another family, started on its own, gives the same plan.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ import numpy as np
 from core.errors import SolverFaultError
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE, KKTReport, kkt_report
 from core.forward.certificate import PhaseOneResult, phase_one
+from core.forward.confirmation import agreement, solver_family
 from core.forward.solution import QPSolution
 from core.forward.solvers.shape_solvers import solvers_for
 from core.model.game import GameParameters, GameShape, ParameterLayout
@@ -64,6 +67,7 @@ class Outcome:
     certificate: PhaseOneResult | None
     path: SolverPath  # the path that answered ('highs-phase1' when the certificate did)
     notes: list[str] = field(default_factory=list)  # what each earlier path said, in order
+    confirmed_by: SolverPath | None = None  # the second solver that agreed, where the check alone could not judge
 
 
 def solve_game(shape: GameShape, params: GameParameters, *, for_sensitivities: bool = True) -> Outcome:
@@ -79,22 +83,37 @@ def solve_game(shape: GameShape, params: GameParameters, *, for_sensitivities: b
     solvers = solvers_for(shape)
     notes: list[str] = []
     warm_start = None
+    unjudged: list[tuple[Equilibrium, SolverPath]] = []  # answers the check alone could not judge, in order
 
-    def accepted(solution: QPSolution, path: SolverPath) -> Equilibrium | None:
+    def accepted(solution: QPSolution, path: SolverPath, *, own_start: bool = True) -> Outcome | None:
         nonlocal warm_start
         if not solution.success:
             notes.append(f"{path} stopped with '{solution.verdict}'")
             return None
         equilibrium = unpack(shape, params, solution)
         if equilibrium.kkt.is_optimal():
-            return equilibrium
+            return Outcome(equilibrium, certificate, path, notes)
         notes.append(f"{path} answered with KKT residual {equilibrium.kkt.residual:.2e}")
         warm_start = solution.z
+        if not equilibrium.kkt.is_optimal_but_unresolvable():
+            return None
+        if own_start:
+            for earlier, earlier_path in unjudged:
+                if solver_family(earlier_path) == solver_family(path):
+                    continue
+                match = agreement(earlier.states, earlier.controls, equilibrium.states, equilibrium.controls)
+                notes.append(f"{path}, started on its own, {'gives' if match.holds else 'does not give'} {earlier_path}'s plan:"
+                             f" states within {match.state_difference:.1e}, thrusts within {match.thrust_difference:.1e}"
+                             " of the largest")
+                if match.holds:
+                    return Outcome(earlier, certificate, earlier_path, notes, confirmed_by=path)
+        unjudged.append((equilibrium, path))
         return None
 
-    equilibrium = accepted(solvers.solve_riccati(params, for_sensitivities=for_sensitivities), "riccati-ipm")
-    if equilibrium is not None:
-        return Outcome(equilibrium, None, "riccati-ipm", notes)
+    certificate: PhaseOneResult | None = None
+    outcome = accepted(solvers.solve_riccati(params, for_sensitivities=for_sensitivities), "riccati-ipm")
+    if outcome is not None:
+        return outcome
     certificate = phase_one(shape, params)
     if not certificate.success:
         notes.append(f"the phase-1 feasibility LP stopped: {certificate.detail}")
@@ -106,19 +125,20 @@ def solve_game(shape: GameShape, params: GameParameters, *, for_sensitivities: b
     # paper) stall the scaled problem but not the raw one, and vice versa for the velocity sweep.
     fallbacks: tuple[SolverPath, ...] = ("piqp", "piqp-unscaled")
     for path in fallbacks:
-        equilibrium = accepted(solvers.solve_piqp(p, params, scaled=path == "piqp"), path)
-        if equilibrium is not None:
-            return Outcome(equilibrium, certificate, path, notes)
+        outcome = accepted(solvers.solve_piqp(p, params, scaled=path == "piqp"), path)
+        if outcome is not None:
+            return outcome
     # Not from the phase-1 point: a vertex of the LP sits on many bounds at once and IPOPT stopped
     # short of the KKT tolerance from there (paper, goal_weight 1e3); from zero it does not.
     starts = [warm_start, None] if warm_start is not None else [None]
     for z_start in starts:
         fallback = solvers.solve_ipopt(p, z_start)
         fallback.solver = "ipopt-fallback"
-        equilibrium = accepted(fallback, "ipopt-fallback")
-        if equilibrium is not None:
-            return Outcome(equilibrium, certificate, "ipopt-fallback", notes)
-        notes[-1] = notes[-1].replace("ipopt-fallback", f"ipopt ({'warm' if z_start is not None else 'cold'})", 1)
+        outcome = accepted(fallback, "ipopt-fallback", own_start=z_start is None)
+        if outcome is not None:
+            return outcome
+        label = f"ipopt ({'warm' if z_start is not None else 'cold'})"
+        notes[:] = [note.replace("ipopt-fallback", label, 1) if note.startswith("ipopt-fallback") else note for note in notes]
     raise SolverFaultError(
         f"no solver path answered although phase 1 finds the game feasible (least violation "
         f"{certificate.total_violation_m:.1e} m)", notes)

@@ -39,7 +39,7 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
             diagnostics=Diagnostics(solver=None, notes=fault.notes, solve_ms=(time.perf_counter() - started) * 1e3),
         )
     if outcome.equilibrium is not None:
-        return _solved_result(scenario, outcome.equilibrium, outcome.path, outcome.notes, started)
+        return _solved_result(scenario, outcome.equilibrium, outcome.path, outcome.notes, started, outcome.confirmed_by)
     elapsed = (time.perf_counter() - started) * 1e3
     certificate = outcome.certificate
     assert certificate is not None  # an Outcome without an equilibrium carries its certificate
@@ -85,25 +85,30 @@ def _conditioning_hint(scenario: Scenario, shape: GameShape, params: GameParamet
     floor = ROUNDING * kappa[worst]
     if floor <= ACCEPTANCE_TOLERANCE:
         return ""
-    verdict = (f"above the {MAX_STATIONARITY_FLOOR:.0e} the check ever accepts" if floor > MAX_STATIONARITY_FLOOR
-               else "an answer is accepted at that floor, but none reached it")
+    verdict = (f"above the {MAX_STATIONARITY_FLOOR:.0e} the check alone accepts, and no two solver families gave the same plan"
+               if floor > MAX_STATIONARITY_FLOOR else "an answer is accepted at that floor, but none reached it")
     return (f" The weights are badly conditioned for this horizon: robot {scenario.robots[worst].id}'s goal curvature in its"
             f" thrusts is {kappa[worst]:.1e} times the thrusts' own (goal_weight / control_weight, growing with dt_s and"
             f" steps), so rounding alone reads its stationarity at {floor:.1e} of its terms and {verdict};"
             f" lower goal_weight or raise control_weight by about {floor / ACCEPTANCE_TOLERANCE:.0e}, or shorten dt_s.")
 
 
-def _floor_note(scenario: Scenario, eq: Equilibrium) -> list[str]:
+def _floor_note(scenario: Scenario, eq: Equilibrium, confirmed_by: SolverPath | None) -> list[str]:
     """A note for each robot whose stationarity passed by its rounding floor rather than the tolerance."""
-    at_floor = eq.kkt.robots_at_floor()
+    at_floor, unresolvable = eq.kkt.robots_at_floor(), set(eq.kkt.unresolvable_robots())
     if not at_floor:
         return []
-    floors, stationarity = eq.kkt.stationarity_floors, eq.kkt.stationarity_by_robot
-    assert floors is not None and stationarity is not None
+    floors, capped, stationarity = eq.kkt.rounding_floors, eq.kkt.stationarity_floors, eq.kkt.stationarity_by_robot
+    assert floors is not None and capped is not None and stationarity is not None
     kappa = goal_conditioning(eq.shape, eq.params)
-    return [f"robot {scenario.robots[r].id}: stationarity {stationarity[r]:.1e} accepted within its rounding floor"
-            f" {floors[r]:.1e} (its goal curvature in its thrusts is {kappa[r]:.1e} times the thrusts' own)"
-            for r in at_floor]
+    notes = []
+    for r in at_floor:
+        how = (f"within its rounding floor {floors[r]:.1e}, which is above the {MAX_STATIONARITY_FLOOR:.0e} the check alone"
+               f" accepts" + (f": accepted because {confirmed_by} gives the same plan" if confirmed_by else "") if r in unresolvable
+               else f"accepted within its rounding floor {capped[r]:.1e}")
+        notes.append(f"robot {scenario.robots[r].id}: stationarity {stationarity[r]:.1e} {how} (its goal curvature"
+                     f" in its thrusts is {kappa[r]:.1e} times the thrusts' own)")
+    return notes
 
 
 def _times(scenario: Scenario) -> list[float]:
@@ -134,7 +139,8 @@ def _pairs(n_robots: int) -> tuple[np.ndarray, np.ndarray]:
     return np.triu_indices(n_robots, 1)
 
 
-def _solved_result(scenario: Scenario, eq: Equilibrium, path: SolverPath, notes: list[str], started: float) -> SolveResult:
+def _solved_result(scenario: Scenario, eq: Equilibrium, path: SolverPath, notes: list[str], started: float,
+                   confirmed_by: SolverPath | None = None) -> SolveResult:
     d = scenario.dims
     margins = eq.kkt.margins if eq.kkt.margins is not None else hyperplane_margins(eq.shape, eq.params, eq.states)
     alphas = eq.params.initial_angles(eq.shape)
@@ -161,9 +167,12 @@ def _solved_result(scenario: Scenario, eq: Equilibrium, path: SolverPath, notes:
         for i, robot in enumerate(scenario.robots)
     ]
     n_active = sum(len(p.active_steps) for p in planes)
+    unjudged = ", ".join(scenario.robots[r].id for r in eq.kkt.unresolvable_robots())
+    confirmed = (f", confirmed by {confirmed_by} (rounding keeps the KKT check alone from judging the stationarity of"
+                 f" {unjudged}; see diagnostics.notes)" if confirmed_by is not None else "")
     return SolveResult(
         status="solved",
-        message=f"Equilibrium found by {path}; {n_active} hyperplane row(s) active."
+        message=f"Equilibrium found by {path}{confirmed}; {n_active} hyperplane row(s) active."
                 + goal_misses(scenario, eq.params, misses),
         times_s=_times(scenario),
         robots=robots,
@@ -174,7 +183,7 @@ def _solved_result(scenario: Scenario, eq: Equilibrium, path: SolverPath, notes:
             min_separation_m=min_separation_m(eq.states, d),
             min_planar_separation_m=min_planar_separation_m(eq.states) if d == 3 else None,
             solver=path,
-            notes=notes + _floor_note(scenario, eq),
+            notes=notes + _floor_note(scenario, eq, confirmed_by),
             iterations=eq.solution.iterations,
             solve_ms=(time.perf_counter() - started) * 1e3,
         ),

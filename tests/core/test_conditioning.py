@@ -1,5 +1,6 @@
 """The rounding floor of stationarity (core/forward/conditioning.py), checked against the exact condition
-number of a robot's cost in its thrusts, and the answers it lets through against the closed-form optimum."""
+number of a robot's cost in its thrusts, and the answers it lets through (by the check, or above its cap
+by a second solver's agreement, core/forward/confirmation.py) against the closed-form optimum."""
 
 import numpy as np
 import pytest
@@ -7,6 +8,7 @@ import pytest
 import core
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE
 from core.forward.conditioning import MAX_STATIONARITY_FLOOR, goal_conditioning
+from core.forward.confirmation import agreement
 from core.model.scenario import as_scenario, game_parameters, game_shape
 from tests.builders import paper_scenario, reference_scenario
 
@@ -73,10 +75,7 @@ def test_a_long_step_plan_is_accepted_at_its_floor_and_is_the_closed_form_optimu
         _, params, phi, coast = _condensed(scenario, robot)
         assert np.abs(answer.thrust_n).max() < 0.5 * params.max_thrust[robot]
         weight, thrust = params.goal_weight[robot], params.control_weight[robot]
-        # min w |Phi u + coast|^2 + r |u|^2 as a least-squares problem, solved by SVD (backward stable).
-        stacked = np.vstack([np.sqrt(weight) * phi, np.sqrt(thrust) * np.eye(phi.shape[1])])
-        target = np.concatenate([-np.sqrt(weight) * coast, np.zeros(phi.shape[1])])
-        optimum = np.linalg.lstsq(stacked, target, rcond=None)[0]
+        optimum = _closed_form_thrusts(scenario, robot)
         thrusts = np.asarray(answer.thrust_n).ravel()
         assert np.abs(thrusts - optimum).max() <= 1e-6 * np.abs(optimum).max()
         cost = weight * np.sum((phi @ thrusts + coast) ** 2) + thrust * np.sum(thrusts**2)
@@ -84,18 +83,62 @@ def test_a_long_step_plan_is_accepted_at_its_floor_and_is_the_closed_form_optimu
         assert cost == pytest.approx(best, rel=1e-9)
 
 
-def test_a_floor_beyond_the_cap_is_a_failure_that_names_the_robot_and_the_remedy():
-    """dt 400 s: rounding alone reads stationarity ~0.7 of its terms, far above the 1e-3 the check ever
-    accepts; the answer is 'failed' (never 'solved'), and the message says which robot and what to change."""
+def _closed_form_thrusts(scenario: dict, robot: int) -> np.ndarray:
+    """min w |Phi u + coast|^2 + r |u|^2 as a least-squares problem, solved by SVD (backward stable)."""
+    _, params, phi, coast = _condensed(scenario, robot)
+    weight, thrust = params.goal_weight[robot], params.control_weight[robot]
+    stacked = np.vstack([np.sqrt(weight) * phi, np.sqrt(thrust) * np.eye(phi.shape[1])])
+    target = np.concatenate([-np.sqrt(weight) * coast, np.zeros(phi.shape[1])])
+    return np.linalg.lstsq(stacked, target, rcond=None)[0]
+
+
+def test_a_floor_beyond_the_cap_is_accepted_only_where_a_second_solver_family_gives_the_same_plan():
+    """dt 400 s: rounding alone reads stationarity ~0.7 of its terms, far above the 1e-3 the check alone
+    accepts, so the check cannot tell the optimum from a plan near it (PIQP's answer there passes every
+    other residual and is 760 m off). The Riccati answer is accepted because IPOPT, from zero, gives the
+    same plan; it says so, and it is the closed-form optimum."""
     scenario = _free_paper(dt_s=400.0)
     checked = as_scenario(scenario)
     kappa = goal_conditioning(game_shape(checked), game_parameters(checked))
     assert kappa.max() * np.finfo(float).eps / 2 > MAX_STATIONARITY_FLOOR
     result = core.solve(scenario)
+    assert result.status == "solved", result.message
+    assert result.diagnostics.solver == "riccati-ipm"
+    assert "confirmed by ipopt-fallback" in result.message
+    assert result.diagnostics.kkt_residual > MAX_STATIONARITY_FLOOR  # neither the tolerance nor the capped floor passed it
+    assert any(note.startswith("robot r1:") and "accepted because ipopt-fallback gives the same plan" in note
+               for note in result.diagnostics.notes)
+    for robot, answer in enumerate(result.robots):
+        optimum = _closed_form_thrusts(scenario, robot)
+        assert np.abs(np.asarray(answer.thrust_n).ravel() - optimum).max() <= 1e-6 * np.abs(optimum).max()
+
+
+def test_a_plan_the_check_cannot_judge_is_refused_when_no_second_family_agrees():
+    """The same horizon with its rotating plane: the Riccati interior point stops, PIQP runs out of
+    iterations, and IPOPT's answer (warm and cold are one family) has no second opinion: 'failed',
+    naming the robot, the floor and the remedy."""
+    scenario = paper_scenario()
+    scenario.update(dt_s=400.0)
+    checked = as_scenario(scenario)
+    kappa = goal_conditioning(game_shape(checked), game_parameters(checked))
+    result = core.solve(scenario)
     assert result.status == "failed"
+    assert "ipopt (cold) answered with KKT residual" in result.message
     assert f"robot r1's goal curvature in its thrusts is {kappa[0]:.1e}" in result.message
+    assert "no two solver families gave the same plan" in result.message
     assert "lower goal_weight or raise control_weight" in result.message
     assert len(result.message.encode()) <= 2048
+
+
+def test_two_plans_agree_only_within_the_tolerance():
+    states, controls = np.zeros((2, 5, 4)), np.full((2, 4, 2), 0.02)
+    assert agreement(states, controls, states, controls).holds
+    assert agreement(states, controls, states + 0.9e-6, controls).holds
+    assert not agreement(states, controls, states + 2e-6, controls).holds
+    nudged = controls.copy()
+    nudged[1, 3, 0] *= 1 + 2e-6  # a thrust 2e-6 of the largest away
+    match = agreement(states, controls, states, nudged)
+    assert not match.holds and match.thrust_difference == pytest.approx(2e-6, rel=1e-5)
 
 
 def test_well_conditioned_games_keep_the_plain_tolerance():
