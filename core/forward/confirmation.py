@@ -15,12 +15,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.forward.acceptance import ACCEPTANCE_TOLERANCE
 from schemas import SolverPath
 
-# Two plans agree when no state differs by more than this (m, m/s) and no thrust by more than this
-# fraction of the largest thrust.
-AGREEMENT_TOLERANCE = ACCEPTANCE_TOLERANCE
+# Two plans agree when their positions, velocities and thrusts each differ by at most this fraction of
+# the largest of their kind. Measured on the paper at dt 120-1000 s (with and without its plane):
+# Riccati and IPOPT plans agree within 3e-6 of the largest thrust and 1e-5 of the largest position
+# (2 mm), while the plans the check could not judge and another family refused were 0.18-0.5 of the
+# thrust (160-950 m) apart.
+AGREEMENT_TOLERANCE = 1e-4
 
 
 def solver_family(path: SolverPath) -> str:
@@ -30,17 +32,30 @@ def solver_family(path: SolverPath) -> str:
 
 @dataclass(frozen=True)
 class Agreement:
-    state_difference: float  # max |x_a - x_b|, m or m/s
-    thrust_difference: float  # max |u_a - u_b| over the largest |u|
+    """How far two plans are apart, each kind relative to the largest of its kind in either plan."""
+
+    position_difference: float
+    velocity_difference: float
+    thrust_difference: float
+
+    @property
+    def worst(self) -> float:
+        return max(self.position_difference, self.velocity_difference, self.thrust_difference)
 
     @property
     def holds(self) -> bool:
-        return self.state_difference <= AGREEMENT_TOLERANCE and self.thrust_difference <= AGREEMENT_TOLERANCE
+        return self.worst <= AGREEMENT_TOLERANCE
 
 
 def agreement(states: np.ndarray, controls: np.ndarray, other_states: np.ndarray, other_controls: np.ndarray) -> Agreement:
-    """How far two plans (states (N, K+1, n_x), thrusts (N, K, d)) are apart."""
-    largest = max(float(np.abs(controls).max(initial=0.0)), float(np.abs(other_controls).max(initial=0.0)))
-    thrust = float(np.abs(controls - other_controls).max(initial=0.0))
-    return Agreement(state_difference=float(np.abs(states - other_states).max(initial=0.0)),
-                     thrust_difference=thrust / largest if largest > 0.0 else 0.0)
+    """Two plans: states (N, K+1, 2 d), positions then velocities, and thrusts (N, K, d)."""
+    d = controls.shape[-1]
+    return Agreement(position_difference=_relative(states[..., :d], other_states[..., :d]),
+                     velocity_difference=_relative(states[..., d:], other_states[..., d:]),
+                     thrust_difference=_relative(controls, other_controls))
+
+
+def _relative(values: np.ndarray, others: np.ndarray) -> float:
+    largest = max(float(np.abs(values).max(initial=0.0)), float(np.abs(others).max(initial=0.0)))
+    difference = float(np.abs(values - others).max(initial=0.0))
+    return difference / largest if largest > 0.0 else 0.0

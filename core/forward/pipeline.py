@@ -103,8 +103,8 @@ def solve_game(shape: GameShape, params: GameParameters, *, for_sensitivities: b
                     continue
                 match = agreement(earlier.states, earlier.controls, equilibrium.states, equilibrium.controls)
                 notes.append(f"{path}, started on its own, {'gives' if match.holds else 'does not give'} {earlier_path}'s plan:"
-                             f" states within {match.state_difference:.1e}, thrusts within {match.thrust_difference:.1e}"
-                             " of the largest")
+                             f" positions, velocities and thrusts within {match.position_difference:.1e},"
+                             f" {match.velocity_difference:.1e} and {match.thrust_difference:.1e} of the largest")
                 if match.holds:
                     return Outcome(earlier, certificate, earlier_path, notes, confirmed_by=path)
         unjudged.append((equilibrium, path))

@@ -8,7 +8,7 @@ import pytest
 import core
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE
 from core.forward.conditioning import MAX_STATIONARITY_FLOOR, goal_conditioning
-from core.forward.confirmation import agreement
+from core.forward.confirmation import AGREEMENT_TOLERANCE, agreement
 from core.model.scenario import as_scenario, game_parameters, game_shape
 from tests.builders import paper_scenario, reference_scenario
 
@@ -113,6 +113,19 @@ def test_a_floor_beyond_the_cap_is_accepted_only_where_a_second_solver_family_gi
         assert np.abs(np.asarray(answer.thrust_n).ravel() - optimum).max() <= 1e-6 * np.abs(optimum).max()
 
 
+def test_a_long_step_plan_with_its_plane_is_confirmed_by_ipopt_held_to_complementarity():
+    """dt 600 s with the plane turning the paper's 0.075 rad a step: its multipliers are ~1e-9, where
+    IPOPT's unscaled complementarity default (1e-4) stopped it 1.4 m from the Riccati plan, so nothing
+    confirmed it. Held to its scaled tolerance, IPOPT gives the Riccati plan."""
+    scenario = paper_scenario()
+    scenario.update(dt_s=600.0)
+    scenario["hyperplanes"][0]["rotation_rate_rad_s"] = 0.075 / 600.0
+    result = core.solve(scenario)
+    assert result.status == "solved", result.message
+    assert result.diagnostics.solver == "riccati-ipm" and "confirmed by ipopt-fallback" in result.message
+    assert result.hyperplanes[0].min_margin_m >= -ACCEPTANCE_TOLERANCE and result.hyperplanes[0].active_steps
+
+
 def test_a_plan_the_check_cannot_judge_is_refused_when_no_second_family_agrees():
     """The same horizon with its rotating plane: the Riccati interior point stops, PIQP runs out of
     iterations, and IPOPT's answer (warm and cold are one family) has no second opinion: 'failed',
@@ -131,14 +144,19 @@ def test_a_plan_the_check_cannot_judge_is_refused_when_no_second_family_agrees()
 
 
 def test_two_plans_agree_only_within_the_tolerance():
+    """Each kind (positions, velocities, thrusts) relative to the largest of its kind."""
     states, controls = np.zeros((2, 5, 4)), np.full((2, 4, 2), 0.02)
+    states[..., :2], states[..., 2:] = 300.0, 0.5  # positions (m), then velocities (m/s)
     assert agreement(states, controls, states, controls).holds
-    assert agreement(states, controls, states + 0.9e-6, controls).holds
-    assert not agreement(states, controls, states + 2e-6, controls).holds
+    for column, size in ((0, 300.0), (3, 0.5)):
+        for fraction, holds in ((0.9 * AGREEMENT_TOLERANCE, True), (2 * AGREEMENT_TOLERANCE, False)):
+            moved = states.copy()
+            moved[1, 2, column] += fraction * size
+            assert agreement(states, controls, moved, controls).holds is holds
     nudged = controls.copy()
-    nudged[1, 3, 0] *= 1 + 2e-6  # a thrust 2e-6 of the largest away
+    nudged[1, 3, 0] *= 1 + 2 * AGREEMENT_TOLERANCE
     match = agreement(states, controls, states, nudged)
-    assert not match.holds and match.thrust_difference == pytest.approx(2e-6, rel=1e-5)
+    assert not match.holds and match.thrust_difference == pytest.approx(2 * AGREEMENT_TOLERANCE, rel=1e-3)
 
 
 def test_well_conditioned_games_keep_the_plain_tolerance():

@@ -39,6 +39,11 @@ IPOPT_OPTIONS = {
     "jac_c_constant": "yes",
     "jac_d_constant": "yes",
     "mu_strategy": "adaptive",
+    # The bounds as posed (by default IPOPT relaxes each by 1e-8 of itself), and complementarity to its
+    # scaled tol alone: the unscaled default of 1e-4 stopped it where the hyperplane multipliers are
+    # ~1e-9 (the paper at dt 600 s: 1.4 m from the optimum), far short of the KKT check's complementarity.
+    "bound_relax_factor": 0.0,
+    "compl_inf_tol": 1e-18,
     # A bound on the fallback's time: hitting it is a 'failed' whose notes name IPOPT's own verdict.
     "max_wall_time": 120.0,
 }
