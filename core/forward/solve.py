@@ -35,7 +35,8 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
     except SolverFaultError as fault:
         return SolveResult(
             status="failed",
-            message=f"Solver fault: {fault}: {'; '.join(fault.notes)}.{_conditioning_hint(scenario, shape, params)}",
+            message=(f"Solver fault: {fault}: {'; '.join(fault.notes)}.{_conditioning_hint(scenario, shape, params)}"
+                     f"{_rotation_hint(scenario)}"),
             diagnostics=Diagnostics(solver=None, notes=fault.notes, solve_ms=(time.perf_counter() - started) * 1e3),
         )
     if outcome.equilibrium is not None:
@@ -91,6 +92,20 @@ def _conditioning_hint(scenario: Scenario, shape: GameShape, params: GameParamet
             f" thrusts is {kappa[worst]:.1e} times the thrusts' own (goal_weight / control_weight, growing with dt_s and"
             f" steps), so rounding alone reads its stationarity at {floor:.1e} of its terms and {verdict};"
             f" lower goal_weight or raise control_weight by about {floor / ACCEPTANCE_TOLERANCE:.0e}, or shorten dt_s.")
+
+
+def _rotation_hint(scenario: Scenario) -> str:
+    """Name the couple whose hyperplane turns by more than a quarter turn between steps: its keep-out
+    side then jumps around the obstacle from step to step (the paper turns 0.075 rad a step)."""
+    turns = [(abs(plane.rotation_rate_rad_s) * scenario.dt_s, plane) for plane in scenario.hyperplanes]
+    fast = [(turn, plane) for turn, plane in turns if turn > np.pi / 2]
+    if not fast:
+        return ""
+    turn, plane = max(fast, key=lambda item: item[0])
+    return (f" {len(fast)} couple(s) turn their hyperplane by more than a quarter turn between steps (the most:"
+            f" {plane.ego}-{plane.obstacle}, {turn:.1f} rad = |rotation_rate_rad_s| * dt_s), so its keep-out side"
+            f" jumps around the obstacle from step to step; lower rotation_rate_rad_s or dt_s so that it turns a"
+            f" fraction of a radian a step (the paper's: 0.075).")
 
 
 def _floor_note(scenario: Scenario, eq: Equilibrium, confirmed_by: SolverPath | None) -> list[str]:

@@ -127,9 +127,9 @@ def test_a_long_step_plan_with_its_plane_is_confirmed_by_ipopt_held_to_complemen
 
 
 def test_a_plan_the_check_cannot_judge_is_refused_when_no_second_family_agrees():
-    """The same horizon with its rotating plane: the Riccati interior point stops, PIQP runs out of
-    iterations, and IPOPT's answer (warm and cold are one family) has no second opinion: 'failed',
-    naming the robot, the floor and the remedy."""
+    """The same horizon with the paper's rotation rate, so that the plane turns 6 rad between steps: the
+    Riccati interior point stops, PIQP runs out of iterations, and IPOPT's answer (warm and cold are one
+    family) has no second opinion: 'failed', naming the robot, the floor, the turn per step and the remedies."""
     scenario = paper_scenario()
     scenario.update(dt_s=400.0)
     checked = as_scenario(scenario)
@@ -140,6 +140,7 @@ def test_a_plan_the_check_cannot_judge_is_refused_when_no_second_family_agrees()
     assert f"robot r1's goal curvature in its thrusts is {kappa[0]:.1e}" in result.message
     assert "no two solver families gave the same plan" in result.message
     assert "lower goal_weight or raise control_weight" in result.message
+    assert "r1-r2, 6.0 rad = |rotation_rate_rad_s| * dt_s" in result.message  # the plane's turn per step
     assert len(result.message.encode()) <= 2048
 
 
