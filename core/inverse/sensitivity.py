@@ -525,6 +525,11 @@ def equilibrium_sensitivity(equilibrium: Equilibrium, columns: np.ndarray | slic
     ``rule="fixed"`` reproduces ParametricMCPs' fixed 1e-3 multiplier threshold, for comparison only.
     """
     shape, sol = equilibrium.shape, equilibrium.solution
+    if sol.success and equilibrium.kkt.is_optimal_but_unresolvable(ACCEPTANCE_TOLERANCE):
+        raise ForwardSolveError(
+            f"no gradient: the equilibrium ({sol.solver}) was confirmed by a second solver, but rounding keeps the "
+            f"KKT check from judging its stationarity (residual {equilibrium.kkt.residual:.2e}; see the forward "
+            "solve's conditioning), so neither can its sensitivities be trusted")
     if not sol.success or not equilibrium.kkt.is_optimal(ACCEPTANCE_TOLERANCE):
         raise ForwardSolveError(
             f"no gradient at an unsolved equilibrium ({sol.solver}: '{sol.verdict}', "

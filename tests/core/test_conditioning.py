@@ -6,9 +6,12 @@ import numpy as np
 import pytest
 
 import core
+from core.errors import ForwardSolveError
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE
 from core.forward.conditioning import MAX_STATIONARITY_FLOOR, goal_conditioning
 from core.forward.confirmation import AGREEMENT_TOLERANCE, agreement
+from core.forward.pipeline import solve_game
+from core.inverse.sensitivity import equilibrium_sensitivity
 from core.model.scenario import as_scenario, game_parameters, game_shape
 from tests.builders import paper_scenario, reference_scenario
 
@@ -124,6 +127,20 @@ def test_a_long_step_plan_with_its_plane_is_confirmed_by_ipopt_held_to_complemen
     assert result.status == "solved", result.message
     assert result.diagnostics.solver == "riccati-ipm" and "confirmed by ipopt-fallback" in result.message
     assert result.hyperplanes[0].min_margin_m >= -ACCEPTANCE_TOLERANCE and result.hyperplanes[0].active_steps
+
+
+def test_a_confirmed_plan_gives_no_gradient():
+    """Learning differentiates through the KKT conditions, which rounding keeps from being checked on a
+    confirmed plan: its sensitivities are refused, saying why, rather than computed from them."""
+    scenario = paper_scenario()
+    scenario.update(dt_s=600.0)
+    scenario["hyperplanes"][0]["rotation_rate_rad_s"] = 0.075 / 600.0
+    checked = as_scenario(scenario)
+    shape, params = game_shape(checked), game_parameters(checked)
+    outcome = solve_game(shape, params)
+    assert outcome.confirmed_by == "ipopt-fallback" and outcome.equilibrium is not None
+    with pytest.raises(ForwardSolveError, match="confirmed by a second solver"):
+        equilibrium_sensitivity(outcome.equilibrium, slice(None))
 
 
 def test_a_plan_the_check_cannot_judge_is_refused_when_no_second_family_agrees():
