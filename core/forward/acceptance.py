@@ -65,7 +65,7 @@ class KKTReport:
         floors = self.stationarity_floors
         if self.stationarity_by_robot is None or floors is None:
             return []
-        return [int(r) for r in np.flatnonzero(self.stationarity_by_robot > np.maximum(tolerance, floors))]
+        return [int(r) for r in np.flatnonzero(~(self.stationarity_by_robot <= np.maximum(tolerance, floors)))]
 
     def robots_at_floor(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> list[int]:
         """The robots whose stationarity passes only by their rounding floor (or beyond, see above)."""
@@ -74,15 +74,17 @@ class KKTReport:
         return [int(r) for r in np.flatnonzero(self.stationarity_by_robot > tolerance)]
 
     def _others_hold(self, tolerance: float) -> bool:
-        return max(self.primal_infeasibility_m, self.dual_infeasibility, self.complementarity) <= tolerance
+        # Each compared on its own, so that a NaN fails (max() would pass one that is not its first argument).
+        return all(value <= tolerance for value in (self.primal_infeasibility_m, self.dual_infeasibility, self.complementarity))
 
     def _unresolved(self, tolerance: float, floors: np.ndarray | None) -> bool:
-        """Whether some robot's stationarity is above both ``tolerance`` and its entry of ``floors``."""
+        """Whether some robot's stationarity is not within both ``tolerance`` and its entry of ``floors``
+        (a NaN is not within anything)."""
         if self.stationarity <= tolerance:
             return False
         if self.stationarity_by_robot is None or floors is None:
             return True
-        return bool(np.any(self.stationarity_by_robot > np.maximum(tolerance, floors)))
+        return not bool(np.all(self.stationarity_by_robot <= np.maximum(tolerance, floors)))
 
 
 def hyperplane_normals(shape: GameShape, params: GameParameters) -> np.ndarray:

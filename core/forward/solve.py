@@ -35,9 +35,9 @@ def solve(scenario: Scenario | dict[str, Any], *, soft: bool = False) -> SolveRe
     except SolverFaultError as fault:
         return SolveResult(
             status="failed",
-            message=(f"Solver fault: {fault}: {'; '.join(fault.notes)}.{_conditioning_hint(scenario, shape, params)}"
-                     f"{_rotation_hint(scenario)}"),
-            diagnostics=Diagnostics(solver=None, notes=fault.notes, solve_ms=(time.perf_counter() - started) * 1e3),
+            message=f"Solver fault: {fault}: {'; '.join(fault.notes)}.{_conditioning_hint(scenario, shape, params)}",
+            diagnostics=Diagnostics(solver=None, notes=fault.notes + _aliasing_notes(scenario),
+                                    solve_ms=(time.perf_counter() - started) * 1e3),
         )
     if outcome.equilibrium is not None:
         return _solved_result(scenario, outcome.equilibrium, outcome.path, outcome.notes, started, outcome.confirmed_by)
@@ -86,7 +86,7 @@ def _conditioning_hint(scenario: Scenario, shape: GameShape, params: GameParamet
     floor = ROUNDING * kappa[worst]
     if floor <= ACCEPTANCE_TOLERANCE:
         return ""
-    verdict = (f"above the {MAX_STATIONARITY_FLOOR:.0e} the check alone accepts, and no two solver families gave the same plan"
+    verdict = (f"above the {MAX_STATIONARITY_FLOOR:.0e} the check alone accepts, and no second solver family confirmed a plan"
                if floor > MAX_STATIONARITY_FLOOR else "an answer is accepted at that floor, but none reached it")
     return (f" The weights are badly conditioned for this horizon: robot {scenario.robots[worst].id}'s goal curvature in its"
             f" thrusts is {kappa[worst]:.1e} times the thrusts' own (goal_weight / control_weight, growing with dt_s and"
@@ -94,18 +94,18 @@ def _conditioning_hint(scenario: Scenario, shape: GameShape, params: GameParamet
             f" lower goal_weight or raise control_weight by about {floor / ACCEPTANCE_TOLERANCE:.0e}, or shorten dt_s.")
 
 
-def _rotation_hint(scenario: Scenario) -> str:
-    """Name the couple whose hyperplane turns by more than a quarter turn between steps: its keep-out
-    side then jumps around the obstacle from step to step (the paper turns 0.075 rad a step)."""
-    turns = [(abs(plane.rotation_rate_rad_s) * scenario.dt_s, plane) for plane in scenario.hyperplanes]
-    fast = [(turn, plane) for turn, plane in turns if turn > np.pi / 2]
-    if not fast:
-        return ""
-    turn, plane = max(fast, key=lambda item: item[0])
-    return (f" {len(fast)} couple(s) turn their hyperplane by more than a quarter turn between steps (the most:"
-            f" {plane.ego}-{plane.obstacle}, {turn:.1f} rad = |rotation_rate_rad_s| * dt_s), so its keep-out side"
-            f" jumps around the obstacle from step to step; lower rotation_rate_rad_s or dt_s so that it turns a"
-            f" fraction of a radian a step (the paper's: 0.075).")
+def _aliasing_notes(scenario: Scenario) -> list[str]:
+    """A note for each couple whose hyperplane turns by more than pi between steps: the line is imposed
+    only at the steps, where a turn of x is the turn x - 2 pi m nearest zero, so such a plan holds the
+    plane that the steps sample, not the one the rate describes."""
+    notes = []
+    for plane in scenario.hyperplanes:
+        turn = plane.rotation_rate_rad_s * scenario.dt_s
+        if abs(turn) > np.pi:
+            sampled = (turn + np.pi) % (2 * np.pi) - np.pi
+            notes.append(f"couple {plane.ego}-{plane.obstacle}: its hyperplane turns rotation_rate_rad_s * dt_s = {turn:.2f} rad"
+                         f" a step, which the steps sample as {sampled:.2f} rad a step (it is imposed only at the steps)")
+    return notes
 
 
 def _floor_note(scenario: Scenario, eq: Equilibrium, confirmed_by: SolverPath | None) -> list[str]:
@@ -120,7 +120,8 @@ def _floor_note(scenario: Scenario, eq: Equilibrium, confirmed_by: SolverPath | 
     for r in at_floor:
         how = (f"within its rounding floor {floors[r]:.1e}, which is above the {MAX_STATIONARITY_FLOOR:.0e} the check alone"
                f" accepts" + (f": accepted because {confirmed_by} gives the same plan" if confirmed_by else "") if r in unresolvable
-               else f"accepted within its rounding floor {capped[r]:.1e}")
+               else f"accepted within its rounding floor {floors[r]:.1e}" if floors[r] <= capped[r]
+               else f"accepted within the {MAX_STATIONARITY_FLOOR:.0e} the check alone accepts (its rounding floor {floors[r]:.1e})")
         notes.append(f"robot {scenario.robots[r].id}: stationarity {stationarity[r]:.1e} {how} (its goal curvature"
                      f" in its thrusts is {kappa[r]:.1e} times the thrusts' own)")
     return notes
@@ -198,7 +199,7 @@ def _solved_result(scenario: Scenario, eq: Equilibrium, path: SolverPath, notes:
             min_separation_m=min_separation_m(eq.states, d),
             min_planar_separation_m=min_planar_separation_m(eq.states) if d == 3 else None,
             solver=path,
-            notes=notes + _floor_note(scenario, eq, confirmed_by),
+            notes=notes + _floor_note(scenario, eq, confirmed_by) + _aliasing_notes(scenario),
             iterations=eq.solution.iterations,
             solve_ms=(time.perf_counter() - started) * 1e3,
         ),

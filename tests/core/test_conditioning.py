@@ -2,15 +2,18 @@
 number of a robot's cost in its thrusts, and the answers it lets through (by the check, or above its cap
 by a second solver's agreement, core/forward/confirmation.py) against the closed-form optimum."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 import core
-from core.errors import ForwardSolveError
-from core.forward.acceptance import ACCEPTANCE_TOLERANCE
+from core.errors import ForwardSolveError, SolverFaultError
+from core.forward.acceptance import ACCEPTANCE_TOLERANCE, KKTReport
 from core.forward.conditioning import MAX_STATIONARITY_FLOOR, goal_conditioning
 from core.forward.confirmation import AGREEMENT_TOLERANCE, agreement
 from core.forward.pipeline import solve_game
+from core.forward.solution import QPSolution, QPStatus
 from core.inverse.sensitivity import equilibrium_sensitivity
 from core.model.scenario import as_scenario, game_parameters, game_shape
 from tests.builders import paper_scenario, reference_scenario
@@ -144,9 +147,9 @@ def test_a_confirmed_plan_gives_no_gradient():
 
 
 def test_a_plan_the_check_cannot_judge_is_refused_when_no_second_family_agrees():
-    """The same horizon with the paper's rotation rate, so that the plane turns 6 rad between steps: the
-    Riccati interior point stops, PIQP runs out of iterations, and IPOPT's answer (warm and cold are one
-    family) has no second opinion: 'failed', naming the robot, the floor, the turn per step and the remedies."""
+    """The same horizon with the paper's rotation rate (6 rad a step, sampled as -0.28): the Riccati
+    interior point stops, PIQP runs out of iterations, and IPOPT's answer from zero has no second opinion:
+    'failed', naming the robot, the floor and the remedy."""
     scenario = paper_scenario()
     scenario.update(dt_s=400.0)
     checked = as_scenario(scenario)
@@ -155,18 +158,75 @@ def test_a_plan_the_check_cannot_judge_is_refused_when_no_second_family_agrees()
     assert result.status == "failed"
     assert "ipopt (cold) answered with KKT residual" in result.message
     assert f"robot r1's goal curvature in its thrusts is {kappa[0]:.1e}" in result.message
-    assert "no two solver families gave the same plan" in result.message
+    assert "no second solver family confirmed a plan" in result.message
     assert "lower goal_weight or raise control_weight" in result.message
-    assert "r1-r2, 6.0 rad = |rotation_rate_rad_s| * dt_s" in result.message  # the plane's turn per step
+    # 6.0 rad a step is what the steps see as -0.28: the note says so.
+    assert "couple r1-r2: its hyperplane turns rotation_rate_rad_s * dt_s = 6.00 rad a step, which the steps sample as -0.28" \
+        in " ".join(result.diagnostics.notes)
     assert len(result.message.encode()) <= 2048
 
 
+class _Scripted:
+    """A shape's solvers with each path's answer fixed: a real answer, or a stop."""
+
+    def __init__(self, riccati, piqp, piqp_unscaled, ipopt_warm, ipopt_cold):
+        self.answers = {"riccati": riccati, "piqp": piqp, "piqp-unscaled": piqp_unscaled,
+                        "ipopt-warm": ipopt_warm, "ipopt-cold": ipopt_cold}
+        self.asked: list[str] = []
+
+    def _answer(self, path):
+        self.asked.append(path)
+        answer = self.answers[path]
+        return dataclasses.replace(answer) if answer is not None else QPSolution(
+            z=np.zeros(0), lam_a=np.zeros(0), lam_x=np.zeros(0), objective=float("nan"),
+            status=QPStatus.MAX_ITERATIONS, solver=path, iterations=None, solve_ms=0.0)
+
+    def solve_riccati(self, params, *, for_sensitivities=True):
+        return self._answer("riccati")
+
+    def solve_piqp(self, p, params, *, scaled=True):
+        return self._answer("piqp" if scaled else "piqp-unscaled")
+
+    def solve_ipopt(self, p, z_start=None):
+        return self._answer("ipopt-warm" if z_start is not None else "ipopt-cold")
+
+
+def test_only_an_independent_second_solver_confirms(monkeypatch):
+    """dt 400 s without the plane, where the check alone cannot judge the Riccati plan: the same plan
+    from PIQP scaled and raw (one family), or from IPOPT warm-started (at that plan), confirms nothing;
+    from IPOPT started at zero it does."""
+    import core.forward.pipeline as pipeline
+
+    scenario = as_scenario(_free_paper(dt_s=400.0))
+    shape, params = game_shape(scenario), game_parameters(scenario)
+    plan = pipeline.solvers_for(shape).solve_riccati(params, for_sensitivities=False)
+    assert pipeline.unpack(shape, params, plan).kkt.is_optimal_but_unresolvable()
+
+    def run(**answers):
+        scripted = _Scripted(**{"riccati": None, "piqp": None, "piqp_unscaled": None, "ipopt_warm": None,
+                                "ipopt_cold": None, **answers})
+        monkeypatch.setattr(pipeline, "solvers_for", lambda _shape: scripted)
+        try:
+            return pipeline.solve_game(shape, params, for_sensitivities=False), scripted.asked
+        except SolverFaultError as fault:
+            return fault, scripted.asked
+
+    one_family, asked = run(piqp=plan, piqp_unscaled=plan)
+    assert isinstance(one_family, SolverFaultError) and "piqp-unscaled, started on its own" not in " ".join(one_family.notes)
+    warm, asked = run(riccati=plan, ipopt_warm=plan)
+    assert isinstance(warm, SolverFaultError) and "ipopt-warm" in asked
+    confirmed, _ = run(riccati=plan, ipopt_cold=plan)
+    assert isinstance(confirmed, pipeline.Outcome)
+    assert confirmed.path == "riccati-ipm" and confirmed.confirmed_by == "ipopt-fallback"
+
+
 def test_two_plans_agree_only_within_the_tolerance():
-    """Each kind (positions, velocities, thrusts) relative to the largest of its kind."""
+    """Each kind (positions' motion from the start, velocities, thrusts) relative to the largest of its kind."""
     states, controls = np.zeros((2, 5, 4)), np.full((2, 4, 2), 0.02)
-    states[..., :2], states[..., 2:] = 300.0, 0.5  # positions (m), then velocities (m/s)
+    states[..., :2] = 1e4 + np.linspace(0.0, 300.0, 5)[None, :, None]  # 10 km out, moving 300 m
+    states[..., 2:] = 0.5
     assert agreement(states, controls, states, controls).holds
-    for column, size in ((0, 300.0), (3, 0.5)):
+    for column, size in ((0, 300.0), (3, 0.5)):  # the tolerance scales with the motion, not with 10 km
         for fraction, holds in ((0.9 * AGREEMENT_TOLERANCE, True), (2 * AGREEMENT_TOLERANCE, False)):
             moved = states.copy()
             moved[1, 2, column] += fraction * size
@@ -175,6 +235,33 @@ def test_two_plans_agree_only_within_the_tolerance():
     nudged[1, 3, 0] *= 1 + 2 * AGREEMENT_TOLERANCE
     match = agreement(states, controls, states, nudged)
     assert not match.holds and match.thrust_difference == pytest.approx(2 * AGREEMENT_TOLERANCE, rel=1e-3)
+    broken = controls.copy()
+    broken[0, 0, 0] = np.nan
+    assert not agreement(states, controls, states, broken).holds
+
+
+def _report(stationarity_by_robot, rounding_floors, primal=0.0, complementarity=0.0) -> KKTReport:
+    by_robot = np.asarray(stationarity_by_robot, dtype=float)
+    return KKTReport(stationarity=float(np.max(by_robot)), primal_infeasibility_m=primal, dual_infeasibility=0.0,
+                     complementarity=complementarity, stationarity_by_robot=by_robot,
+                     rounding_floors=np.asarray(rounding_floors, dtype=float))
+
+
+def test_the_check_alone_accepts_up_to_the_capped_floor_and_leaves_the_rest_to_a_second_solver():
+    tolerance = ACCEPTANCE_TOLERANCE
+    assert _report([1e-7, 1e-7], [1e-9, 1e-9]).is_optimal()
+    assert _report([4e-4, 1e-7], [4e-3, 4e-3]).is_optimal()  # within the cap of a floor above it
+    assert not _report([4e-4, 1e-7], [1e-4, 1e-4]).is_optimal()  # beyond its own floor
+    beyond = _report([5e-2, 1e-7], [0.7, 0.7])  # above the cap, within the floor
+    assert not beyond.is_optimal() and beyond.is_optimal_but_unresolvable() and beyond.unresolvable_robots() == [0]
+    assert not _report([0.9, 1e-7], [0.7, 0.7]).is_optimal_but_unresolvable()  # beyond even the floor
+    # Every other residual must hold, for the check alone and for a second solver.
+    assert not _report([5e-2, 1e-7], [0.7, 0.7], primal=10 * tolerance).is_optimal_but_unresolvable()
+    assert not _report([5e-2, 1e-7], [0.7, 0.7], complementarity=10 * tolerance).is_optimal_but_unresolvable()
+    # A NaN passes nothing.
+    for broken in (_report([np.nan, 1e-7], [0.7, 0.7]), _report([1e-7, 1e-7], [0.7, 0.7], primal=np.nan),
+                   _report([5e-2, 1e-7], [np.nan, 0.7])):
+        assert not broken.is_optimal() and not broken.is_optimal_but_unresolvable()
 
 
 def test_well_conditioned_games_keep_the_plain_tolerance():
