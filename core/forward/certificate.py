@@ -12,8 +12,9 @@ so a 2,000-step horizon costs milliseconds to set up).
 
 PIQP solves it first: its sparse LDL of the stage-wise KKT system decides a 2,000-step or a
 190-couple LP in about a second, where HiGHS's simplex and interior point (IPX) took over 20 s on
-the long horizons. If PIQP stops without an answer, HiGHS decides under a time limit; the result
-says which one answered.
+the long horizons. If PIQP stops without an answer, HiGHS decides under a time limit, its interior
+point and then its dual simplex, each on an even share of the time left; the result says which one
+answered.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from core.model.game import GameParameters, GameShape
 PIQP_MAX_ITERATIONS = 500
 PIQP_TOLERANCE = 1e-9  # the verdict compares a sum of slacks (metres) with ACCEPTANCE_TOLERANCE = 1e-6
 TIME_LIMIT_S = 30.0
+HIGHS_METHODS = (("highs-ipm", "interior point"), ("highs-ds", "dual simplex"))
 
 
 @dataclass
@@ -79,14 +81,25 @@ def _piqp(cost, equalities, rhs_eq, rows, rhs_ub, bounds) -> tuple[np.ndarray | 
 
 
 def _highs(cost, equalities, rhs_eq, rows, rhs_ub, bounds, *, time_limit_s: float) -> tuple[np.ndarray | None, str]:
-    result = linprog(cost, A_ub=rows, b_ub=rhs_ub, A_eq=equalities, b_eq=rhs_eq, bounds=bounds, method="highs",
-                     options={"time_limit": time_limit_s, "presolve": True})
-    detail = str(result.message)
-    if result.status != 0 or result.x is None:
-        if result.status == 1 and "time" in detail.lower():
-            detail = f"time limit of {time_limit_s:g} s reached ({detail})"
-        return None, detail
-    return result.x, detail
+    """HiGHS's methods in turn, each on an even share of the time left: on LPs where PIQP stalls, one of
+    them may stall too (simplex hit 30 s on 5 robots at K = 215, where the interior point took 1.2 s;
+    the interior point took 15.7 s on 6 robots at K = 287, where simplex took 3.0 s)."""
+    deadline = time.perf_counter() + time_limit_s
+    said = []
+    for tried, (method, name) in enumerate(HIGHS_METHODS):
+        budget = (deadline - time.perf_counter()) / (len(HIGHS_METHODS) - tried)
+        if budget <= 0.0:
+            said.append(f"{name}: no time left")
+            continue
+        result = linprog(cost, A_ub=rows, b_ub=rhs_ub, A_eq=equalities, b_eq=rhs_eq, bounds=bounds, method=method,
+                         options={"time_limit": budget, "presolve": True})
+        if result.status == 0 and result.x is not None:
+            return result.x, f"{name}: {result.message}"
+        said.append(f"{name}: {result.message}")
+    detail = "; ".join(said)
+    if any("time limit" in part.lower() or "no time left" in part for part in said):
+        detail = f"time limit of {time_limit_s:g} s reached ({detail})"
+    return None, detail
 
 
 def _lp(shape: GameShape, params: GameParameters):

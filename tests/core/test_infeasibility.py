@@ -165,3 +165,46 @@ def test_the_certificate_agrees_with_its_second_solver_and_names_a_bound_that_is
     monkeypatch.setattr(certificate.phase_one, "__kwdefaults__", {"time_limit_s": 1e-4})
     result = core.solve(scenario)
     assert result.status == "failed" and "time limit of 0.0001 s reached" in result.message
+
+
+def _stalling_lp_scenario(n_robots: int, dt_s: float, steps: int, rate: float, radius: float, goal_cost: str,
+                          goal_weight: float, control_weight: float, max_thrust: float) -> dict:
+    """Random scenarios on which PIQP stalled on the phase-1 LP and HiGHS's automatic choice (simplex)
+    did too: 30 s to its time limit, or a 'Not Set' status."""
+    scenario = reference_scenario(n_robots)
+    scenario.update(dt_s=dt_s, steps=steps, cost={"goal_cost": goal_cost, "goal_weight": goal_weight})
+    for robot in scenario["robots"]:
+        robot.update(control_weight=control_weight, max_thrust_n=max_thrust)
+    for plane in scenario["hyperplanes"]:
+        plane.update(rotation_rate_rad_s=rate, koz_radius_m=radius)
+    return scenario
+
+
+@pytest.mark.parametrize("scenario", [
+    _stalling_lp_scenario(5, 6.0, 215, 0.0291, 38.2, "terminal", 2.885, 6.336, 3.9),
+    _stalling_lp_scenario(3, 2.81, 236, -0.0401, 23.1, "running", 0.00474, 1.378e-6, 4.18),
+], ids=["simplex-times-out", "simplex-not-set"])
+def test_a_phase_one_lp_that_stalls_piqp_and_simplex_is_decided_by_the_interior_point(scenario):
+    """Before, both ended 'failed' ("the feasibility certificate did not decide"). HiGHS's interior point
+    decides them in about a second; PIQP, given 3000 iterations and more preconditioning, agrees."""
+    import piqp
+    import scipy.sparse as sp
+
+    from core.forward import certificate
+    from core.model.scenario import as_scenario, game_parameters, game_shape
+
+    model = as_scenario(scenario)
+    shape, params = game_shape(model), game_parameters(model)
+    decided = certificate.phase_one(shape, params)
+    assert decided.success and decided.solver == "highs" and decided.detail.startswith("PIQP stopped")
+    assert "interior point: Optimization terminated successfully" in decided.detail
+    cost, equalities, rhs_eq, rows, rhs_ub, bounds = certificate._lp(shape, params)
+    patient = piqp.SparseSolver()
+    patient.settings.eps_abs = patient.settings.eps_rel = certificate.PIQP_TOLERANCE
+    patient.settings.max_iter, patient.settings.preconditioner_iter = 3000, 20
+    patient.setup(P=sp.csc_matrix((cost.size, cost.size)), c=cost, A=equalities.tocsc(), b=rhs_eq, G=rows.tocsc(),
+                  h_u=rhs_ub, h_l=np.full(rhs_ub.size, -np.inf), x_l=bounds[:, 0], x_u=bounds[:, 1])
+    assert patient.solve() == piqp.PIQP_SOLVED
+    assert decided.total_violation_m == pytest.approx(patient.result.info.primal_obj, abs=1e-5)
+    result = core.solve(scenario)
+    assert result.status == "infeasible" and result.violations
