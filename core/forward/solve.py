@@ -118,10 +118,13 @@ def _floor_note(scenario: Scenario, eq: Equilibrium, confirmed_by: SolverPath | 
     kappa = goal_conditioning(eq.shape, eq.params)
     notes = []
     for r in at_floor:
-        how = (f"within its rounding floor {floors[r]:.1e}, which is above the {MAX_STATIONARITY_FLOOR:.0e} the check alone"
-               f" accepts" + (f": accepted because {confirmed_by} gives the same plan" if confirmed_by else "") if r in unresolvable
-               else f"accepted within its rounding floor {floors[r]:.1e}" if floors[r] <= capped[r]
-               else f"accepted within the {MAX_STATIONARITY_FLOOR:.0e} the check alone accepts (its rounding floor {floors[r]:.1e})")
+        if r in unresolvable:
+            how = (f"within its rounding floor {floors[r]:.1e}, which is above the {MAX_STATIONARITY_FLOOR:.0e} the check"
+                   " alone accepts" + (f": accepted because {confirmed_by} gives the same plan" if confirmed_by else ""))
+        elif floors[r] <= capped[r]:
+            how = f"accepted within its rounding floor {floors[r]:.1e}"
+        else:
+            how = f"accepted within the {MAX_STATIONARITY_FLOOR:.0e} the check alone accepts (its rounding floor {floors[r]:.1e})"
         notes.append(f"robot {scenario.robots[r].id}: stationarity {stationarity[r]:.1e} {how} (its goal curvature"
                      f" in its thrusts is {kappa[r]:.1e} times the thrusts' own)")
     return notes
