@@ -29,9 +29,12 @@ from scipy.optimize import linprog
 
 from core.model.game import GameParameters, GameShape
 
-# Bounds: PIQP takes 10-40 iterations on these LPs; HiGHS, the second opinion, gets this long. A bound
-# that is hit makes the answer a 'failed' that names it.
-PIQP_MAX_ITERATIONS = 500
+# Bounds: PIQP takes 10-40 iterations on these LPs (on 300 random ones of 2-6 robots: median 11, 90% 40,
+# 7 of 280 over 150), and where it stalls, more never helped (20 stalls at 500; other settings of its
+# regularization, preconditioner and duality-gap check rescued one of 25): past this many, HiGHS decides
+# (a 16-robot stall cost 19 s at 500). HiGHS, the second opinion, gets TIME_LIMIT_S. A bound that is hit
+# makes the answer a 'failed' that names it.
+PIQP_MAX_ITERATIONS = 150
 PIQP_TOLERANCE = 1e-9  # the verdict compares a sum of slacks (metres) with ACCEPTANCE_TOLERANCE = 1e-6
 TIME_LIMIT_S = 30.0
 HIGHS_METHODS = (("highs-ipm", "interior point"), ("highs-ds", "dual simplex"))
