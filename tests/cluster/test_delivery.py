@@ -151,9 +151,10 @@ def test_an_experiment_fans_out_over_two_workers_trial_by_trial_and_a_helper_kil
         running.worker(queues="big")
         running.worker(queues="big")
         with api.client(api_key=API_KEY) as client:
-            # Enough trials (~0.1-0.2 s each) that the coordinator is still running them when the killed
-            # helper's worker has started its next pool process and asked for more.
-            body = {"kind": "noise", "noise_levels_m": [0.0, 5.0], "trials_per_level": 20, "seed": 11}
+            # Enough trials that the coordinator is still running them when the killed helper's worker has
+            # started its next pool process and asked for more: noisy ones (~0.1 s each on a fast machine,
+            # where 40 with a noiseless half ran out before the helper came back).
+            body = {"kind": "noise", "noise_levels_m": [5.0, 10.0], "trials_per_level": 40, "seed": 11}
             job = submit(client, "/v1/experiments", body)["id"]
             progress: list[float] = []
             deadline = time.monotonic() + EVENT_TIMEOUT_S
@@ -174,10 +175,10 @@ def test_an_experiment_fans_out_over_two_workers_trial_by_trial_and_a_helper_kil
                 time.sleep(0.05)
             assert state["status"] == "succeeded", state
             result = client.get(state["links"]["result"]).json()
-            assert (result["trials_done"], result["trials_total"]) == (40, 40)
+            assert (result["trials_done"], result["trials_total"]) == (80, 80)
             assert progress == sorted(progress) and len(set(progress)) >= 3, progress
             claims = _trial_claims(running, job)
-            assert [t[1] for t in claims] == ["done"] * 40
+            assert [t[1] for t in claims] == ["done"] * 80
             assert len({t[2] for t in claims}) >= 2, claims  # run by more than the job's own worker
             taken_over = claims[helper_trial[0]]
             assert taken_over[3] == 2 and taken_over[2] != helper_trial[2], (helper_trial, taken_over)
