@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from core.forward.conditioning import MAX_STATIONARITY_FLOOR, goal_curvature, rounding_floors
+from core.forward.conditioning import capped_floors, goal_curvature, rounding_floors
 from core.forward.solvers.kernels import signatures_compiled
 from core.model.game import GameParameters, GameShape
 from core.model.indices import indices_for
@@ -47,7 +47,7 @@ class KKTReport:
     @property
     def stationarity_floors(self) -> np.ndarray | None:
         """Per robot: what the check alone accepts of its stationarity, its rounding floor capped."""
-        return None if self.rounding_floors is None else np.minimum(self.rounding_floors, MAX_STATIONARITY_FLOOR)
+        return None if self.rounding_floors is None else capped_floors(self.rounding_floors)
 
     def is_optimal(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> bool:
         """Every residual at most ``tolerance``; a robot's stationarity may instead be at most its floor,
@@ -57,7 +57,7 @@ class KKTReport:
     def is_optimal_but_unresolvable(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> bool:
         """Not is_optimal only because some robots' stationarity, though within their rounding floor,
         is above the cap the check alone accepts: no double-precision answer can be judged by it there."""
-        return (not self.is_optimal(tolerance) and self._others_hold(tolerance)
+        return (self._others_hold(tolerance) and self._unresolved(tolerance, self.stationarity_floors)
                 and not self._unresolved(tolerance, self.rounding_floors))
 
     def unresolvable_robots(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> list[int]:
@@ -65,7 +65,7 @@ class KKTReport:
         floors = self.stationarity_floors
         if self.stationarity_by_robot is None or floors is None:
             return []
-        return [int(r) for r in np.flatnonzero(~(self.stationarity_by_robot <= np.maximum(tolerance, floors)))]
+        return [int(r) for r in np.flatnonzero(self._beyond(tolerance, floors))]
 
     def robots_at_floor(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> list[int]:
         """The robots whose stationarity passes only by their rounding floor (or beyond, see above)."""
@@ -84,7 +84,12 @@ class KKTReport:
             return False
         if self.stationarity_by_robot is None or floors is None:
             return True
-        return not bool(np.all(self.stationarity_by_robot <= np.maximum(tolerance, floors)))
+        return bool(self._beyond(tolerance, floors).any())
+
+    def _beyond(self, tolerance: float, floors: np.ndarray) -> np.ndarray:
+        """Per robot: its stationarity is not within both ``tolerance`` and its floor (a NaN is within nothing)."""
+        assert self.stationarity_by_robot is not None
+        return ~(self.stationarity_by_robot <= np.maximum(tolerance, floors))
 
 
 def hyperplane_normals(shape: GameShape, params: GameParameters) -> np.ndarray:

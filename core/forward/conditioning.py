@@ -49,8 +49,13 @@ def rounding_floors(shape: GameShape, params: GameParameters) -> np.ndarray:
 
 def stationarity_floors(shape: GameShape, params: GameParameters) -> np.ndarray:
     """Per robot (N,): what the KKT check alone accepts of its relative stationarity where that is
-    above the tolerance: its rounding floor, capped at MAX_STATIONARITY_FLOOR."""
-    return np.minimum(rounding_floors(shape, params), MAX_STATIONARITY_FLOOR)
+    above the tolerance: its rounding floor, capped (capped_floors)."""
+    return capped_floors(rounding_floors(shape, params))
+
+
+def capped_floors(floors: np.ndarray) -> np.ndarray:
+    """Rounding floors capped at MAX_STATIONARITY_FLOOR, what the check alone accepts."""
+    return np.minimum(floors, MAX_STATIONARITY_FLOOR)
 
 
 @njit(cache=True, error_model="numpy")
