@@ -115,7 +115,7 @@ def _floor_note(scenario: Scenario, eq: Equilibrium, confirmed_by: SolverPath | 
         return []
     floors, capped, stationarity = eq.kkt.rounding_floors, eq.kkt.stationarity_floors, eq.kkt.stationarity_by_robot
     assert floors is not None and capped is not None and stationarity is not None
-    kappa = goal_conditioning(eq.shape, eq.params)
+    kappa = floors / ROUNDING  # the report's floors are kappa * ROUNDING, a power of two: exact
     notes = []
     for r in at_floor:
         if r in unresolvable:
