@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from core.forward.conditioning import capped_floors, goal_curvature, rounding_floors
+from core.forward.conditioning import FLOOR_SPREAD, capped_floors, goal_curvature, rounding_floors
 from core.forward.solvers.kernels import signatures_compiled
 from core.model.game import GameParameters, GameShape
 from core.model.indices import indices_for
@@ -55,10 +55,11 @@ class KKTReport:
         return self._others_hold(tolerance) and not self._unresolved(tolerance, self.stationarity_floors)
 
     def is_optimal_but_unresolvable(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> bool:
-        """Not is_optimal only because some robots' stationarity, though within their rounding floor,
-        is above the cap the check alone accepts: no double-precision answer can be judged by it there."""
+        """Not is_optimal only because some robots' stationarity, though within the spread of their
+        rounding floor (FLOOR_SPREAD), is above what the check alone accepts: it cannot judge them."""
+        floors = None if self.rounding_floors is None else FLOOR_SPREAD * self.rounding_floors
         return (self._others_hold(tolerance) and self._unresolved(tolerance, self.stationarity_floors)
-                and not self._unresolved(tolerance, self.rounding_floors))
+                and not self._unresolved(tolerance, floors))
 
     def unresolvable_robots(self, tolerance: float = ACCEPTANCE_TOLERANCE) -> list[int]:
         """The robots whose stationarity is above what the check alone accepts (see is_optimal_but_unresolvable)."""

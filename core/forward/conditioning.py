@@ -29,6 +29,11 @@ ROUNDING = np.finfo(float).eps / 2
 # floor only says how small a reading an answer can reach. The check alone never loosens past this:
 # a robot whose floor is higher is accepted only where a second solver agrees (core/forward/pipeline.py).
 MAX_STATIONARITY_FLOOR = 1e-3
+# The floor is the rounding of one thrust component; an answer's many components, and its states' own
+# rounding, read its stationarity at a small multiple of it (two answers of a single-step game that two
+# solver families agreed on to 2e-11 of the plan read 0.08-2.5 times their floor of 1.2e-3). An answer
+# within FLOOR_SPREAD times its floor, where the check alone cannot accept it, is left to a second solver.
+FLOOR_SPREAD = 4.0
 
 
 def goal_conditioning(shape: GameShape, params: GameParameters) -> np.ndarray:

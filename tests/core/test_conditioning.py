@@ -10,7 +10,7 @@ import pytest
 import core
 from core.errors import ForwardSolveError, SolverFaultError
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE, KKTReport
-from core.forward.conditioning import MAX_STATIONARITY_FLOOR, goal_conditioning
+from core.forward.conditioning import FLOOR_SPREAD, MAX_STATIONARITY_FLOOR, goal_conditioning, rounding_floors
 from core.forward.confirmation import AGREEMENT_TOLERANCE, agreement
 from core.forward.pipeline import solve_game
 from core.forward.solution import QPSolution, QPStatus
@@ -130,6 +130,98 @@ def test_a_long_step_plan_with_its_plane_is_confirmed_by_ipopt_held_to_complemen
     assert result.status == "solved", result.message
     assert result.diagnostics.solver == "riccati-ipm" and "confirmed by ipopt-fallback" in result.message
     assert result.hyperplanes[0].min_margin_m >= -ACCEPTANCE_TOLERANCE and result.hyperplanes[0].active_steps
+
+
+def _single_step_game() -> dict:
+    """Found by random scenarios: three robots, one 215 s step, a terminal cost 1e8 times the thrusts'
+    weight. Rounding reads stationarity at ~1.2e-3 of its terms, just above the cap; the Riccati interior
+    point, stuck at that floor, used to run out of iterations and leave IPOPT's answer unconfirmed."""
+    robots = [("r1", 4.707630184334306, [251.0648213368681, -40.23761938626278]),
+              ("r2", 3.920605745777749, [-41.537345122768066, 69.95669303925699]),
+              ("r3", 2.4550747090228384, [-47.937212425202546, -58.96740815233247])]
+    planes = [("r1", "r2", -0.03208841291778589, 15.24204793581897), ("r1", "r3", -0.038461813920096205, 36.522384258087925),
+              ("r2", "r3", -0.002516723177197998, 35.71703009230879)]
+    return {"name": "single-step", "dims": 2, "dt_s": 215.20334857143982, "steps": 1,
+            "cost": {"goal_cost": "terminal", "goal_weight": 748.6265365106614},
+            "robots": [{"id": name, "mass_kg": 100.0, "max_thrust_n": thrust, "control_weight": 7.266133831034442e-06,
+                        "position_m": start, "velocity_m_s": [0.0, 0.0], "goal_m": [-start[0], -start[1]]}
+                       for name, thrust, start in robots],
+            "hyperplanes": [{"ego": ego, "obstacle": obstacle, "rotation_rate_rad_s": omega, "koz_radius_m": radius}
+                            for ego, obstacle, omega, radius in planes]}
+
+
+def _extended_precision_plan(scenario: dict, active: list[int]) -> tuple[np.ndarray, np.ndarray]:
+    """A single-step game's thrusts (N, d) and row multipliers with ``active`` rows binding, from its KKT
+    system solved in extended precision (long double): min sum_r w |p_r - g_r|^2 + c |u_r|^2 subject to
+    n_c.(p_ego - p_obs) = rho_c on the active rows, p_r = (A x0_r + B_r u_r) positions."""
+    checked = as_scenario(scenario)
+    shape, params = game_shape(checked), game_parameters(checked)
+    wide = np.longdouble
+    n, d = shape.n_robots, shape.dims
+    a, b = params.state_matrix.astype(wide), params.input_matrices.astype(wide)
+    coast = np.stack([(a @ params.initial_states[r].astype(wide))[:d] for r in range(n)])
+    hessian = np.zeros((n * d, n * d), dtype=wide)
+    gradient = np.zeros(n * d, dtype=wide)
+    for r in range(n):
+        push = b[r, :d, :]  # thrust to position over the step
+        block = slice(r * d, (r + 1) * d)
+        hessian[block, block] = 2 * wide(params.control_weight[r]) * np.eye(d, dtype=wide) + 2 * wide(params.goal_weight[r]) * push.T @ push
+        gradient[block] = 2 * wide(params.goal_weight[r]) * push.T @ (coast[r] - params.goals[r].astype(wide))
+    rows = np.zeros((len(active), n * d), dtype=wide)
+    levels = np.zeros(len(active), dtype=wide)
+    angles = params.initial_angles(shape) + params.rotation_rate * params.dt_s
+    for i, c in enumerate(active):
+        ego, obstacle = shape.couples[c]
+        normal = np.array([np.cos(angles[c]), np.sin(angles[c])]).astype(wide)
+        rows[i, ego * d:(ego + 1) * d] = normal @ b[ego, :d, :]
+        rows[i, obstacle * d:(obstacle + 1) * d] = -normal @ b[obstacle, :d, :]
+        levels[i] = wide(params.koz_radius[c]) - normal @ (coast[ego] - coast[obstacle])
+    size = n * d + len(active)
+    system = np.zeros((size, size), dtype=wide)
+    system[:n * d, :n * d], system[:n * d, n * d:], system[n * d:, :n * d] = hessian, -rows.T, rows
+    solution = _gauss_solve(system, np.concatenate([-gradient, levels]))
+    return solution[:n * d].reshape(n, d), solution[n * d:]
+
+
+def _gauss_solve(matrix: np.ndarray, rhs: np.ndarray) -> np.ndarray:
+    """Gaussian elimination with partial pivoting in the arrays' own precision (numpy's solver is double only)."""
+    m, v = matrix.copy(), rhs.copy()
+    size = v.size
+    for col in range(size):
+        pivot = col + int(np.argmax(np.abs(m[col:, col])))
+        m[[col, pivot]], v[[col, pivot]] = m[[pivot, col]], v[[pivot, col]]
+        for row in range(col + 1, size):
+            factor = m[row, col] / m[col, col]
+            m[row, col:] -= factor * m[col, col:]
+            v[row] -= factor * v[col]
+    x = np.zeros_like(v)
+    for row in range(size - 1, -1, -1):
+        x[row] = (v[row] - m[row, row + 1:] @ x[row + 1:]) / m[row, row]
+    return x
+
+
+def test_a_plan_stuck_at_its_floor_is_answered_and_confirmed():
+    """The single-step game above: the Riccati kernel, whose stationarity cannot fall below its floor,
+    answers its best iterate once it stops improving, and IPOPT from zero confirms it. The plan is the
+    game's optimum solved in extended precision on the answer's active rows (multipliers positive, the
+    other row and every thrust bound slack)."""
+    scenario = _single_step_game()
+    checked = as_scenario(scenario)
+    floors = rounding_floors(game_shape(checked), game_parameters(checked))
+    assert MAX_STATIONARITY_FLOOR < floors.max() < 2 * MAX_STATIONARITY_FLOOR
+    result = core.solve(scenario)
+    assert result.status == "solved", result.message
+    assert result.diagnostics.solver == "riccati-ipm" and "confirmed by ipopt-fallback" in result.message
+    active = [c for c, plane in enumerate(result.hyperplanes) if plane.active_steps]
+    assert len(active) == 2
+    thrusts, multipliers = _extended_precision_plan(scenario, active)
+    assert (multipliers > 0).all()
+    answer = np.array([robot.thrust_n[0] for robot in result.robots])
+    assert np.abs(answer - thrusts.astype(float)).max() <= 1e-6 * np.abs(thrusts).max().astype(float)
+    limits = np.array([robot["max_thrust_n"] for robot in scenario["robots"]])
+    assert (np.abs(answer).max(axis=1) < limits).all()
+    inactive = [c for c in range(3) if c not in active]
+    assert all(result.hyperplanes[c].min_margin_m > 1e-3 for c in inactive)
 
 
 def test_a_confirmed_plan_gives_no_gradient():
@@ -254,7 +346,12 @@ def test_the_check_alone_accepts_up_to_the_capped_floor_and_leaves_the_rest_to_a
     assert not _report([4e-4, 1e-7], [1e-4, 1e-4]).is_optimal()  # beyond its own floor
     beyond = _report([5e-2, 1e-7], [0.7, 0.7])  # above the cap, within the floor
     assert not beyond.is_optimal() and beyond.is_optimal_but_unresolvable() and beyond.unresolvable_robots() == [0]
-    assert not _report([0.9, 1e-7], [0.7, 0.7]).is_optimal_but_unresolvable()  # beyond even the floor
+    # Within the floor's spread (a small multiple: rounding of many components), still a second solver's;
+    # beyond it, nobody's.
+    assert _report([0.9, 1e-7], [0.7, 0.7]).is_optimal_but_unresolvable()
+    assert _report([1.2e-3, 1e-7], [5e-4, 5e-4]).is_optimal_but_unresolvable()  # a floor below the cap, a reading above
+    assert not _report([FLOOR_SPREAD * 0.7 * 1.01, 1e-7], [0.7, 0.7]).is_optimal_but_unresolvable()
+    assert not _report([4e-4, 1e-7], [1e-5, 1e-5]).is_optimal_but_unresolvable()  # the cap is not reached by the spread
     # Every other residual must hold, for the check alone and for a second solver.
     assert not _report([5e-2, 1e-7], [0.7, 0.7], primal=10 * tolerance).is_optimal_but_unresolvable()
     assert not _report([5e-2, 1e-7], [0.7, 0.7], complementarity=10 * tolerance).is_optimal_but_unresolvable()

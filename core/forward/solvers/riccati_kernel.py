@@ -1093,7 +1093,7 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
             _keep(ws)
             status, iterations, converged_at, kept_at = SOLVED, iteration, iteration, iteration
             sharpening, target_floor, least_worst = True, SHARP * TARGET_FLOOR, np.inf
-        elif not sharpening and measure <= STALL_FACTOR and measure < kept_measure:
+        elif not sharpening and (measure <= STALL_FACTOR or (exact and worst <= 1.0)) and measure < kept_measure:
             _keep(ws)
             kept_measure, kept_at = measure, iteration
         if kept_measure < PROGRESS * progress_measure:
