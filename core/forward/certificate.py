@@ -13,8 +13,8 @@ so a 2,000-step horizon costs milliseconds to set up).
 PIQP solves it first: its sparse LDL of the stage-wise KKT system decides a 2,000-step or a
 190-couple LP in about a second, where HiGHS's simplex and interior point (IPX) took over 20 s on
 the long horizons. If PIQP stops without an answer, HiGHS decides under a time limit, its interior
-point and then its dual simplex, each on an even share of the time left; the result says which one
-answered.
+point (without presolve) and then its dual simplex, each on an even share of the time left; the
+result says which one answered.
 """
 
 from __future__ import annotations
@@ -37,7 +37,11 @@ from core.model.game import GameParameters, GameShape
 PIQP_MAX_ITERATIONS = 150
 PIQP_TOLERANCE = 1e-9  # the verdict compares a sum of slacks (metres) with ACCEPTANCE_TOLERANCE = 1e-6
 TIME_LIMIT_S = 30.0
-HIGHS_METHODS = (("highs-ipm", "interior point"), ("highs-ds", "dual simplex"))
+# (method, name, presolve). HiGHS's presolve never finished on a 3-robot LP of 274 steps (60 s, both methods;
+# without it the interior point took 1.9 s), and on 18 other LPs where PIQP stalled it saved the interior
+# point nothing (times within 10%); the dual simplex, second, keeps it (with or without, it failed on 3
+# of those 18, not the same 3).
+HIGHS_METHODS = (("highs-ipm", "interior point", False), ("highs-ds", "dual simplex", True))
 
 
 @dataclass
@@ -86,16 +90,17 @@ def _piqp(cost, equalities, rhs_eq, rows, rhs_ub, bounds) -> tuple[np.ndarray | 
 def _highs(cost, equalities, rhs_eq, rows, rhs_ub, bounds, *, time_limit_s: float) -> tuple[np.ndarray | None, str]:
     """HiGHS's methods in turn, each on an even share of the time left: on LPs where PIQP stalls, one of
     them may stall too (simplex hit 30 s on 5 robots at K = 215, where the interior point took 1.2 s;
-    the interior point took 15.7 s on 6 robots at K = 287, where simplex took 3.0 s)."""
+    the interior point took 15.7 s on 6 robots at K = 287, where simplex took 3.0 s; presolve held both
+    past 60 s on 3 robots at K = 274)."""
     deadline = time.perf_counter() + time_limit_s
     said = []
-    for tried, (method, name) in enumerate(HIGHS_METHODS):
+    for tried, (method, name, presolve) in enumerate(HIGHS_METHODS):
         budget = (deadline - time.perf_counter()) / (len(HIGHS_METHODS) - tried)
         if budget <= 0.0:
             said.append(f"{name}: no time left")
             continue
         result = linprog(cost, A_ub=rows, b_ub=rhs_ub, A_eq=equalities, b_eq=rhs_eq, bounds=bounds, method=method,
-                         options={"time_limit": budget, "presolve": True})
+                         options={"time_limit": budget, "presolve": presolve})
         if result.status == 0 and result.x is not None:
             return result.x, f"{name}: {result.message}"
         said.append(f"{name}: {result.message}")

@@ -180,15 +180,32 @@ def _stalling_lp_scenario(n_robots: int, dt_s: float, steps: int, rate: float, r
     return scenario
 
 
+def _presolve_holding_scenario() -> dict:
+    """A random scenario whose phase-1 LP (3 robots, 274 steps) stalls PIQP and held HiGHS's presolve past
+    60 s with either method; without presolve its interior point decides in about 2 s."""
+    robots = [(1.5966606345724692, [76.84301689611242, -5.546989597702697]),
+              (2.934100884838565, [-150.10836204959273, 186.10050954432586]),
+              (3.104026628787251, [-65.82961909553113, -79.05225142716647])]
+    planes = [(0, 1, -0.017155080017509296, 23.18435898082403), (0, 2, 0.0041522902957109795, 11.247576555239146),
+              (1, 2, -0.03503930558568713, 22.544791550103565)]
+    return {"name": "presolve-holds", "dims": 2, "dt_s": 3.262307509782273, "steps": 274,
+            "cost": {"goal_cost": "running", "goal_weight": 71.33466400180235},
+            "robots": [{"id": f"r{i + 1}", "mass_kg": 100.0, "max_thrust_n": thrust, "control_weight": 1.084707158487665e-05,
+                        "position_m": start, "velocity_m_s": [0.0, 0.0], "goal_m": [-start[0], -start[1]]}
+                       for i, (thrust, start) in enumerate(robots)],
+            "hyperplanes": [{"ego": f"r{ego + 1}", "obstacle": f"r{obstacle + 1}", "rotation_rate_rad_s": rate,
+                             "koz_radius_m": radius} for ego, obstacle, rate, radius in planes]}
+
+
 @pytest.mark.parametrize("scenario", [
     _stalling_lp_scenario(5, 6.0, 215, 0.0291, 38.2, "terminal", 2.885, 6.336, 3.9),
     _stalling_lp_scenario(3, 2.81, 236, -0.0401, 23.1, "running", 0.00474, 1.378e-6, 4.18),
-], ids=["simplex-times-out", "simplex-not-set"])
+    _presolve_holding_scenario(),
+], ids=["simplex-times-out", "simplex-not-set", "presolve-holds"])
 def test_a_phase_one_lp_that_stalls_piqp_and_simplex_is_decided_by_the_interior_point(scenario):
-    """Before, both ended 'failed' ("the feasibility certificate did not decide"). HiGHS's interior point
-    decides them in about a second; PIQP, given 3000 iterations and more preconditioning, agrees."""
-    import piqp
-    import scipy.sparse as sp
+    """Before, each ended 'failed' ("the feasibility certificate did not decide"). HiGHS's interior point
+    decides them in seconds; HiGHS's dual simplex, without presolve, from its own start, agrees."""
+    from scipy.optimize import linprog
 
     from core.forward import certificate
     from core.model.scenario import as_scenario, game_parameters, game_shape
@@ -199,12 +216,9 @@ def test_a_phase_one_lp_that_stalls_piqp_and_simplex_is_decided_by_the_interior_
     assert decided.success and decided.solver == "highs" and decided.detail.startswith("PIQP stopped")
     assert "interior point: Optimization terminated successfully" in decided.detail
     cost, equalities, rhs_eq, rows, rhs_ub, bounds = certificate._lp(shape, params)
-    patient = piqp.SparseSolver()
-    patient.settings.eps_abs = patient.settings.eps_rel = certificate.PIQP_TOLERANCE
-    patient.settings.max_iter, patient.settings.preconditioner_iter = 3000, 20
-    patient.setup(P=sp.csc_matrix((cost.size, cost.size)), c=cost, A=equalities.tocsc(), b=rhs_eq, G=rows.tocsc(),
-                  h_u=rhs_ub, h_l=np.full(rhs_ub.size, -np.inf), x_l=bounds[:, 0], x_u=bounds[:, 1])
-    assert patient.solve() == piqp.PIQP_SOLVED
-    assert decided.total_violation_m == pytest.approx(patient.result.info.primal_obj, abs=1e-5)
+    simplex = linprog(cost, A_ub=rows, b_ub=rhs_ub, A_eq=equalities, b_eq=rhs_eq, bounds=bounds, method="highs-ds",
+                      options={"presolve": False, "time_limit": 60.0})
+    assert simplex.status == 0
+    assert decided.total_violation_m == pytest.approx(simplex.fun, abs=1e-5)
     result = core.solve(scenario)
     assert result.status == "infeasible" and result.violations
