@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import core
+from benchmarks.naive_opti import solve_with_opti
 from core.errors import ForwardSolveError, SolverFaultError
 from core.forward.acceptance import ACCEPTANCE_TOLERANCE, KKTReport
 from core.forward.conditioning import FLOOR_SPREAD, MAX_STATIONARITY_FLOOR, goal_conditioning, rounding_floors
@@ -238,12 +239,41 @@ def test_a_confirmed_plan_gives_no_gradient():
         equilibrium_sensitivity(outcome.equilibrium, slice(None))
 
 
-def test_a_plan_the_check_cannot_judge_is_refused_when_no_second_family_agrees():
-    """The same horizon with the paper's rotation rate (6 rad a step, sampled as -0.28): the Riccati
-    interior point stops, PIQP runs out of iterations, and IPOPT's answer from zero has no second opinion:
-    'failed', naming the robot, the floor and the remedy."""
+def test_a_long_step_plan_with_the_papers_rotation_is_answered_by_the_square_root_sweep():
+    """The same horizon with the paper's rotation rate (6 rad a step, sampled as -0.28): there a row's
+    barrier weight reached 1.6e10 against a value Hessian of ~1e-5, rounding left M - g'g negative, and
+    the classical sweep's gains blew up; the square-root sweep keeps P positive semidefinite and answers.
+    Its objective is IPOPT's (the Opti formulation, exact bounds) to 1e-8."""
     scenario = paper_scenario()
     scenario.update(dt_s=400.0)
+    result = core.solve(scenario)
+    assert result.status == "solved", result.message
+    assert result.diagnostics.solver == "riccati-ipm"
+    objective, _, success = solve_with_opti(as_scenario(scenario), ipopt_options={"tol": 1e-12, "bound_relax_factor": 0.0})
+    assert success and result.diagnostics.objective == pytest.approx(objective, rel=1e-8)
+    # 6.0 rad a step is what the steps see as -0.28: the note says so.
+    assert "couple r1-r2: its hyperplane turns rotation_rate_rad_s * dt_s = 6.00 rad a step, which the steps sample as -0.28" \
+        in " ".join(result.diagnostics.notes)
+
+
+def _beyond_double_precision() -> dict:
+    """Found by random scenarios: two robots, 182 steps of 31 s, goal_weight / control_weight 2.7e8. Robot r1's
+    goal curvature in its thrusts is 6e17 times the thrusts' own: rounding alone reads 66 times its thrust terms."""
+    robots = [("r1", 0.7047115302421932, [144.9397890091203, 9.08463480635339]),
+              ("r2", 1.4080645620066752, [-57.17343494512849, 7.85178106420402])]
+    return {"name": "beyond-double", "dims": 2, "dt_s": 30.68272167646096, "steps": 182,
+            "cost": {"goal_cost": "terminal", "goal_weight": 291.1216736890401},
+            "robots": [{"id": name, "mass_kg": 100.0, "max_thrust_n": thrust, "control_weight": 1.0702701391603932e-06,
+                        "position_m": start, "velocity_m_s": [0.0, 0.0], "goal_m": [-start[0], -start[1]]}
+                       for name, thrust, start in robots],
+            "hyperplanes": [{"ego": "r1", "obstacle": "r2", "rotation_rate_rad_s": -0.012654213954372343,
+                             "koz_radius_m": 13.541189421058018}]}
+
+
+def test_a_plan_the_check_cannot_judge_is_refused_when_no_second_family_agrees():
+    """Above: the Riccati interior point runs out of iterations, and IPOPT's answer from zero has no second
+    opinion that agrees: 'failed', naming the robot, the floor and the remedy."""
+    scenario = _beyond_double_precision()
     checked = as_scenario(scenario)
     kappa = goal_conditioning(game_shape(checked), game_parameters(checked))
     result = core.solve(scenario)
@@ -252,9 +282,6 @@ def test_a_plan_the_check_cannot_judge_is_refused_when_no_second_family_agrees()
     assert f"robot r1's goal curvature in its thrusts is {kappa[0]:.1e}" in result.message
     assert "no second solver family confirmed a plan" in result.message
     assert "lower goal_weight or raise control_weight" in result.message
-    # 6.0 rad a step is what the steps see as -0.28: the note says so.
-    assert "couple r1-r2: its hyperplane turns rotation_rate_rad_s * dt_s = 6.00 rad a step, which the steps sample as -0.28" \
-        in " ".join(result.diagnostics.notes)
     assert len(result.message.encode()) <= 2048
 
 

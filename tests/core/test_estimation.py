@@ -104,10 +104,11 @@ def test_a_fit_far_above_the_given_noise_is_a_poor_fit_without_intervals():
     assert honest.status == "converged" and honest.diagnostics.noise.fit_p_value > 1e-3
 
 
-@pytest.mark.parametrize("seed, method", [(349058842, "likelihood_ratio"), (4214376376, "gauss_newton")])
+@pytest.mark.parametrize("seed, method", [(349058842, "likelihood_ratio"), (2179225778, "gauss_newton")])
 def test_rho_s_interval_stays_inside_its_domain_at_high_noise(seed, method):
-    """Two of the calibration study's sigma = 20 trials whose rho interval reached below zero (-5.4 and -13.9 m),
-    one by each method: the interval is cut at the domain's edge and still holds the truth."""
+    """Two of the calibration study's sigma = 20 trials whose rho interval reached below zero, one by each
+    method (Gauss-Newton where the valley's slices cannot carry a likelihood-ratio set): the interval is
+    cut at the domain's edge and still holds the truth."""
     result = core.learn(paper_request(observation_of(paper_scenario(), noise_m=20.0, seed=seed)))
     assert result.status == "converged" and result.diagnostics.interval_method == method
     low, high = result.hyperplanes[0].koz_radius_ci95

@@ -82,31 +82,21 @@ def test_the_fast_path_answers_long_horizons(steps, rotation_rate):
 # horizons (768, 771, 772, 936, 943, 1441, 1520-1526 even, 1605, 1607, 1612) where the kernel once
 # stopped with a non-finite Newton step: a step pushed to within 1e-8 of the boundary let one slack fall
 # ~5000x, until its barrier term outgrew the value Hessians' precision. Every K = 1..2000, with the
-# rotating plane and with a fixed one, is now answered by the fast path.
+# rotating plane and with a fixed one, is now answered by the fast path. K = 1946: the classical sweep lost
+# positive semidefiniteness and stopped (IPOPT answered); the square-root sweep answers. K = 1361: the
+# classical sweep's answer was 3.4e-6 above IPOPT's objective, the square-root sweep's is 1.1e-7 above; so
+# at K = 1698, 1864 and 1947 (1.4e-5, 3.2e-6 and 2.8e-6 above before, held to 3e-5 then; now 3.0e-7,
+# 1.8e-7 and 1.5e-7), where a KKT residual within the classical sweep's rounding did not pin the objective.
 SWEEP = ([(k, ROTATING) for k in range(76, 94)]
-         + [(k, ROTATING) for k in (150, 165, 178, 191, 229, 300, 439, 768, 936, 1000, 1520, 2000)]
+         + [(k, ROTATING) for k in (150, 165, 178, 191, 229, 300, 439, 768, 936, 1000, 1361, 1520, 1698, 1864, 1946,
+                                    1947, 2000)]
          + [(k, FIXED) for k in (76, 88, 300, 785, 873, 1000, 1294)])
-# On long, flat horizons a KKT residual within the stationarity floor does not pin the objective to
-# 1e-6, and where it lands depends on the CPU (the same code, another machine's rounding). These three
-# answers pass the check above IPOPT's objective with exact bounds (bound_relax_factor 0, which moves
-# IPOPT's own by ~1e-7 at most) by, on an AMD EPYC and on the machine before it: K = 1698 1.4e-5
-# (119.79926 against 119.79760; positions 0.84 m apart) and within 1e-6; K = 1864 3.2e-6 and 6.3e-6;
-# K = 1947 2.8e-6 and 4.6e-7. They are held to LONG_FLAT_RTOL; a sample of 36 horizons from 300 to
-# 2000 found the objective within 1e-6 at all but one, and up to ~1e-5 above at some others.
-LONG_FLAT = [(1698, ROTATING), (1864, ROTATING), (1947, ROTATING)]
-LONG_FLAT_RTOL = 3e-5
 
 
 @pytest.mark.reliability
 @pytest.mark.parametrize("steps, rotation_rate", SWEEP, ids=_ids(SWEEP))
 def test_the_fast_path_answers_a_sweep_of_horizons(steps, rotation_rate):
     _assert_the_fast_path_answers(steps, rotation_rate)
-
-
-@pytest.mark.reliability
-@pytest.mark.parametrize("steps, rotation_rate", LONG_FLAT, ids=_ids(LONG_FLAT))
-def test_long_flat_horizons_answer_near_the_optimum(steps, rotation_rate):
-    _assert_the_fast_path_answers(steps, rotation_rate, objective_rtol=LONG_FLAT_RTOL)
 
 
 # IPOPT at K = 1000 and 2000 takes ~80 s: a long check, run by .ci/run after the everyday suite.

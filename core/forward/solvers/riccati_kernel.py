@@ -148,6 +148,9 @@ Workspace = namedtuple("Workspace", (
     "dx", "du", "ds_h", "dl_h", "ds_lo", "dl_lo", "ds_hi", "dl_hi", "dy", "cx", "cu",
     # per robot: its thrust terms' scale, and stationarity and complementarity of its bounds
     "robot_scale", "robot_dual", "robot_gap",
+    # the square-root factorization (_factorize_root): the stacked matrix it triangularizes, a Householder
+    # vector, a row being folded into the value Hessian's factor; mode[0] = 1 once it is in use
+    "stacked", "reflector", "fold", "mode",
     # the converged iterate, kept while sharpening
     "kept_x", "kept_u", "kept_h", "kept_lo", "kept_hi",
     # the direction before a centrality corrector, back if the corrector does not lengthen the step
@@ -163,18 +166,22 @@ def _cholesky(matrix, floors, factors, k):
 
     Every pivot of D + M (D diagonal positive, M positive semidefinite) is at least D_ii, so the
     pivots are floored at ``floors`` = diag(R~): late in the iterations the barrier terms of active
-    rows reach ~1/mu and rounding in P can otherwise push a pivot of a nearly free thrust below zero.
+    rows reach ~1/mu and rounding in P can otherwise push a pivot of a nearly free thrust below zero. Returns
+    whether one was floored.
     """
     n = matrix.shape[0]
+    floored = False
     for i in range(n):
         for j in range(i + 1):
             acc = matrix[i, j]
             for m in range(j):
                 acc -= factors[k, i, m] * factors[k, j, m]
             if i == j:
+                floored = floored or acc < floors[i]
                 factors[k, i, i] = 1.0 / np.sqrt(max(acc, floors[i]))
             else:
                 factors[k, i, j] = acc * factors[k, j, j]
+    return floored
 
 
 @_inlined
@@ -252,6 +259,8 @@ def _allocate(steps, n_x, n_u, n_c, n_robots):
         ds_lo=np.zeros(controls), dl_lo=np.zeros(controls), ds_hi=np.zeros(controls), dl_hi=np.zeros(controls),
         dy=np.zeros((steps + 2, n_x)), cx=np.zeros(states), cu=np.zeros(controls),
         robot_scale=np.zeros(n_robots), robot_dual=np.zeros(n_robots), robot_gap=np.zeros(n_robots),
+        stacked=np.zeros((n_u + n_x, n_u + n_x)), reflector=np.zeros(n_u + n_x), fold=np.zeros(n_x),
+        mode=np.zeros(1, dtype=np.int64),
         kept_x=np.zeros(states), kept_u=np.zeros(controls), kept_h=np.zeros(rows), kept_lo=np.zeros(controls),
         kept_hi=np.zeros(controls),
         saved_dx=np.zeros(states), saved_du=np.zeros(controls), saved_ds_h=np.zeros(rows), saved_dl_h=np.zeros(rows),
@@ -496,6 +505,7 @@ def _factorize(data, ws, nxr, d, fleet):
             p[i, c] = 0.0
     _add_stage_hessian(p, steps, q_diag, couples, normals, sigma_h, nxr)
     many = n_u >= BLAS_FROM_CONTROLS
+    lost = False
     for k in range(steps - 1, -1, -1):
         # bp = B'P (n_u, n_x): row r*d+j is sum_m b[r, m, j] P[r*nxr + m, :] (P symmetric). For many thrusts
         # straight into gains[k], which the triangular solve below turns into g in place.
@@ -528,6 +538,7 @@ def _factorize(data, ws, nxr, d, fleet):
             factored = cholesky_lower(data.blas[POTRF], huu)
             for i in range(n_u):
                 factored = factored and huu[i, i] * huu[i, i] >= floors[i]
+            lost = lost or not factored
             if factored:
                 for i in range(n_u):
                     for c in range(i):
@@ -546,7 +557,7 @@ def _factorize(data, ws, nxr, d, fleet):
             # gains[k] <- L^-1 B'P by BLAS's triangular solve, on L with its true diagonal in huu's lower triangle.
             solve_lower(data.blas[TRSM], huu, gains[k])
         else:
-            _cholesky(huu, floors, factors, k)
+            lost = _cholesky(huu, floors, factors, k) or lost
             # gains[k] <- L^-1 B'P: by substitution, row by row.
             for i in range(n_u):
                 for c in range(n_x):
@@ -570,6 +581,7 @@ def _factorize(data, ws, nxr, d, fleet):
                     for c in range(i + 1):
                         p[i, c] -= coefficient * gains[k, m, c]
         for i in range(n_x):
+            lost = lost or p[i, i] < 0.0
             for c in range(i):
                 p[c, i] = p[i, c]
         # t = (M - g'g) A, block column by block column (A is block diagonal): for many thrusts one product
@@ -600,6 +612,149 @@ def _factorize(data, ws, nxr, d, fleet):
             for c in range(i):
                 p[c, i] = p[i, c]
         _add_stage_hessian(p, k, q_diag, couples, normals, sigma_h, nxr)
+    return lost
+
+
+@_internal
+def _factorize_root(data, ws, nxr, d, fleet):
+    """The same backward sweep on a square root of the value Hessian, P = F'F, F upper triangular.
+
+    Per step, one QR factorization of the stacked matrix [[D^1/2, 0], [F B, F A]] (D = diag(R~), the
+    thrusts' own curvature with their bounds' barrier terms) gives [[L', G], [0, F~]] with L L' = H_uu,
+    G = L^-1 B'PA and F~'F~ = A'(M - g'g)A; the stage's own Hessian (the goal's diagonal and each
+    hyperplane row's sigma a a') is folded into F~ by Givens rotations, row by row. No difference of
+    large terms is formed, so P stays positive semidefinite whatever the barrier weights: in the
+    classical sweep, rows whose sigma is ~1e10 times the rest of P left M - g'g negative by rounding,
+    the floored pivots then blew the gains up, and P overflowed within a few hundred steps.
+
+    It stores G = gA (not g) in gains, which _solve_step reads when mode[0] is set; it costs about
+    twice the classical sweep, which is why it runs only once that has lost precision.
+    """
+    a, b, q_diag, r_diag, couples, normals = data.a, data.b, data.q_diag, data.r_diag, data.couples, data.normals
+    sigma_h, sigma_lo, sigma_hi = ws.sigma_h, ws.sigma_lo, ws.sigma_hi
+    gains, factors, f, stacked, reflector, fold = ws.gains, ws.factors, ws.hessian, ws.stacked, ws.reflector, ws.fold
+    steps = q_diag.shape[0] - 1
+    n_robots = _fleet_size(fleet, b)
+    n_x, n_u = n_robots * nxr, n_robots * d
+    size = n_u + n_x
+    for i in range(n_x):
+        for c in range(n_x):
+            f[i, c] = 0.0
+    _fold_stage_hessian(f, fold, steps, q_diag, couples, normals, sigma_h, nxr)
+    for k in range(steps - 1, -1, -1):
+        for i in range(size):
+            for c in range(size):
+                stacked[i, c] = 0.0
+        for i in range(n_u):
+            stacked[i, i] = np.sqrt(r_diag[i] + sigma_lo[k, i] + sigma_hi[k, i])
+        # F B and F A below it (B and A block diagonal by robot; F upper triangular).
+        for i in range(n_x):
+            for r in range(n_robots):
+                o = r * nxr
+                for j in range(d):
+                    acc = 0.0
+                    for m in range(nxr):
+                        acc += f[i, o + m] * b[r, m, j]
+                    stacked[n_u + i, r * d + j] = acc
+                for j in range(nxr):
+                    acc = 0.0
+                    for m in range(nxr):
+                        acc += f[i, o + m] * a[m, j]
+                    stacked[n_u + i, n_u + o + j] = acc
+        _householder_triangularize(stacked, reflector, size)
+        for i in range(n_u):
+            for c in range(i):
+                factors[k, i, c] = stacked[c, i]
+            factors[k, i, i] = 1.0 / stacked[i, i]
+            for c in range(n_x):
+                gains[k, i, c] = stacked[i, n_u + c]
+        if k == 0:
+            break
+        for i in range(n_x):
+            for c in range(n_x):
+                f[i, c] = stacked[n_u + i, n_u + c] if c >= i else 0.0
+        _fold_stage_hessian(f, fold, k, q_diag, couples, normals, sigma_h, nxr)
+
+
+@_internal
+def _householder_triangularize(matrix, reflector, size):
+    """matrix (size x size) <- R of its QR factorization, in place, with R's diagonal made nonnegative (so
+    that R's leading block is the transposed Cholesky factor)."""
+    for j in range(size):
+        norm = 0.0
+        for i in range(j, size):
+            norm = max(norm, abs(matrix[i, j]))
+        if norm == 0.0:
+            continue
+        # Scaled by the column's largest entry, so that squares neither overflow nor underflow.
+        length = 0.0
+        for i in range(j, size):
+            reflector[i] = matrix[i, j] / norm
+            length += reflector[i] * reflector[i]
+        length = np.sqrt(length)
+        alpha = -length if reflector[j] > 0.0 else length
+        reflector[j] -= alpha
+        squared = 0.0
+        for i in range(j, size):
+            squared += reflector[i] * reflector[i]
+        if squared == 0.0:
+            continue
+        for c in range(j + 1, size):
+            acc = 0.0
+            for i in range(j, size):
+                acc += reflector[i] * matrix[i, c]
+            acc *= 2.0 / squared
+            for i in range(j, size):
+                matrix[i, c] -= acc * reflector[i]
+        matrix[j, j] = alpha * norm
+        for i in range(j + 1, size):
+            matrix[i, j] = 0.0
+    for j in range(size):
+        if matrix[j, j] < 0.0:
+            for c in range(j, size):
+                matrix[j, c] = -matrix[j, c]
+
+
+@_internal
+def _fold_stage_hessian(f, fold, k, q_diag, couples, normals, sigma_h, nxr):
+    """F <- the upper triangular factor of F'F + diag(q_k) + sum_c sigma_c a_c a_c' (see _add_stage_hessian),
+    each term a row w (sqrt(q_i) e_i, or sqrt(sigma_c) a_c) folded in by Givens rotations."""
+    n_x = f.shape[0]
+    for i in range(n_x):
+        if q_diag[k, i] > 0.0:
+            for c in range(n_x):
+                fold[c] = 0.0
+            fold[i] = np.sqrt(q_diag[k, i])
+            _fold_row(f, fold, i)
+    for c in range(couples.shape[0]):
+        if sigma_h[k, c] > 0.0:
+            for i in range(n_x):
+                fold[i] = 0.0
+            ego, obstacle = couples[c, 0] * nxr, couples[c, 1] * nxr
+            weight = np.sqrt(sigma_h[k, c])
+            for j in range(2):
+                fold[ego + j] += weight * normals[k, c, j]
+                fold[obstacle + j] -= weight * normals[k, c, j]
+            _fold_row(f, fold, min(ego, obstacle))
+
+
+@_inlined
+def _fold_row(f, fold, first):
+    """Rotate the row ``fold`` (zero before ``first``) into the upper triangular f: f'f += fold fold'."""
+    n_x = f.shape[0]
+    for i in range(first, n_x):
+        w = fold[i]
+        if w == 0.0:
+            continue
+        pivot = f[i, i]
+        radius = np.hypot(pivot, w)
+        cosine, sine = pivot / radius, w / radius
+        f[i, i] = radius
+        fold[i] = 0.0
+        for c in range(i + 1, n_x):
+            upper, lower = f[i, c], fold[c]
+            f[i, c] = cosine * upper + sine * lower
+            fold[c] = cosine * lower - sine * upper
 
 
 @_internal
@@ -746,6 +901,7 @@ def _solve_step(data, ws, dx, du, nxr, d, fleet):
     n_robots = _fleet_size(fleet, b)
     steps, n_x, n_u = q_rhs.shape[0] - 1, n_robots * nxr, n_robots * d
     many = n_u >= BLAS_FROM_CONTROLS
+    root = ws.mode[0] == 1
     for c in range(n_x):
         linear[c] = q_rhs[steps, c]
     for k in range(steps - 1, -1, -1):
@@ -761,7 +917,20 @@ def _solve_step(data, ws, dx, du, nxr, d, fleet):
             for j in range(i):
                 acc -= factors[k, i, j] * feedforward[k, j]
             feedforward[k, i] = acc * factors[k, i, i]
-        if k >= 1:  # p_k = q_k + A'(p_{k+1} - g' v)
+        if k >= 1 and root:  # p_k = q_k + A' p_{k+1} - G' v, G = gA
+            for o in range(0, n_x, nxr):
+                for i in range(nxr):
+                    acc = q_rhs[k, o + i]
+                    for m in range(nxr):
+                        acc += a[m, i] * linear[o + m]
+                    predicted[o + i] = acc
+            for i in range(n_u):
+                coefficient = feedforward[k, i]
+                for c in range(n_x):
+                    predicted[c] -= coefficient * gains[k, i, c]
+            for c in range(n_x):
+                linear[c] = predicted[c]
+        elif k >= 1:  # p_k = q_k + A'(p_{k+1} - g' v)
             if many:
                 add_transposed_product(data.blas[GEMV], -1.0, gains[k], feedforward[k], linear)
             else:
@@ -781,8 +950,14 @@ def _solve_step(data, ws, dx, du, nxr, d, fleet):
         dx[0, c] = 0.0
     for k in range(steps):
         _transition(a, dx, k, predicted, nxr)
-        # du = -L'^-1 (g A dx_k + v), from the last row up.
-        if many:
+        # du = -L'^-1 (g A dx_k + v), from the last row up (G dx_k for g A dx_k in root mode).
+        if root:
+            for i in range(n_u):
+                acc = feedforward[k, i]
+                for c in range(n_x):
+                    acc += gains[k, i, c] * dx[k, c]
+                du[k, i] = acc
+        elif many:
             for i in range(n_u):
                 du[k, i] = feedforward[k, i]
             add_product(data.blas[GEMV], 1.0, gains[k], predicted, du[k])
@@ -1109,7 +1284,11 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
             break
 
         _barrier_weights(ws)
-        _factorize(data, ws, nxr, d, fleet)
+        # Once rounding has broken the classical sweep, the square-root one serves the rest of the solve.
+        if ws.mode[0] == 0 and _factorize(data, ws, nxr, d, fleet):
+            ws.mode[0] = 1
+        if ws.mode[0] == 1:
+            _factorize_root(data, ws, nxr, d, fleet)
         # Predictor (affine scaling, target mu = 0), then the corrector on the same factorization.
         finite, _ = _direction(data, ws, False, 0.0, 0.0, 0.0, nxr, d, fleet)
         if finite:
