@@ -64,6 +64,9 @@ FLOOR_FACTOR = 1.0
 # independent KKT check has the last word. So it does when only stationarity is left, evaluated exactly,
 # and the best iterate has not been bettered by a factor PROGRESS in STAGNANT_ITERATIONS: paper horizons
 # whose exact stationarity sat at 16-340x its tolerance spent ~90 iterations there (K = 756: 120 in all).
+# There an iterate counts whatever its stationarity: where rounding in the goal pull swamps the thrust
+# terms (a single 215 s step, goal 1e8 times the thrusts' weight) stationarity stays ~1e-3 however long
+# the kernel runs, and only a second solver can judge the answer (core/forward/pipeline.py).
 STALL_FACTOR, BLOCKED_STEP, STAGNANT_ITERATIONS = 1e3, 0.1, 8
 # Each kind of complementarity (hyperplane rows, thrust bounds) is driven towards its own target no
 # lower than TARGET_FLOOR times its tolerance: further down, the barrier terms ~lam^2/(s*lam) only
@@ -139,8 +142,9 @@ Workspace = namedtuple("Workspace", (
     "x", "u", "y", "y_high", "y_low", "s_h", "lam_h", "s_lo", "lam_lo", "s_hi", "lam_hi",
     # residuals of stationarity in u and of the inequality rows; barrier weights lam/s
     "r_u", "r_h", "r_lo", "r_hi", "sigma_h", "sigma_lo", "sigma_hi",
-    # the factorization: per step L^-1 B'P_{k+1} and the Cholesky factor L of H_uu; the value
-    # Hessian being swept and its scratch, B'P and H_uu, the pivots' floors and H_uu's diagonal
+    # the factorization: per step L^-1 B'P_{k+1} (the square-root sweep's L^-1 B'P_{k+1} A) and the
+    # Cholesky factor L of H_uu; the value Hessian being swept (or its square root) and its scratch,
+    # B'P and H_uu, the pivots' floors and H_uu's diagonal
     "gains", "factors", "hessian", "scratch", "bp", "huu", "floors", "pivots",
     # the right-hand side: complementarity residuals c and the reduced gradients; the sweep's vectors
     "c_h", "c_lo", "c_hi", "q_rhs", "r_rhs", "linear", "feedforward", "predicted",
@@ -177,7 +181,7 @@ def _cholesky(matrix, floors, factors, k):
             for m in range(j):
                 acc -= factors[k, i, m] * factors[k, j, m]
             if i == j:
-                floored = floored or acc < floors[i]
+                floored = floored or not acc >= floors[i]
                 factors[k, i, i] = 1.0 / np.sqrt(max(acc, floors[i]))
             else:
                 factors[k, i, j] = acc * factors[k, j, j]
@@ -581,7 +585,7 @@ def _factorize(data, ws, nxr, d, fleet):
                     for c in range(i + 1):
                         p[i, c] -= coefficient * gains[k, m, c]
         for i in range(n_x):
-            lost = lost or p[i, i] < 0.0
+            lost = lost or not p[i, i] >= 0.0  # NaN too: the square-root sweep starts afresh
             for c in range(i):
                 p[c, i] = p[i, c]
         # t = (M - g'g) A, block column by block column (A is block diagonal): for many thrusts one product
@@ -1300,7 +1304,7 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
         alpha = _step_length(ws) if finite else 0.0
         if finite:
             alpha = _centre(data, ws, alpha, target_h, target_u, nxr, d, fleet)
-        if not finite or (kept_at >= 0 and alpha < BLOCKED_STEP):
+        if not finite or (kept_at >= 0 and kept_measure <= STALL_FACTOR and alpha < BLOCKED_STEP):
             # The barrier terms (~1/mu) outgrew double precision (a non-finite or blocked step).
             status, iterations = NUMERICAL_FAILURE, iteration
             break
