@@ -921,23 +921,10 @@ def _solve_step(data, ws, dx, du, nxr, d, fleet):
             for j in range(i):
                 acc -= factors[k, i, j] * feedforward[k, j]
             feedforward[k, i] = acc * factors[k, i, i]
-        if k >= 1 and root:  # p_k = q_k + A' p_{k+1} - G' v, G = gA
-            for o in range(0, n_x, nxr):
-                for i in range(nxr):
-                    acc = q_rhs[k, o + i]
-                    for m in range(nxr):
-                        acc += a[m, i] * linear[o + m]
-                    predicted[o + i] = acc
-            for i in range(n_u):
-                coefficient = feedforward[k, i]
-                for c in range(n_x):
-                    predicted[c] -= coefficient * gains[k, i, c]
-            for c in range(n_x):
-                linear[c] = predicted[c]
-        elif k >= 1:  # p_k = q_k + A'(p_{k+1} - g' v)
-            if many:
+        if k >= 1:  # p_k = q_k + A'(p_{k+1} - g' v); in root mode q_k + A' p_{k+1} - G' v, G = gA
+            if many and not root:
                 add_transposed_product(data.blas[GEMV], -1.0, gains[k], feedforward[k], linear)
-            else:
+            elif not root:
                 for i in range(n_u):
                     coefficient = feedforward[k, i]
                     for c in range(n_x):
@@ -948,6 +935,11 @@ def _solve_step(data, ws, dx, du, nxr, d, fleet):
                     for m in range(nxr):
                         acc += a[m, i] * linear[o + m]
                     predicted[o + i] = acc
+            if root:
+                for i in range(n_u):
+                    coefficient = feedforward[k, i]
+                    for c in range(n_x):
+                        predicted[c] -= coefficient * gains[k, i, c]
             for c in range(n_x):
                 linear[c] = predicted[c]
     for c in range(n_x):
