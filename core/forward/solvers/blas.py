@@ -17,6 +17,8 @@ Fortran, its own transpose: each wrapper says what that makes of its operands.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from llvmlite import ir
 from numba import njit, types
@@ -26,8 +28,10 @@ from numba.extending import get_cython_function_address, intrinsic
 SYRK, TRSM, GEMV, POTRF = 0, 1, 2, 3
 
 
+@functools.cache
 def routines() -> np.ndarray:
-    """The routines' addresses in this process, in the order SYRK, TRSM, GEMV, POTRF."""
+    """The routines' addresses in this process, in the order SYRK, TRSM, GEMV, POTRF (looked up once;
+    the array is shared, so callers must not write to it)."""
     return np.array([get_cython_function_address("scipy.linalg.cython_blas", "dsyrk"),
                      get_cython_function_address("scipy.linalg.cython_blas", "dtrsm"),
                      get_cython_function_address("scipy.linalg.cython_blas", "dgemv"),

@@ -94,18 +94,13 @@ def _solve_compiled(shape: GameShape, params: GameParameters, for_sensitivities:
         *answer, iterations, status = kernel(a_scaled, b_scaled, drift, x0, q_diag, r_diag, couples, normals, offsets,
                                              u_max, TOLERANCE, DUAL_TOLERANCE, MAX_ITER,
                                              SHARPENING_ITERATIONS if for_sensitivities else ANSWER_SHARPENING_ITERATIONS,
-                                             _blas_routines())
+                                             blas.routines())
     z, lam_a, lam_x, objective = _template_layout(*answer, state_scale, control_scale, q_diag, r_diag, scales.cost)
     return QPSolution(
         z=z, lam_a=lam_a, lam_x=lam_x, objective=objective,
         status=_STATUS[status], solver="riccati-ipm",
         iterations=int(iterations), solve_ms=(time.perf_counter() - start) * 1e3,
     )
-
-
-@functools.cache
-def _blas_routines() -> np.ndarray:
-    return blas.routines()
 
 
 @functools.cache

@@ -189,6 +189,16 @@ def _cholesky(matrix, floors, factors, k):
 
 
 @_inlined
+def _copy_factor(source, target):
+    """A lower triangular factor's strict lower triangle from source into target, with its diagonal
+    inverted: between LAPACK's layout (the true diagonal) and the kernel's (1/L_ii, see _cholesky)."""
+    for i in range(source.shape[0]):
+        for c in range(i):
+            target[i, c] = source[i, c]
+        target[i, i] = 1.0 / source[i, i]
+
+
+@_inlined
 def _max_step(values, steps, alpha):
     """Largest alpha' <= alpha keeping values + alpha'*steps >= 0."""
     for i in range(values.shape[0]):
@@ -544,20 +554,14 @@ def _factorize(data, ws, nxr, d, fleet):
                 factored = factored and huu[i, i] * huu[i, i] >= floors[i]
             lost = lost or not factored
             if factored:
-                for i in range(n_u):
-                    for c in range(i):
-                        factors[k, i, c] = huu[i, c]
-                    factors[k, i, i] = 1.0 / huu[i, i]
+                _copy_factor(huu, factors[k])
             else:
                 for i in range(n_u):
                     for c in range(i):
                         huu[i, c] = huu[c, i]
                     huu[i, i] = pivots[i]
                 _cholesky(huu, floors, factors, k)
-                for i in range(n_u):
-                    for c in range(i):
-                        huu[i, c] = factors[k, i, c]
-                    huu[i, i] = 1.0 / factors[k, i, i]
+                _copy_factor(factors[k], huu)
             # gains[k] <- L^-1 B'P by BLAS's triangular solve, on L with its true diagonal in huu's lower triangle.
             solve_lower(data.blas[TRSM], huu, gains[k])
         else:
