@@ -12,7 +12,6 @@ from decimal import Decimal, getcontext
 import numpy as np
 
 from core.experiments.setups import paper_scenario, reference_scenario
-from core.forward.scaling import physical_scales
 from core.forward.solvers import blas, riccati_ipm
 from core.forward.solvers import riccati_kernel as kernel
 from core.model.scenario import as_scenario, game_parameters, game_shape
@@ -23,15 +22,8 @@ NXR, D = 4, 2  # planar robots
 
 def _stage_data(scenario: dict):
     checked = as_scenario(scenario)
-    shape, params = game_shape(checked), game_parameters(checked)
-    scales = physical_scales(shape, params)
-    couples = np.array(shape.couples, dtype=np.int64).reshape(-1, 2)
-    arrays = [np.ascontiguousarray(a, dtype=float) for a in (
-        params.state_matrix, params.input_matrices, params.initial_states, params.goals, params.goal_weight,
-        params.control_weight, params.max_thrust)]
-    a, b, drift, x0, q, r, normals, offsets, u_max, _, _ = riccati_ipm._stage_problem(
-        *arrays, couples, np.asarray(params.rotation_rate, dtype=float), np.asarray(params.koz_radius, dtype=float),
-        float(params.dt_s), shape.steps, shape.goal_cost == "running", scales.travel_m, scales.speed_m_s, scales.cost)
+    problem, couples, _ = riccati_ipm.stage_problem(game_shape(checked), game_parameters(checked))
+    a, b, drift, x0, q, r, normals, offsets, u_max, _, _ = problem
     return kernel.StageData(a, b, drift, q, couples, normals, offsets, r, u_max, blas.routines()), x0
 
 

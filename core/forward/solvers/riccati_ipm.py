@@ -70,8 +70,9 @@ def solve_riccati(shape: GameShape, params: GameParameters, *, for_sensitivities
     return _solve_compiled(shape, params, for_sensitivities)
 
 
-def _solve_compiled(shape: GameShape, params: GameParameters, for_sensitivities: bool) -> QPSolution:
-    start = time.perf_counter()
+def stage_problem(shape: GameShape, params: GameParameters):
+    """The kernel's data in scaled units (_stage_problem), the couples as an index array, and the scales:
+    (problem tuple, couples, scales)."""
     scales = physical_scales(shape, params)
     couples = np.array(shape.couples, dtype=np.int64).reshape(-1, 2)
     # Contiguous float arrays always, so one compiled signature serves every call.
@@ -83,6 +84,12 @@ def _solve_compiled(shape: GameShape, params: GameParameters, for_sensitivities:
         np.ascontiguousarray(params.koz_radius, dtype=float), float(params.dt_s),
         shape.steps, shape.goal_cost == "running", scales.travel_m, scales.speed_m_s, scales.cost,
     )
+    return problem, couples, scales
+
+
+def _solve_compiled(shape: GameShape, params: GameParameters, for_sensitivities: bool) -> QPSolution:
+    start = time.perf_counter()
+    problem, couples, scales = stage_problem(shape, params)
     a_scaled, b_scaled, drift, x0, q_diag, r_diag, normals, offsets, u_max, state_scale, control_scale = problem
     kernel = _kernel(shape)
     # Where the kernel multiplies through BLAS: on blocks of a few dozen rows BLAS's threads cost more
