@@ -36,3 +36,17 @@ def stopping_at_max_iterations(method):
         solution.status, solution.detail = QPStatus.MAX_ITERATIONS, ""
         return solution
     return stopped
+
+
+def opposite_goals_scenario(name: str, dt_s: float, steps: int, goal_cost: str, goal_weight: float, control_weight: float,
+                            robots: list[tuple[float, list[float]]], planes: list[tuple[int, int, float, float]]) -> dict:
+    """The random scenarios' layout, from their numbers: planar robots r1, r2, ... of 100 kg at rest, each
+    (max thrust N, start m) with its goal opposite its start through the origin, and planes (ego index,
+    obstacle index, rotation rate rad/s, keep-out radius m)."""
+    return {"name": name, "dims": 2, "dt_s": dt_s, "steps": steps,
+            "cost": {"goal_cost": goal_cost, "goal_weight": goal_weight},
+            "robots": [{"id": f"r{i + 1}", "mass_kg": 100.0, "max_thrust_n": thrust, "control_weight": control_weight,
+                        "position_m": start, "velocity_m_s": [0.0, 0.0], "goal_m": [-start[0], -start[1]]}
+                       for i, (thrust, start) in enumerate(robots)],
+            "hyperplanes": [{"ego": f"r{ego + 1}", "obstacle": f"r{obstacle + 1}", "rotation_rate_rad_s": rate,
+                             "koz_radius_m": radius} for ego, obstacle, rate, radius in planes]}

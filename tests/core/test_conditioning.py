@@ -17,7 +17,7 @@ from core.forward.pipeline import solve_game
 from core.forward.solution import QPSolution, QPStatus
 from core.inverse.sensitivity import equilibrium_sensitivity
 from core.model.scenario import as_scenario, game_parameters, game_shape
-from tests.builders import paper_scenario, reference_scenario
+from tests.builders import opposite_goals_scenario, paper_scenario, reference_scenario
 
 
 def _free_paper(**changes) -> dict:
@@ -137,18 +137,13 @@ def _single_step_game() -> dict:
     """Found by random scenarios: three robots, one 215 s step, a terminal cost 1e8 times the thrusts'
     weight. Rounding reads stationarity at ~1.2e-3 of its terms, just above the cap; the Riccati interior
     point, stuck at that floor, used to run out of iterations and leave IPOPT's answer unconfirmed."""
-    robots = [("r1", 4.707630184334306, [251.0648213368681, -40.23761938626278]),
-              ("r2", 3.920605745777749, [-41.537345122768066, 69.95669303925699]),
-              ("r3", 2.4550747090228384, [-47.937212425202546, -58.96740815233247])]
-    planes = [("r1", "r2", -0.03208841291778589, 15.24204793581897), ("r1", "r3", -0.038461813920096205, 36.522384258087925),
-              ("r2", "r3", -0.002516723177197998, 35.71703009230879)]
-    return {"name": "single-step", "dims": 2, "dt_s": 215.20334857143982, "steps": 1,
-            "cost": {"goal_cost": "terminal", "goal_weight": 748.6265365106614},
-            "robots": [{"id": name, "mass_kg": 100.0, "max_thrust_n": thrust, "control_weight": 7.266133831034442e-06,
-                        "position_m": start, "velocity_m_s": [0.0, 0.0], "goal_m": [-start[0], -start[1]]}
-                       for name, thrust, start in robots],
-            "hyperplanes": [{"ego": ego, "obstacle": obstacle, "rotation_rate_rad_s": omega, "koz_radius_m": radius}
-                            for ego, obstacle, omega, radius in planes]}
+    return opposite_goals_scenario(
+        "single-step", 215.20334857143982, 1, "terminal", 748.6265365106614, 7.266133831034442e-06,
+        [(4.707630184334306, [251.0648213368681, -40.23761938626278]),
+         (3.920605745777749, [-41.537345122768066, 69.95669303925699]),
+         (2.4550747090228384, [-47.937212425202546, -58.96740815233247])],
+        [(0, 1, -0.03208841291778589, 15.24204793581897), (0, 2, -0.038461813920096205, 36.522384258087925),
+         (1, 2, -0.002516723177197998, 35.71703009230879)])
 
 
 def _extended_precision_plan(scenario: dict, active: list[int]) -> tuple[np.ndarray, np.ndarray]:
@@ -259,15 +254,11 @@ def test_a_long_step_plan_with_the_papers_rotation_is_answered_by_the_square_roo
 def _beyond_double_precision() -> dict:
     """Found by random scenarios: two robots, 182 steps of 31 s, goal_weight / control_weight 2.7e8. Robot r1's
     goal curvature in its thrusts is 6e17 times the thrusts' own: rounding alone reads 66 times its thrust terms."""
-    robots = [("r1", 0.7047115302421932, [144.9397890091203, 9.08463480635339]),
-              ("r2", 1.4080645620066752, [-57.17343494512849, 7.85178106420402])]
-    return {"name": "beyond-double", "dims": 2, "dt_s": 30.68272167646096, "steps": 182,
-            "cost": {"goal_cost": "terminal", "goal_weight": 291.1216736890401},
-            "robots": [{"id": name, "mass_kg": 100.0, "max_thrust_n": thrust, "control_weight": 1.0702701391603932e-06,
-                        "position_m": start, "velocity_m_s": [0.0, 0.0], "goal_m": [-start[0], -start[1]]}
-                       for name, thrust, start in robots],
-            "hyperplanes": [{"ego": "r1", "obstacle": "r2", "rotation_rate_rad_s": -0.012654213954372343,
-                             "koz_radius_m": 13.541189421058018}]}
+    return opposite_goals_scenario(
+        "beyond-double", 30.68272167646096, 182, "terminal", 291.1216736890401, 1.0702701391603932e-06,
+        [(0.7047115302421932, [144.9397890091203, 9.08463480635339]),
+         (1.4080645620066752, [-57.17343494512849, 7.85178106420402])],
+        [(0, 1, -0.012654213954372343, 13.541189421058018)])
 
 
 def test_a_plan_the_check_cannot_judge_is_refused_when_no_second_family_agrees():

@@ -6,7 +6,7 @@ from scipy.optimize import linprog
 
 import core
 from core.model.dynamics import discrete_hcw, mean_motion_rad_s
-from tests.builders import paper_scenario, reference_scenario
+from tests.builders import opposite_goals_scenario, paper_scenario, reference_scenario
 
 
 def lp_feasible(scenario: dict) -> bool:
@@ -183,18 +183,13 @@ def _stalling_lp_scenario(n_robots: int, dt_s: float, steps: int, rate: float, r
 def _presolve_holding_scenario() -> dict:
     """A random scenario whose phase-1 LP (3 robots, 274 steps) stalls PIQP and held HiGHS's presolve past
     60 s with either method; without presolve its interior point decides in about 2 s."""
-    robots = [(1.5966606345724692, [76.84301689611242, -5.546989597702697]),
-              (2.934100884838565, [-150.10836204959273, 186.10050954432586]),
-              (3.104026628787251, [-65.82961909553113, -79.05225142716647])]
-    planes = [(0, 1, -0.017155080017509296, 23.18435898082403), (0, 2, 0.0041522902957109795, 11.247576555239146),
-              (1, 2, -0.03503930558568713, 22.544791550103565)]
-    return {"name": "presolve-holds", "dims": 2, "dt_s": 3.262307509782273, "steps": 274,
-            "cost": {"goal_cost": "running", "goal_weight": 71.33466400180235},
-            "robots": [{"id": f"r{i + 1}", "mass_kg": 100.0, "max_thrust_n": thrust, "control_weight": 1.084707158487665e-05,
-                        "position_m": start, "velocity_m_s": [0.0, 0.0], "goal_m": [-start[0], -start[1]]}
-                       for i, (thrust, start) in enumerate(robots)],
-            "hyperplanes": [{"ego": f"r{ego + 1}", "obstacle": f"r{obstacle + 1}", "rotation_rate_rad_s": rate,
-                             "koz_radius_m": radius} for ego, obstacle, rate, radius in planes]}
+    return opposite_goals_scenario(
+        "presolve-holds", 3.262307509782273, 274, "running", 71.33466400180235, 1.084707158487665e-05,
+        [(1.5966606345724692, [76.84301689611242, -5.546989597702697]),
+         (2.934100884838565, [-150.10836204959273, 186.10050954432586]),
+         (3.104026628787251, [-65.82961909553113, -79.05225142716647])],
+        [(0, 1, -0.017155080017509296, 23.18435898082403), (0, 2, 0.0041522902957109795, 11.247576555239146),
+         (1, 2, -0.03503930558568713, 22.544791550103565)])
 
 
 @pytest.mark.parametrize("scenario", [
