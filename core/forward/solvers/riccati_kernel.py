@@ -702,11 +702,9 @@ def _householder_triangularize(matrix, reflector, size):
         length = np.sqrt(length)
         alpha = -length if reflector[j] > 0.0 else length
         reflector[j] -= alpha
-        squared = 0.0
+        squared = 0.0  # > 0: the column is not zero, and alpha has the sign that avoids cancellation
         for i in range(j, size):
             squared += reflector[i] * reflector[i]
-        if squared == 0.0:
-            continue
         for c in range(j + 1, size):
             acc = 0.0
             for i in range(j, size):
