@@ -13,6 +13,8 @@ the reconstruction error D (docs/model.md) and the time; per sigma it writes
 - the Hammersley–Chapman–Robbins bound on omega, sup_d d^2 / (exp(l0(d) / sigma^2) - 1), where
   l0(d) is the noiseless loss profiled over rho at omega_true + d: the alias-aware floor for an
   unbiased estimator, which the local bound ignores;
+- the Ziv–Zakai bound on the median error of either parameter, for any estimator, biased ones too,
+  on average over truths near the paper's (core.experiments.estimation_bounds);
 - the median D, the coverage of both 95% intervals (with the Wilson 95% range of a binomial rate
   over the trials), the median ms and forward solves per learn, and how many fits were poor.
 
@@ -29,8 +31,8 @@ import sys
 from pathlib import Path
 
 import numpy as np
-from scipy.optimize import minimize_scalar
 
+from core.experiments.estimation_bounds import HALF_NORMAL_MEDIAN, hcr_sd, local_crb_sd_per_sigma, noiseless_profile, ziv_zakai_median
 from core.experiments.noise_study import reconstruction_error_m2
 from core.experiments.setups import PAPER_GUESS, PAPER_TRUTH, observation_of, paper_scenario, with_hyperplanes
 from core.experiments.trials import Trial, trials_of
@@ -38,11 +40,6 @@ from core.experiments.trials import Trial, trials_of
 # The root of every trial's noise stream: a fixed number, so a rerun reproduces the CSV.
 ROOT_SEED = 1515
 SIGMAS_M = (1.0, 2.0, 5.0, 10.0, 20.0)
-# For a normal error, the median of |error| is this many standard deviations.
-HALF_NORMAL_MEDIAN = 0.6744897501960817
-# The noiseless profile l0(d omega) the HCR bound reads: this many points over +-PROFILE_REACH rad/s.
-PROFILE_POINTS = 121
-PROFILE_REACH = 0.006
 COVERAGE_GOAL = (0.93, 0.97)
 WILSON_Z = 1.959963984540054
 
@@ -50,54 +47,11 @@ TRIAL_COLUMNS = ["sigma_m", "trial", "seed", "status", "rotation_rate_rad_s", "k
                  "rotation_rate_ci95_high", "koz_radius_ci95_low", "koz_radius_ci95_high", "rotation_rate_crb_sd_rad_s",
                  "koz_radius_crb_sd_m", "reconstruction_error_m2", "interval_method", "learn_ms", "forward_solves"]
 SUMMARY_COLUMNS = ["sigma_m", "trials", "median_abs_domega_rad_s", "crb_median_domega_rad_s", "domega_over_crb",
-                   "hcr_median_domega_rad_s", "domega_over_hcr", "median_abs_drho_m", "crb_median_drho_m", "drho_over_crb",
+                   "hcr_median_domega_rad_s", "domega_over_hcr", "zz_median_domega_rad_s", "domega_over_zz",
+                   "median_abs_drho_m", "crb_median_drho_m", "drho_over_crb", "zz_median_drho_m", "drho_over_zz",
                    "median_reconstruction_error_m2", "omega_coverage95", "omega_coverage_low", "omega_coverage_high",
                    "rho_coverage95", "rho_coverage_low", "rho_coverage_high", "median_learn_ms", "median_forward_solves",
                    "poor_fits"]
-
-
-def truth_bounds() -> tuple[float, float]:
-    """(sd of omega in rad/s, sd of rho in m) per metre of sigma: the local Cramér–Rao bound of the
-    full-state observation, linearized at the truth."""
-    from core.inverse.problem import InverseProblem
-    from schemas import LearnRequest
-
-    problem = _problem(observation_of(paper_scenario()), LearnRequest, InverseProblem)
-    jac = problem.evaluate(np.array(PAPER_TRUTH)).jacobian
-    assert jac is not None
-    sd = np.sqrt(np.diag(np.linalg.inv(jac.T @ jac)))
-    return float(sd[0]), float(sd[1])
-
-
-def noiseless_profile() -> tuple[np.ndarray, np.ndarray]:
-    """(d omega, l0): the noiseless loss minimized over rho at omega_true + d omega (m^2 and (m/s)^2)."""
-    from core.inverse.problem import InverseProblem
-    from schemas import LearnRequest
-
-    problem = _problem(observation_of(paper_scenario()), LearnRequest, InverseProblem)
-    offsets = np.linspace(-PROFILE_REACH, PROFILE_REACH, PROFILE_POINTS)
-    profile = []
-    for offset in offsets:
-        omega = PAPER_TRUTH[0] + offset
-        loss = lambda rho, omega=omega: problem.loss_or_inf(np.array([omega, rho]))[0]
-        # The valley falls ~5 m of rho per 1e-3 rad/s of omega: search around that line.
-        centre = PAPER_TRUTH[1] - 5200.0 * offset
-        found = minimize_scalar(loss, bounds=(max(centre - 15.0, 0.5), centre + 15.0), method="bounded", options={"xatol": 1e-3})
-        profile.append(float(found.fun))
-    return offsets, np.array(profile)
-
-
-def hcr_sd(sigma_m: float, offsets: np.ndarray, profile: np.ndarray) -> float:
-    """The Hammersley–Chapman–Robbins lower bound on the sd of an unbiased omega estimate at sigma."""
-    away = offsets != 0
-    exponent = np.minimum(profile[away] / sigma_m**2, 700.0)
-    return float(np.sqrt(np.max(offsets[away] ** 2 / np.expm1(exponent))))
-
-
-def _problem(observation: dict, request_type, problem_type):
-    truth = paper_scenario()
-    request = request_type.model_validate({"scenario": with_hyperplanes(truth, *PAPER_GUESS), "observation": observation})
-    return problem_type(request.all_demonstrations(), request.learn)
 
 
 def run_trial(sigma_m: float, trial: Trial, truth_result) -> dict:
@@ -137,8 +91,12 @@ def wilson(successes: int, trials: int) -> tuple[float, float]:
     return centre - half, centre + half
 
 
-def summarize(rows: list[dict], bounds: tuple[float, float], offsets: np.ndarray, profile: np.ndarray) -> list[dict]:
-    """One row per sigma (SUMMARY_COLUMNS)."""
+Profile = tuple[np.ndarray, np.ndarray]  # (offsets from the truth, noiseless profile loss l0)
+
+
+def summarize(rows: list[dict], bounds: tuple[float, float], profiles: tuple[Profile, Profile]) -> list[dict]:
+    """One row per sigma (SUMMARY_COLUMNS); ``bounds`` are the local Cramér–Rao sds per metre of
+    sigma, ``profiles`` omega's and rho's noiseless profiles (estimation_bounds.noiseless_profile)."""
     summary = []
     for sigma in sorted({row["sigma_m"] for row in rows}):
         level = [row for row in rows if row["sigma_m"] == sigma]
@@ -149,15 +107,18 @@ def summarize(rows: list[dict], bounds: tuple[float, float], offsets: np.ndarray
         rho_hits = int(np.sum((column("koz_radius_ci95_low") <= PAPER_TRUTH[1]) & (PAPER_TRUTH[1] <= column("koz_radius_ci95_high"))))
         crb_omega = HALF_NORMAL_MEDIAN * bounds[0] * sigma
         crb_rho = HALF_NORMAL_MEDIAN * bounds[1] * sigma
-        hcr_omega = HALF_NORMAL_MEDIAN * max(hcr_sd(sigma, offsets, profile), bounds[0] * sigma)
+        hcr_omega = HALF_NORMAL_MEDIAN * max(hcr_sd(sigma, *profiles[0]), bounds[0] * sigma)
+        zz_omega, zz_rho = (ziv_zakai_median(sigma, *profile) for profile in profiles)
         n = len(level)
         summary.append({
             "sigma_m": sigma, "trials": n,
             "median_abs_domega_rad_s": float(np.median(d_omega)), "crb_median_domega_rad_s": crb_omega,
             "domega_over_crb": float(np.median(d_omega)) / crb_omega,
             "hcr_median_domega_rad_s": hcr_omega, "domega_over_hcr": float(np.median(d_omega)) / hcr_omega,
+            "zz_median_domega_rad_s": zz_omega, "domega_over_zz": float(np.median(d_omega)) / zz_omega,
             "median_abs_drho_m": float(np.median(d_rho)), "crb_median_drho_m": crb_rho,
             "drho_over_crb": float(np.median(d_rho)) / crb_rho,
+            "zz_median_drho_m": zz_rho, "drho_over_zz": float(np.median(d_rho)) / zz_rho,
             "median_reconstruction_error_m2": float(np.nanmedian(column("reconstruction_error_m2"))),
             "omega_coverage95": omega_hits / n, "omega_coverage_low": wilson(omega_hits, n)[0], "omega_coverage_high": wilson(omega_hits, n)[1],
             "rho_coverage95": rho_hits / n, "rho_coverage_low": wilson(rho_hits, n)[0], "rho_coverage_high": wilson(rho_hits, n)[1],
@@ -174,7 +135,7 @@ def write_csv(path: Path, columns: list[str], rows: list[dict]) -> None:
         writer.writerows(rows)
 
 
-def plot(path: Path, summary: list[dict], offsets: np.ndarray, profile: np.ndarray) -> None:
+def plot(path: Path, summary: list[dict], profiles: tuple[Profile, Profile]) -> None:
     """Four panels: |d omega| and |d rho| against their bounds, coverage against the goal band, D and ms."""
     import matplotlib
 
@@ -190,14 +151,16 @@ def plot(path: Path, summary: list[dict], offsets: np.ndarray, profile: np.ndarr
     fine = np.geomspace(sigma.min(), sigma.max(), 60)
     # The profile's grid cannot reach d -> 0, where the HCR bound meets the local one: it is never below it.
     local = summary[0]["crb_median_domega_rad_s"] / summary[0]["sigma_m"] if summary else 0.0
-    ax.loglog(fine, [max(HALF_NORMAL_MEDIAN * hcr_sd(s, offsets, profile), local * s) for s in fine], "r:",
-              label="Hammersley–Chapman–Robbins (aliases)")
+    ax.loglog(fine, [max(HALF_NORMAL_MEDIAN * hcr_sd(s, *profiles[0]), local * s) for s in fine], "r:",
+              label="Hammersley–Chapman–Robbins (aliases, unbiased)")
+    ax.loglog(fine, [ziv_zakai_median(s, *profiles[0]) for s in fine], "g-.", label="Ziv–Zakai (aliases, any estimator)")
     ax.set(xlabel="sigma (m, m/s)", ylabel="rad/s", title="omega error against its bounds")
     ax.legend(fontsize=8)
     ax = axes[0, 1]
     ax.loglog(sigma, col("median_abs_drho_m"), "o-", label="auto: median |d rho|")
     ax.loglog(sigma, col("crb_median_drho_m"), "k--", label="local Cramér–Rao (0.674 sd at the truth)")
-    ax.set(xlabel="sigma (m, m/s)", ylabel="m", title="rho error against its bound")
+    ax.loglog(fine, [ziv_zakai_median(s, *profiles[1]) for s in fine], "g-.", label="Ziv–Zakai (aliases, any estimator)")
+    ax.set(xlabel="sigma (m, m/s)", ylabel="m", title="rho error against its bounds")
     ax.legend(fontsize=8)
     ax = axes[1, 0]
     for name, label, marker in (("omega", "omega", "o"), ("rho", "rho", "s")):
@@ -229,27 +192,28 @@ def run(sigmas: tuple[float, ...] = SIGMAS_M, seeds: int = 100, out: Path = Path
 
     out.mkdir(parents=True, exist_ok=True)
     truth_result = core.solve(paper_scenario())
-    bounds = truth_bounds()
-    offsets, profile = noiseless_profile()
+    bounds = local_crb_sd_per_sigma()
+    profiles = (noiseless_profile(0), noiseless_profile(1))
     rows = []
     for trial in trials_of(ROOT_SEED, len(sigmas), seeds):
         rows.append(run_trial(sigmas[trial.level], trial, truth_result))
         if trial.repetition == seeds - 1:
-            print(_line(summarize([r for r in rows if r["sigma_m"] == sigmas[trial.level]], bounds, offsets, profile)[0]), flush=True)
-    summary = summarize(rows, bounds, offsets, profile)
+            print(_line(summarize([r for r in rows if r["sigma_m"] == sigmas[trial.level]], bounds, profiles)[0]), flush=True)
+    summary = summarize(rows, bounds, profiles)
     write_csv(out / "calibration_trials.csv", TRIAL_COLUMNS, rows)
     write_csv(out / "calibration_summary.csv", SUMMARY_COLUMNS, summary)
-    plot(out / "calibration.png", summary, offsets, profile)
+    plot(out / "calibration.png", summary, profiles)
     return summary
 
 
-HEADER = ("| sigma | trials | median abs d omega (ratio to CRB; to HCR) | median abs d rho (ratio to CRB) | median D (m^2) | "
+HEADER = ("| sigma | trials | median abs d omega (ratio to CRB; HCR; ZZ) | median abs d rho (ratio to CRB; ZZ) | median D (m^2) | "
           "coverage omega / rho | ms per learn | poor fits |")
 
 
 def _line(row: dict) -> str:
     return (f"| {row['sigma_m']:g} | {row['trials']} | {row['median_abs_domega_rad_s']:.2e} ({row['domega_over_crb']:.2f}x; "
-            f"{row['domega_over_hcr']:.2f}x) | {row['median_abs_drho_m']:.3g} ({row['drho_over_crb']:.2f}x) | "
+            f"{row['domega_over_hcr']:.2f}x; {row['domega_over_zz']:.2f}x) | {row['median_abs_drho_m']:.3g} "
+            f"({row['drho_over_crb']:.2f}x; {row['drho_over_zz']:.2f}x) | "
             f"{row['median_reconstruction_error_m2']:.3g} | {row['omega_coverage95']:.2f} / {row['rho_coverage95']:.2f} | "
             f"{row['median_learn_ms']:.0f} | {row['poor_fits']} |")
 
@@ -264,7 +228,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.replot:
         with (args.out / "calibration_summary.csv").open() as handle:
             summary = [{key: float(value) for key, value in row.items()} for row in csv.DictReader(handle)]
-        plot(args.out / "calibration.png", summary, *noiseless_profile())
+        plot(args.out / "calibration.png", summary, (noiseless_profile(0), noiseless_profile(1)))
         return
     print(HEADER)
     print("|" + "|".join("---" for _ in HEADER.split("|")[1:-1]) + "|", flush=True)
