@@ -57,6 +57,8 @@ NOISE_RESOLUTION = 1e-3
 # lower minima for 23% of sigma-5 fits at 0.5, 10% at 0.05).
 POLISH_GAIN = 0.05
 POLISH_ITERATIONS = 10
+# Slicings of the valley at most: one whose lowest slice polishes into an answer its intervals miss is done again from it.
+VALLEY_ROUNDS = 3
 # A fit whose RMS residual (m, m/s) is below this is exact to the forward solver's accuracy (~1e-5).
 EXACT_FIT_RMS = 1e-4
 # A parameter whose scaled Jacobian column, or whose null direction, is below this fraction of the
@@ -215,18 +217,33 @@ def _uncertainty(problem: InverseProblem, trace: Trace, floor: _Floor, *, poster
     if posterior and (sd_given or not _exact_fit(problem, trace.best)):
         if progress is not None:
             progress(0.9, "slicing the omega-rho valley for the intervals")
-        found = valley_posterior(problem, trace.best, variance(trace.best), wells=[theta for _, theta in trace.scanned])
-        if found is not None and np.all(np.isfinite(found.mean)):
+        # A slice lower than the answer is polished into it. The intervals stay those of the slices
+        # unless they miss the new answer (the set's minimum and its models were the old answer's, and
+        # an answer polished into another well can fall outside them): the valley is then sliced again
+        # from it, at most VALLEY_ROUNDS times in all.
+        reported = [j for j, entry in enumerate(problem.entries) if entry.kind != "initial_state"]
+        for round_ in range(VALLEY_ROUNDS):
+            found = valley_posterior(problem, trace.best, variance(trace.best), wells=[theta for _, theta in trace.scanned])
+            if found is None or not np.all(np.isfinite(found.mean)):
+                break
+            polished = _polish(problem, trace, found.lowest, variance(trace.best), floor)
+            note += polished
             # An initial state's interval is never reported: its profile would only cost time (it grows with n^2).
-            reported = [j for j, entry in enumerate(problem.entries) if entry.kind != "initial_state"]
             intervals = found.intervals(CONFIDENCE_LEVEL, reported)
-            if intervals is not None:
+            if polished and round_ + 1 < VALLEY_ROUNDS and not _holds(intervals, trace.best.theta, reported):
+                intervals = None
+                continue
+            if intervals is not None and _holds(intervals, trace.best.theta, reported):
                 method = "likelihood_ratio"
-                note = f"; 95% likelihood-ratio intervals along the omega-rho valley ({len(found.weights)} slices)"
+                note += f"; 95% likelihood-ratio intervals along the omega-rho valley ({len(found.weights)} slices)"
+            elif intervals is not None:
+                intervals = None
+                note += ("; Gauss-Newton intervals: the likelihood-ratio set on the valley's slices does not contain "
+                         f"the answer ({round_ + 1} slicing(s))")
             else:
-                note = (f"; Gauss-Newton intervals: the omega-rho valley's {int((found.weights > 0).sum())} slice(s) "
-                        "could not carry a likelihood-ratio set (fewer than two, or beyond its size budget)")
-            note += _polish(problem, trace, found.lowest, variance(trace.best), floor)
+                note += (f"; Gauss-Newton intervals: the omega-rho valley's {int((found.weights > 0).sum())} slice(s) "
+                         "could not carry a likelihood-ratio set (fewer than two, or beyond its size budget)")
+            break
     best = trace.best
     s2 = variance(best)
     test = floor.test(best)
@@ -243,6 +260,14 @@ def _uncertainty(problem: InverseProblem, trace: Trace, floor: _Floor, *, poster
         intervals = np.stack([low, high], axis=1)
         intervals[outside] = np.nan
     return _Uncertainty(intervals, crb, method, _noise_report(problem, s2, test), False, note)
+
+
+def _holds(intervals: np.ndarray | None, theta: np.ndarray, reported: list[int]) -> bool:
+    """Whether every reported interval contains the answer (an interval that misses its own estimate was built elsewhere)."""
+    if intervals is None:
+        return False
+    rows = intervals[reported]
+    return bool(np.all((rows[:, 0] <= theta[reported]) & (theta[reported] <= rows[:, 1])))
 
 
 def _polish(problem: InverseProblem, trace: Trace, lowest: tuple[float, np.ndarray], s2: float, floor: _Floor) -> str:

@@ -59,6 +59,8 @@ STOP_LOG_WEIGHT = 9.0
 # of the best is left: one step from the radius at contact lands near the slice's floor (the loss is
 # piecewise quadratic in the radius), so more steps would not lift it past STOP_LOG_WEIGHT.
 FAR_WELL_LOG_WEIGHT = 2 * STOP_LOG_WEIGHT
+# A slicing whose march was cut short by MAX_SLICES_EACH_WAY is redone at twice the step, at most this many times.
+MAX_STEP_DOUBLINGS = 3
 # Gauss–Newton over the complement per slice: at most this many accepted steps (each one or two
 # forward solves with derivative), each tried whole and then shrunk, taken only while the model
 # predicts a decrease above TRUSTED_DECREASE s^2; below it the slice's minimum is the model's. (The
@@ -239,11 +241,17 @@ class _LikelihoodRatioSet:
 
     @classmethod
     def of(cls, posterior: Posterior) -> _LikelihoodRatioSet | None:
-        """The set on the slices of positive weight (a singular slice has none); None with fewer than two,
-        or when the basis of their residuals and Jacobian columns would exceed MAX_BASIS_ENTRIES."""
+        """The set on the slices of positive weight (a singular slice has none); None with fewer than two
+        within exp(-STOP_LOG_WEIGHT) of the heaviest, or when the basis of their residuals and Jacobian
+        columns would exceed MAX_BASIS_ENTRIES."""
         keep = posterior.weights > 0
         m, n = posterior.jacobians.shape[1:]
-        if keep.sum() < 2 or m * keep.sum() * (n + 1) > MAX_BASIS_ENTRIES:
+        # Two slices at least must carry weight: a set on one (its neighbours negligible, or failed) knows the
+        # valley no wider than that slice's models reach. A sigma = 20 fit whose local sd was 9x the truth's
+        # had slices so far apart that one held all the weight, and the set's interval was 1/50 of the local
+        # bound's width, without the estimate.
+        significant = posterior.weights >= np.exp(-STOP_LOG_WEIGHT) * posterior.weights.max()
+        if significant.sum() < 2 or m * keep.sum() * (n + 1) > MAX_BASIS_ENTRIES:
             return None
         return cls(posterior, keep)
 
@@ -572,26 +580,37 @@ def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None 
     complement = np.eye(n)[:, [k for k in range(n) if k != j]]
     step = SLICE_SPACING_SD * np.sqrt(covariance[j, j])
     solves_before = problem.forward_solves
-    march = _March(problem, complement, s2, j, fit.theta[j], step)
-    march.out_from(_slice(problem, fit, complement, s2, COMPLEMENT_STEPS))
-    for side in (1.0, -1.0):
-        edge = max(march.covered) if side > 0 else min(march.covered)
-        beyond = [w for w in wells if side * (march.index(w[j]) - edge) > 1]
-        if not beyond:
-            continue
-        well = min(beyond, key=lambda w: abs(w[j] - fit.theta[j]))
-        guess = np.array(well, dtype=float)
-        guess[j] = fit.theta[j] + march.index(well[j]) * step
-        try:
-            found = march.slice_at(guess, COMPLEMENT_STEPS)
-            if found.log_weight < march.best_log_weight - FAR_WELL_LOG_WEIGHT:
-                continue
-            if not found.trusted:
-                found = march.slice_at(found.theta, STOPPING_STEPS)
-        except ForwardSolveError:
-            continue
-        if found.log_weight >= march.best_log_weight - STOP_LOG_WEIGHT:
-            march.out_from(found)
+    # A march that ran its MAX_SLICES_EACH_WAY slices and still saw weight (a sharp well at the fit in a long flat
+    # valley: a sigma = 20 fit's steps were 1/15 of the truth's sd) would leave the rest of the valley out. The
+    # slicing is then done again at twice the step, up to MAX_STEP_DOUBLINGS times.
+    for _ in range(MAX_STEP_DOUBLINGS + 1):
+        march = _March(problem, complement, s2, j, fit.theta[j], step)
+        march.out_from(_slice(problem, fit, complement, s2, COMPLEMENT_STEPS))
+        for side in (1.0, -1.0):
+            tried: set[int] = set()
+            while True:
+                edge = max(march.covered) if side > 0 else min(march.covered)
+                beyond = [w for w in wells if side * (march.index(w[j]) - edge) > 1 and march.index(w[j]) not in tried]
+                if not beyond:
+                    break
+                well = min(beyond, key=lambda w: abs(w[j] - fit.theta[j]))
+                tried.add(march.index(well[j]))
+                guess = np.array(well, dtype=float)
+                guess[j] = fit.theta[j] + march.index(well[j]) * step
+                try:
+                    found = march.slice_at(guess, COMPLEMENT_STEPS)
+                    if found.log_weight < march.best_log_weight - FAR_WELL_LOG_WEIGHT:
+                        break
+                    if not found.trusted:
+                        found = march.slice_at(found.theta, STOPPING_STEPS)
+                except ForwardSolveError:
+                    continue
+                if found.log_weight < march.best_log_weight - STOP_LOG_WEIGHT:
+                    break
+                march.out_from(found)
+        if not march.truncated:
+            break
+        step *= 2
     slices = march.slices
     log_weights = np.array([s.log_weight for s in slices])
     weights = np.exp(log_weights - log_weights.max())
@@ -618,6 +637,7 @@ class _March:
         self.problem, self.complement, self.s2, self.j, self.origin, self.step = problem, complement, s2, j, origin, step
         self.slices: list[_Slice] = []
         self.covered: set[int] = set()
+        self.truncated = False  # some direction ran MAX_SLICES_EACH_WAY slices with the posterior not yet negligible
 
     @property
     def best_log_weight(self) -> float:
@@ -658,6 +678,8 @@ class _March:
                 previous, before = found, previous
                 if found.log_weight < self.best_log_weight - STOP_LOG_WEIGHT:
                     break
+            else:
+                self.truncated = True
 
 
 def _slicing_coordinate(problem: InverseProblem, covariance: np.ndarray) -> int:

@@ -162,3 +162,22 @@ def test_the_dynamics_only_fit_is_the_bounded_least_squares_optimum_and_estimate
     # observation and the residual per observation left over.
     assert np.sqrt(floor.loss / floor.observations) < 2.0 < np.sqrt(floor.loss / (floor.observations - floor.free_parameters))
     assert floor.loss <= problem.evaluate(np.array(PAPER_TRUTH), jacobian=False).loss
+
+
+@pytest.mark.parametrize(("seed", "what"), [
+    (4214376376, "a fit whose local sd of omega is 9x the truth's: slices that far apart stepped over every well"),
+    (3739250336, "a sharp well by the guess in a long flat valley: the march ran out of slices short of the minimum"),
+    (1195441133, "an alias fit whose likelihood-ratio set, built before a polish, had no width"),
+])
+def test_no_interval_misses_its_own_estimate_or_claims_more_than_the_data_hold(seed, what):
+    """Calibration-study trials at sigma = 10 and 20 (the seeds of the study's root) whose intervals
+    excluded their own estimate, and were 50 to 1000 times narrower than the local bound at the truth,
+    which itself is the least an interval of these data can be (docs/estimation.md, section 4)."""
+    sigma = 20.0 if seed != 1195441133 else 10.0
+    result = core.learn(paper_request(observation_of(paper_scenario(), noise_m=sigma, seed=seed)))
+    assert result.status == "converged", what
+    plane = result.hyperplanes[0]
+    for value, (low, high), local_sd in ((plane.rotation_rate_rad_s, plane.rotation_rate_ci95, 8.71e-5 * sigma),
+                                         (plane.koz_radius_m, plane.koz_radius_ci95, 0.309 * sigma)):
+        assert low <= value <= high, what
+        assert high - low > 0.5 * 2 * 1.96 * local_sd, what
