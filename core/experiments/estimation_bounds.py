@@ -14,7 +14,9 @@ study (core.experiments.calibration_study) measures `auto` against (docs/estimat
   (truth, truth + h) and (truth - h, truth) that a shift by h makes, with d(h)^2 = l0(h) the
   noiseless profile loss; and since Pr(|error| >= h/2) never rises with h, it is at least the
   largest such rate at any h' >= h ("valley filling"). The median error is then at least h*/2,
-  where that filled rate falls through 1/2. For a linear model (l0 = h^2 / sd^2) this is
+  where that filled rate falls through 1/2. The two pairs' sum averages 2 Q over both sides of the
+  truth: a valley whose shape moved exactly with the truth would have a symmetric profile, the
+  truth's is not (its aliases lie 14.5 and 21.5 m^2 above it, on opposite sides). For a linear model (l0 = h^2 / sd^2) this is
   0.6745 sd, the Cramér–Rao median, exactly. Taking the truth's own profile for every nearby truth
   is the approximation: the valley's shape moves with the truth.
 
@@ -103,18 +105,21 @@ def hcr_sd(sigma_m: float, offsets: np.ndarray, profile: np.ndarray) -> float:
 def ziv_zakai_median(sigma_m: float, offsets: np.ndarray, profile: np.ndarray) -> float:
     """The Ziv–Zakai lower bound on the median |error| of any estimate at sigma (module docstring).
 
-    ``offsets`` must be sorted and span both signs. Where the filled rate is still above 1/2 at the
-    grid's last offset, that offset's half is returned: a valid bound, if one the grid truncates."""
+    Valley filling makes the bound h*/2 with h* the largest shift whose two-pair error rate is still at
+    least 1/2, wherever the rate dips below it on the way. The crossing is interpolated linearly
+    between the grid's points about it (from h = 0, where the rate is 1, if the grid's first shift is
+    already below 1/2); on a convex stretch of the rate that overstates it by under 1% of the bound
+    (0.1-0.6% on the study's grid). ``offsets`` must be sorted and span both signs. Where the rate is
+    still at least 1/2 at the grid's last shift, that shift's half is returned: a valid bound, but one
+    the grid truncates (the study's grids reach past sigma = 20's)."""
     shifts = offsets[offsets > 0]
     distance = lambda h: np.sqrt(np.maximum(np.interp(h, offsets, profile), 0.0))
     rate = norm.sf(distance(shifts) / (2 * sigma_m)) + norm.sf(distance(-shifts) / (2 * sigma_m))
-    filled = np.maximum.accumulate(rate[::-1])[::-1]
-    above = np.nonzero(filled >= 0.5)[0]
-    if len(above) == 0:
-        return 0.0
-    i = int(above[-1])
-    if i == len(shifts) - 1:
+    above = np.nonzero(rate >= 0.5)[0]
+    if len(above) and above[-1] == len(shifts) - 1:
         return float(shifts[-1] / 2)
-    # Where the filled rate crosses 1/2, linearly between the two grid points about it.
-    t = (filled[i] - 0.5) / (filled[i] - filled[i + 1])
-    return float((shifts[i] + t * (shifts[i + 1] - shifts[i])) / 2)
+    h = np.concatenate([[0.0], shifts])
+    r = np.concatenate([[1.0], rate])
+    i = int(above[-1]) + 1 if len(above) else 0  # r[i] >= 1/2 > r[i + 1]
+    t = (r[i] - 0.5) / (r[i] - r[i + 1])
+    return float((h[i] + t * (h[i + 1] - h[i])) / 2)

@@ -218,13 +218,14 @@ def _uncertainty(problem: InverseProblem, trace: Trace, floor: _Floor, *, poster
         if progress is not None:
             progress(0.9, "slicing the omega-rho valley for the intervals")
         # A slice lower than the answer is polished into it. The intervals stay those of the slices
-        # unless they miss the new answer (the set's minimum and its models were the old answer's, and
-        # an answer polished into another well can fall outside them): the valley is then sliced again
-        # from it, at most VALLEY_ROUNDS times in all.
+        # unless they miss the new answer, or no set can be built on them (the set's minimum and its
+        # models were the old answer's, and an answer polished into another well can fall outside them):
+        # the valley is then sliced again from it, at most VALLEY_ROUNDS times in all.
         reported = [j for j, entry in enumerate(problem.entries) if entry.kind != "initial_state"]
         for round_ in range(VALLEY_ROUNDS):
             found = valley_posterior(problem, trace.best, variance(trace.best), wells=[theta for _, theta in trace.scanned])
             if found is None or not np.all(np.isfinite(found.mean)):
+                note += "; Gauss-Newton intervals: the omega-rho valley could not be sliced from the answer"
                 break
             polished = _polish(problem, trace, found.lowest, variance(trace.best), floor)
             note += polished
@@ -241,7 +242,7 @@ def _uncertainty(problem: InverseProblem, trace: Trace, floor: _Floor, *, poster
                 note += ("; Gauss-Newton intervals: the likelihood-ratio set on the valley's slices does not contain "
                          f"the answer ({round_ + 1} slicing(s))")
             else:
-                note += (f"; Gauss-Newton intervals: the omega-rho valley's {int((found.weights > 0).sum())} slice(s) "
+                note += (f"; Gauss-Newton intervals: the omega-rho valley's {found.significant_slices} slice(s) of weight "
                          "could not carry a likelihood-ratio set (fewer than two, or beyond its size budget)")
             break
     best = trace.best

@@ -117,6 +117,11 @@ class Posterior:
     s2: float  # the noise variance of the whitened residual the slices were weighed with
 
     @property
+    def significant_slices(self) -> int:
+        """The slices within exp(-STOP_LOG_WEIGHT) of the heaviest: a likelihood-ratio set needs two."""
+        return int(np.sum(self.weights >= np.exp(-STOP_LOG_WEIGHT) * self.weights.max()))
+
+    @property
     def mean(self) -> np.ndarray:
         return self.weights @ self.means
 
@@ -131,7 +136,7 @@ class Posterior:
         value (module docstring, "Intervals"; _LikelihoodRatioSet). No forward solves: the slices'
         Gauss–Newton models stand in for the forward map. Only the ``wanted`` parameters' (default
         all; NaN rows for the others): each costs a profile, whose simulation grows with n. None when
-        the set cannot be built (fewer than two slices of positive weight, or too large: _LikelihoodRatioSet.of)."""
+        the set cannot be built (fewer than two slices of weight, or too large: _LikelihoodRatioSet.of)."""
         found = _LikelihoodRatioSet.of(self)
         return None if found is None else found.intervals(level, wanted)
 
@@ -250,8 +255,7 @@ class _LikelihoodRatioSet:
         # valley no wider than that slice's models reach. A sigma = 20 fit whose local sd was 9x the truth's
         # had slices so far apart that one held all the weight, and the set's interval was 1/50 of the local
         # bound's width, without the estimate.
-        significant = posterior.weights >= np.exp(-STOP_LOG_WEIGHT) * posterior.weights.max()
-        if significant.sum() < 2 or m * keep.sum() * (n + 1) > MAX_BASIS_ENTRIES:
+        if posterior.significant_slices < 2 or m * keep.sum() * (n + 1) > MAX_BASIS_ENTRIES:
             return None
         return cls(posterior, keep)
 
@@ -559,7 +563,8 @@ def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None 
     at sigma = 1, so a well beyond it that fits as well as the fit's (the truth's, when noise made an
     alias fit better) would get no weight. On each side, the well nearest the fit in theta_j beyond
     the ground covered is sliced on the same grid and, unless negligible, marched out from like the
-    fit. Nearest, not lowest: a candidate sits at its piece's midpoint with the radius at contact, so
+    fit; then the nearest beyond the new ground, and so on, until one is negligible (a flat sigma = 20
+    valley can hold several marches' worth of weight). Nearest, not lowest: a candidate sits at its piece's midpoint with the radius at contact, so
     its loss says little of its well's floor (on one sigma = 1 trial the truth's piece scanned 72 s^2
     above the fit, and its well's floor lies 3.4 s^2 above it).
     """
@@ -621,7 +626,7 @@ def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None 
         means=means,
         covariances=np.array([s.covariance for s in slices]),
         coordinate=j,
-        step=step,
+        step=march.step,
         evaluations=problem.forward_solves - solves_before,
         lowest=(lowest.loss, lowest.theta),
         residuals=np.array([s.residual for s in slices]),

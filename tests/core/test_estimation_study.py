@@ -58,15 +58,31 @@ def test_an_alias_raises_the_ziv_zakai_median_to_half_its_distance():
     assert bounds.ziv_zakai_median(sigma, offsets, offsets**2 / SD_PER_SIGMA**2) == pytest.approx(local, rel=1e-3)
 
 
-def test_the_ziv_zakai_median_is_never_above_a_real_estimators_median_on_a_linear_model():
+def test_an_alias_on_one_side_counts_once_in_the_ziv_zakai_median():
+    """The two pairs a shift makes, (truth, truth + h) and (truth - h, truth), each count their own
+    side: an alias at +a that a test tells from the truth with error rate 0.4 (sqrt(l0(a)) / (2 sigma) =
+    0.2533) leaves the rate at +-a at 0.4 + Q(a / (2 sd sigma)) < 1/2, so the median bound stays the
+    local one; the same alias on both sides makes it 0.8 > 1/2, and the bound at least a/2."""
+    a, sigma = 1e-3, 1.0
+    offsets = np.linspace(-3e-3, 3e-3, 6001)
+    near = (2 * sigma * 0.2533471031357997) ** 2 * SD_PER_SIGMA**2
+    one_side = np.minimum(offsets**2, (offsets - a) ** 2 + near) / SD_PER_SIGMA**2
+    both_sides = np.minimum(one_side, ((offsets + a) ** 2 + near) / SD_PER_SIGMA**2)
+    local = bounds.HALF_NORMAL_MEDIAN * SD_PER_SIGMA * sigma
+    assert bounds.ziv_zakai_median(sigma, offsets, one_side) == pytest.approx(local, rel=1e-3)
+    assert bounds.ziv_zakai_median(sigma, offsets, both_sides) >= a / 2
+
+
+def test_least_squares_on_a_linear_model_meets_the_ziv_zakai_median():
     """Least squares on a scalar linear model, y = x * theta + noise, is efficient: its median |error|
-    over many draws meets the bound, and no draw count makes it fall below (to sampling noise)."""
+    over many draws is the bound. (At sigma = 0.3 a bound read off l0 instead of its square root would
+    be 1.6 times off.)"""
     rng = np.random.default_rng(11)
     design = rng.normal(size=40)
     sd = 1.0 / np.linalg.norm(design)
     offsets = np.linspace(-10 * sd, 10 * sd, 4001)
     profile = (offsets / sd) ** 2
-    sigma = 0.7
+    sigma = 0.3
     errors = np.abs((rng.normal(scale=sigma, size=(20000, design.size)) @ design) / (design @ design))
     assert np.median(errors) == pytest.approx(bounds.ziv_zakai_median(sigma, offsets, profile), rel=0.03)
 
