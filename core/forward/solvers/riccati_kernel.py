@@ -100,7 +100,12 @@ RAISED_START_FROM_CONTROLS = 16
 # Mehrotra's second-order term can hold an iterate in place: a row whose affine step overshoots its
 # boundary (1 + sqrt 5)/2 times blocks that step at its inverse, and the term then cancels the row's
 # whole decrease; or iterates cycle. An iterate whose worst residual is not below PROGRESS times the
-# least one so far gets a corrector without the term, a plain Newton step towards the target.
+# least one so far gets a corrector without the term, a plain Newton step towards the target. Once that
+# happens with both targets at their floors (the term's job, driving mu down, is done), every later
+# corrector is plain: there the term and the plain step had alternated, the iterates cycling between
+# two points at full steps (paper K = 90: a thrust near its bound and a hyperplane row, for 80 of 100
+# iterations; now 25), and on 431 rotating horizons of the paper (K = 1-300, and every 13th to 2,000)
+# it saved 8% of the iterations (10,979 -> 10,070), with the same answers.
 PROGRESS = 0.9
 # Gondzio's centrality correctors: while the step is shorter than CENTRALITY_BELOW, up to
 # MAX_CENTRALITY_CORRECTORS corrections aim every s*lam at [CENTRALITY_LOW, CENTRALITY_HIGH] times its
@@ -1245,6 +1250,7 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
     least_worst, kept_measure, kept_at = np.inf, np.inf, -1
     # The kept measure when it last fell by a factor PROGRESS, and the iteration it did.
     progress_measure, progressed_at = np.inf, 0
+    plain = False
     for iteration in range(max_iterations + 1):
         scale_x = _costates(data, ws, nxr, fleet)
         finite, mu_h, mu_u, worst, relative_dual, scale_x, scale_u = _residuals(
@@ -1292,9 +1298,11 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
         if finite:
             affine_step = _step_length(ws)
             target_h, target_u = _centring_target(ws, affine_step, mu_h, mu_u)
+            floored = target_h <= target_floor * tolerance * scale_x and target_u <= target_floor * tolerance * scale_u
             target_h = max(target_h, target_floor * tolerance * scale_x)
             target_u = max(target_u, target_floor * tolerance * scale_u)
-            finite, _ = _direction(data, ws, True, 0.0 if stalled else 1.0, target_h, target_u, nxr, d, fleet)
+            plain = plain or (stalled and floored)  # sticky: see PROGRESS
+            finite, _ = _direction(data, ws, True, 0.0 if (stalled or plain) else 1.0, target_h, target_u, nxr, d, fleet)
         alpha = _step_length(ws) if finite else 0.0
         if finite:
             alpha = _centre(data, ws, alpha, target_h, target_u, nxr, d, fleet)
