@@ -187,8 +187,9 @@ def test_a_cycle_at_the_centring_floor_ends_in_plain_newton_steps(steps):
     """At K = 90, 93 and 172 (rotating) a thrust near its bound and a hyperplane row made the iterates
     alternate between two points at full steps once both centring targets were at their floors,
     Mehrotra's corrector and the plain one in turn, for 80-100 iterations (100, 120 and 88 in all).
-    Once such a stall comes with the targets floored, every later corrector is plain: each horizon is
-    answered in at most 40 iterations, accepted by the check and at IPOPT's objective."""
+    Once such a stall comes with the rows' complementarity at its floor and the targets floored, every
+    later corrector is plain: each horizon is answered in at most 40 iterations, accepted by the check
+    and at IPOPT's objective."""
     scenario = as_scenario(_paper(steps, ROTATING))
     solution = solvers_for(game_shape(scenario)).solve_riccati(game_parameters(scenario), for_sensitivities=False)
     assert solution.success and solution.iterations <= 40

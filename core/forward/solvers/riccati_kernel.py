@@ -101,12 +101,16 @@ RAISED_START_FROM_CONTROLS = 16
 # boundary (1 + sqrt 5)/2 times blocks that step at its inverse, and the term then cancels the row's
 # whole decrease; or iterates cycle. An iterate whose worst residual is not below PROGRESS times the
 # least one so far gets a corrector without the term, a plain Newton step towards the target. Once that
-# happens with both targets at their floors (the term's job, driving mu down, is done), every later
-# corrector is plain: there the term and the plain step had alternated, the iterates cycling between
-# two points at full steps (paper K = 90: a thrust near its bound and a hyperplane row, for 80 of 100
-# iterations; now 25), and on 431 rotating horizons of the paper (K = 1-300, and every 13th to 2,000)
-# it saved 8% of the iterations (10,979 -> 10,070), with the same answers.
+# happens with the hyperplane rows' mean complementarity within SETTLED of its floor and both targets
+# floored, every later corrector until convergence is plain: there the term and the plain step had
+# alternated, the iterates cycling between two points at full steps (paper K = 90: a thrust near its
+# bound and a hyperplane row, for 80 of 100 iterations, the rows' mean at its floor and the thrust
+# bounds' 500-1200x above theirs; now 25). Floored targets alone are no sign of that endgame: a good
+# affine step floors them while mu is still 1e8 times above (paper K = 300 at its 5th iteration, where
+# a plain corrector from there cost 2 iterations). Sharpening starts afresh with the term, its floor
+# 1e4 lower.
 PROGRESS = 0.9
+SETTLED = 10.0
 # Gondzio's centrality correctors: while the step is shorter than CENTRALITY_BELOW, up to
 # MAX_CENTRALITY_CORRECTORS corrections aim every s*lam at [CENTRALITY_LOW, CENTRALITY_HIGH] times its
 # target at a longer trial step (CENTRALITY_STRETCH times the step, plus CENTRALITY_REACH); one is kept
@@ -1250,7 +1254,7 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
     least_worst, kept_measure, kept_at = np.inf, np.inf, -1
     # The kept measure when it last fell by a factor PROGRESS, and the iteration it did.
     progress_measure, progressed_at = np.inf, 0
-    plain = False
+    plain = False  # every corrector plain from here on (PROGRESS)
     for iteration in range(max_iterations + 1):
         scale_x = _costates(data, ws, nxr, fleet)
         finite, mu_h, mu_u, worst, relative_dual, scale_x, scale_u = _residuals(
@@ -1271,7 +1275,7 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
             # Converged. Keep this iterate, and try a few more iterations towards SHARP complementarity.
             _keep(ws)
             status, iterations, converged_at, kept_at = SOLVED, iteration, iteration, iteration
-            sharpening, target_floor, least_worst = True, SHARP * TARGET_FLOOR, np.inf
+            sharpening, target_floor, least_worst, plain = True, SHARP * TARGET_FLOOR, np.inf, False
         elif not sharpening and (measure <= STALL_FACTOR or (exact and worst <= 1.0)) and measure < kept_measure:
             _keep(ws)
             kept_measure, kept_at = measure, iteration
@@ -1298,10 +1302,12 @@ def _solve(a_robot, b_robots, drift, x0, q_diag, r_diag, couples, normals, offse
         if finite:
             affine_step = _step_length(ws)
             target_h, target_u = _centring_target(ws, affine_step, mu_h, mu_u)
-            floored = target_h <= target_floor * tolerance * scale_x and target_u <= target_floor * tolerance * scale_u
-            target_h = max(target_h, target_floor * tolerance * scale_x)
-            target_u = max(target_u, target_floor * tolerance * scale_u)
-            plain = plain or (stalled and floored)  # sticky: see PROGRESS
+            floor_h, floor_u = target_floor * tolerance * scale_x, target_floor * tolerance * scale_u
+            # Sticky (see PROGRESS): a stall once the rows' complementarity sits at its floor and both targets are floored.
+            if stalled and not sharpening and mu_h <= SETTLED * floor_h and target_h <= floor_h and target_u <= floor_u:
+                plain = True
+            target_h = max(target_h, floor_h)
+            target_u = max(target_u, floor_u)
             finite, _ = _direction(data, ws, True, 0.0 if (stalled or plain) else 1.0, target_h, target_u, nxr, d, fleet)
         alpha = _step_length(ws) if finite else 0.0
         if finite:
