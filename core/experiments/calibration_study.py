@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from core.experiments.estimation_bounds import HALF_NORMAL_MEDIAN, hcr_sd, local_crb_sd_per_sigma, noiseless_profile, ziv_zakai_median
+from core.experiments.estimation_bounds import HALF_NORMAL_MEDIAN, hcr_sd, local_crb_sd_per_sigma, noiseless_profiles, ziv_zakai_median
 from core.experiments.noise_study import reconstruction_error_m2
 from core.experiments.setups import PAPER_GUESS, PAPER_TRUTH, observation_of, paper_scenario, with_hyperplanes
 from core.experiments.trials import Trial, trials_of
@@ -96,7 +96,7 @@ Profile = tuple[np.ndarray, np.ndarray]  # (offsets from the truth, noiseless pr
 
 def summarize(rows: list[dict], bounds: tuple[float, float], profiles: tuple[Profile, Profile]) -> list[dict]:
     """One row per sigma (SUMMARY_COLUMNS); ``bounds`` are the local Cramér–Rao sds per metre of
-    sigma, ``profiles`` omega's and rho's noiseless profiles (estimation_bounds.noiseless_profile)."""
+    sigma, ``profiles`` omega's and rho's noiseless profiles (estimation_bounds.noiseless_profiles)."""
     summary = []
     for sigma in sorted({row["sigma_m"] for row in rows}):
         level = [row for row in rows if row["sigma_m"] == sigma]
@@ -193,7 +193,7 @@ def run(sigmas: tuple[float, ...] = SIGMAS_M, seeds: int = 100, out: Path = Path
     out.mkdir(parents=True, exist_ok=True)
     truth_result = core.solve(paper_scenario())
     bounds = local_crb_sd_per_sigma()
-    profiles = (noiseless_profile(0), noiseless_profile(1))
+    profiles = noiseless_profiles()
     rows = []
     for trial in trials_of(ROOT_SEED, len(sigmas), seeds):
         rows.append(run_trial(sigmas[trial.level], trial, truth_result))
@@ -228,7 +228,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.replot:
         with (args.out / "calibration_summary.csv").open() as handle:
             summary = [{key: float(value) for key, value in row.items()} for row in csv.DictReader(handle)]
-        plot(args.out / "calibration.png", summary, (noiseless_profile(0), noiseless_profile(1)))
+        plot(args.out / "calibration.png", summary, noiseless_profiles())
         return
     print(HEADER)
     print("|" + "|".join("---" for _ in HEADER.split("|")[1:-1]) + "|", flush=True)

@@ -16,8 +16,8 @@ study (core.experiments.calibration_study) measures `auto` against (docs/estimat
   largest such rate at any h' >= h ("valley filling"). The median error is then at least h*/2,
   where that filled rate falls through 1/2. The two pairs' sum averages 2 Q over both sides of the
   truth: a valley whose shape moved exactly with the truth would have a symmetric profile, the
-  truth's is not (its aliases lie 14.5 and 21.5 m^2 above it, on opposite sides). For a linear model (l0 = h^2 / sd^2) this is
-  0.6745 sd, the Cramér–Rao median, exactly. Taking the truth's own profile for every nearby truth
+  truth's is not (its aliases lie 14.5 and 21.5 m^2 above it, on opposite sides). For a linear
+  model (l0 = h^2 / sd^2) this is 0.6745 sd, the Cramér–Rao median, exactly. Taking the truth's own profile for every nearby truth
   is the approximation: the valley's shape moves with the truth.
 
 l0 is the noiseless loss (m^2 and (m/s)^2, full-state observation) minimized over the other
@@ -93,6 +93,11 @@ def noiseless_profile(parameter: int) -> tuple[np.ndarray, np.ndarray]:
         profile.append(min(float(minimize_scalar(loss, bounds=(a, b), method="bounded", options={"xatol": tolerance}).fun)
                            for a, b in zip(edges[:-1], edges[1:], strict=True)))
     return PROFILE_OFFSETS[parameter].copy(), np.array(profile)
+
+
+def noiseless_profiles() -> tuple[tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
+    """omega's and rho's noiseless profiles (noiseless_profile), in that order."""
+    return noiseless_profile(0), noiseless_profile(1)
 
 
 def hcr_sd(sigma_m: float, offsets: np.ndarray, profile: np.ndarray) -> float:

@@ -231,10 +231,11 @@ def _uncertainty(problem: InverseProblem, trace: Trace, floor: _Floor, *, poster
             note += polished
             # An initial state's interval is never reported: its profile would only cost time (it grows with n^2).
             intervals = found.intervals(CONFIDENCE_LEVEL, reported)
-            if polished and round_ + 1 < VALLEY_ROUNDS and not _holds(intervals, trace.best.theta, reported):
+            holds = _holds(intervals, trace.best.theta, reported)
+            if polished and round_ + 1 < VALLEY_ROUNDS and not holds:
                 intervals = None
                 continue
-            if intervals is not None and _holds(intervals, trace.best.theta, reported):
+            if holds:
                 method = "likelihood_ratio"
                 note += f"; 95% likelihood-ratio intervals along the omega-rho valley ({len(found.weights)} slices)"
             elif intervals is not None:

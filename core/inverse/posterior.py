@@ -564,8 +564,8 @@ def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None 
     alias fit better) would get no weight. On each side, the well nearest the fit in theta_j beyond
     the ground covered is sliced on the same grid and, unless negligible, marched out from like the
     fit; then the nearest beyond the new ground, and so on, until one is negligible (a flat sigma = 20
-    valley can hold several marches' worth of weight). Nearest, not lowest: a candidate sits at its piece's midpoint with the radius at contact, so
-    its loss says little of its well's floor (on one sigma = 1 trial the truth's piece scanned 72 s^2
+    valley can hold several marches' worth of weight). Nearest, not lowest: a candidate sits at its
+    piece's midpoint with the radius at contact, so its loss says little of its well's floor (on one sigma = 1 trial the truth's piece scanned 72 s^2
     above the fit, and its well's floor lies 3.4 s^2 above it).
     """
     jac = fit.jacobian
@@ -592,27 +592,7 @@ def valley_posterior(problem: InverseProblem, fit: Evaluation, s2: float | None 
         march = _March(problem, complement, s2, j, fit.theta[j], step)
         march.out_from(_slice(problem, fit, complement, s2, COMPLEMENT_STEPS))
         for side in (1.0, -1.0):
-            tried: set[int] = set()
-            while True:
-                edge = max(march.covered) if side > 0 else min(march.covered)
-                beyond = [w for w in wells if side * (march.index(w[j]) - edge) > 1 and march.index(w[j]) not in tried]
-                if not beyond:
-                    break
-                well = min(beyond, key=lambda w: abs(w[j] - fit.theta[j]))
-                tried.add(march.index(well[j]))
-                guess = np.array(well, dtype=float)
-                guess[j] = fit.theta[j] + march.index(well[j]) * step
-                try:
-                    found = march.slice_at(guess, COMPLEMENT_STEPS)
-                    if found.log_weight < march.best_log_weight - FAR_WELL_LOG_WEIGHT:
-                        break
-                    if not found.trusted:
-                        found = march.slice_at(found.theta, STOPPING_STEPS)
-                except ForwardSolveError:
-                    continue
-                if found.log_weight < march.best_log_weight - STOP_LOG_WEIGHT:
-                    break
-                march.out_from(found)
+            march.out_to_wells(wells, side)
         if not march.truncated:
             break
         step *= 2
@@ -658,6 +638,32 @@ class _March:
     def slice_at(self, theta: np.ndarray, steps: int) -> _Slice:
         """The slice through theta (projected onto the bounds), minimized over the complement in ``steps`` steps."""
         return _slice(self.problem, self.problem.evaluate(self.problem.project(theta)), self.complement, self.s2, steps)
+
+    def out_to_wells(self, wells: Sequence[np.ndarray], side: float) -> None:
+        """On one side (+1 or -1 in theta_j), the wells beyond the ground covered, nearest the origin first,
+        each sliced on the grid and marched out from, until one is negligible (valley_posterior)."""
+        j = self.j
+        tried: set[int] = set()
+        while True:
+            edge = max(self.covered) if side > 0 else min(self.covered)
+            beyond = [w for w in wells if side * (self.index(w[j]) - edge) > 1 and self.index(w[j]) not in tried]
+            if not beyond:
+                return
+            well = min(beyond, key=lambda w: abs(w[j] - self.origin))
+            tried.add(self.index(well[j]))
+            guess = np.array(well, dtype=float)
+            guess[j] = self.origin + self.index(well[j]) * self.step
+            try:
+                found = self.slice_at(guess, COMPLEMENT_STEPS)
+                if found.log_weight < self.best_log_weight - FAR_WELL_LOG_WEIGHT:
+                    return
+                if not found.trusted:
+                    found = self.slice_at(found.theta, STOPPING_STEPS)
+            except ForwardSolveError:
+                continue
+            if found.log_weight < self.best_log_weight - STOP_LOG_WEIGHT:
+                return
+            self.out_from(found)
 
     def out_from(self, start: _Slice) -> None:
         self._add(start)

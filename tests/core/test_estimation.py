@@ -171,8 +171,9 @@ def test_the_dynamics_only_fit_is_the_bounded_least_squares_optimum_and_estimate
 ])
 def test_no_interval_misses_its_own_estimate_or_claims_more_than_the_data_hold(seed, what):
     """Calibration-study trials at sigma = 10 and 20 (the seeds of the study's root) whose intervals
-    excluded their own estimate, and were 50 to 1000 times narrower than the local bound at the truth,
-    which itself is the least an interval of these data can be (docs/estimation.md, section 4)."""
+    excluded their own estimate (one of no width) or were 12 to 50 times narrower than the local bound
+    at the truth, which itself is about the least an interval of these data can be (docs/estimation.md,
+    section 4)."""
     sigma = 20.0 if seed != 1195441133 else 10.0
     result = core.learn(paper_request(observation_of(paper_scenario(), noise_m=sigma, seed=seed)))
     assert result.status == "converged", what
